@@ -1,0 +1,68 @@
+"""Checkpoint series on disk (orbax-checkpoint).
+
+A policy directory holds two orbax ``CheckpointManager`` folders:
+  ``series/<epoch>/``  the EMA policy (``PolicyParams``: network + normaliser) at each saved epoch,
+                       all kept; this is what rollouts and evaluation load.
+  ``resume/<epoch>/``  the full training state at the latest save only, to resume training.
+Orbax writes each step to a temporary folder and renames it when complete, so a killed process
+never leaves a half-written checkpoint that looks finished.
+"""
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+  """A checkpoint is missing, incomplete or unreadable."""
+
+
+def _manager(directory: str, max_to_keep: int | None) -> ocp.CheckpointManager:
+  return ocp.CheckpointManager(
+      os.path.abspath(directory),
+      options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                           enable_async_checkpointing=False))
+
+
+def save(directory: str, step: int, tree: Any, *, max_to_keep: int | None = None) -> None:
+  """Saves ``tree`` as step ``step`` under ``directory`` (atomically); overwrites nothing."""
+  with _manager(directory, max_to_keep) as mngr:
+    if step in mngr.all_steps():
+      return
+    mngr.save(int(step), args=ocp.args.StandardSave(jax.device_get(tree)))
+    mngr.wait_until_finished()
+
+
+def saved_steps(directory: str) -> list[int]:
+  """Sorted steps with a complete checkpoint under ``directory`` ([] if none)."""
+  if not os.path.isdir(directory):
+    return []
+  with _manager(directory, None) as mngr:
+    return sorted(int(s) for s in mngr.all_steps())
+
+
+def restore(directory: str, step: int, like: Any) -> Any:
+  """Restores step ``step`` with the structure, shapes and dtypes of ``like``.
+
+  Raises:
+    CheckpointError naming the folder when the step is missing or cannot be read.
+  """
+  steps = saved_steps(directory)
+  if step not in steps:
+    raise CheckpointError(f"no checkpoint for step {step} in {directory} (saved: {steps})")
+  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+  try:
+    with _manager(directory, None) as mngr:
+      return mngr.restore(int(step), args=ocp.args.StandardRestore(abstract))
+  except Exception as e:  # orbax raises many types for truncated / mismatched files
+    raise CheckpointError(f"cannot read checkpoint step {step} in {directory}: {e}") from e
+
+
+def restore_stacked(directory: str, steps: Sequence[int], like: Any) -> Any:
+  """Restores several steps and stacks them: every leaf gets a leading axis of len(steps)."""
+  trees = [restore(directory, s, like) for s in steps]
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)

@@ -1,0 +1,213 @@
+"""The diffusion policy: normaliser + ConditionalUnet1D + noise schedule -> action chunks.
+
+Observation history T_o, prediction horizon T_p, executed T_a. As in Diffusion Policy, the
+executed actions are ``chunk[T_o - 1 : T_o - 1 + T_a]``: the first T_o - 1 predicted actions
+belong to the observed past.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ppguide_jax.diffusion import sampler as sampler_lib
+from ppguide_jax.diffusion import schedule as sched_lib
+from ppguide_jax.diffusion.unet import CONV_IMPLS, ConditionalUnet1D
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+  """Static description of a diffusion policy (hashable: closed over by jitted factories).
+
+  Attributes:
+    obs_dim, act_dim: observation and action sizes.
+    obs_horizon: T_o, observations the policy conditions on.
+    pred_horizon: T_p, actions predicted per call.
+    action_horizon: T_a, actions executed per call.
+    down_dims, diffusion_step_embed_dim, kernel_size, n_groups, cond_predict_scale: U-Net.
+    num_train_steps: diffusion steps N.
+    schedule: noise schedule name ("squaredcos_cap_v2" or "linear").
+    sampler: "ddpm" or "ddim".
+    num_inference_steps: denoising steps at inference (None = N; DDIM typically 10-16).
+    conv_impl: "im2col" or "xla".
+  """
+  obs_dim: int
+  act_dim: int
+  obs_horizon: int = 2
+  pred_horizon: int = 16
+  action_horizon: int = 8
+  down_dims: Sequence[int] = (256, 512, 1024)
+  diffusion_step_embed_dim: int = 256
+  kernel_size: int = 5
+  n_groups: int = 8
+  cond_predict_scale: bool = True
+  num_train_steps: int = 100
+  schedule: str = "squaredcos_cap_v2"
+  sampler: str = "ddpm"
+  num_inference_steps: Optional[int] = None
+  conv_impl: str = "im2col"
+
+  def __post_init__(self):
+    object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
+    for name in ("obs_dim", "act_dim", "obs_horizon", "pred_horizon", "action_horizon",
+                 "num_train_steps", "kernel_size", "n_groups", "diffusion_step_embed_dim"):
+      value = getattr(self, name)
+      if not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"PolicyConfig.{name} must be a positive integer, got {value!r}")
+    if self.action_horizon > self.pred_horizon:
+      raise ValueError(f"PolicyConfig.action_horizon (T_a={self.action_horizon}) must be <= "
+                       f"pred_horizon (T_p={self.pred_horizon})")
+    if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
+      raise ValueError(f"PolicyConfig: executed actions chunk[T_o-1 : T_o-1+T_a] = "
+                       f"[{self.obs_horizon - 1}:{self.obs_horizon - 1 + self.action_horizon}] "
+                       f"exceed pred_horizon T_p={self.pred_horizon}")
+    if self.schedule not in sched_lib.SCHEDULE_KINDS:
+      raise ValueError(f"PolicyConfig.schedule {self.schedule!r} unknown; expected one of "
+                       f"{sched_lib.SCHEDULE_KINDS}")
+    if self.sampler not in sampler_lib.SAMPLER_METHODS:
+      raise ValueError(f"PolicyConfig.sampler {self.sampler!r} unknown; expected one of "
+                       f"{sampler_lib.SAMPLER_METHODS}")
+    if self.conv_impl not in CONV_IMPLS:
+      raise ValueError(f"PolicyConfig.conv_impl {self.conv_impl!r} unknown; expected one of {CONV_IMPLS}")
+    if not self.down_dims or any(d % self.n_groups for d in self.down_dims):
+      raise ValueError(f"PolicyConfig.down_dims {self.down_dims} must be non-empty and divisible "
+                       f"by n_groups={self.n_groups}")
+    if self.pred_horizon % (2 ** (len(self.down_dims) - 1)):
+      raise ValueError(f"PolicyConfig.pred_horizon={self.pred_horizon} must be divisible by "
+                       f"2**(len(down_dims)-1)={2 ** (len(self.down_dims) - 1)}")
+    if self.num_inference_steps is not None and not 1 <= self.num_inference_steps <= self.num_train_steps:
+      raise ValueError(f"PolicyConfig.num_inference_steps={self.num_inference_steps} must be in "
+                       f"[1, num_train_steps={self.num_train_steps}]")
+
+  @property
+  def cond_dim(self) -> int:
+    return self.obs_horizon * self.obs_dim
+
+  @property
+  def num_sampling_steps(self) -> int:
+    return self.num_train_steps if self.num_inference_steps is None else self.num_inference_steps
+
+
+@struct.dataclass
+class Normalizer:
+  """Affine min-max map of observations and actions to [-1, 1]: y = x * scale + offset.
+
+  Attributes:
+    obs_scale, obs_offset: (obs_dim,).
+    act_scale, act_offset: (act_dim,).
+  """
+  obs_scale: jax.Array
+  obs_offset: jax.Array
+  act_scale: jax.Array
+  act_offset: jax.Array
+
+  def normalize_obs(self, obs: jax.Array) -> jax.Array:
+    return obs * self.obs_scale + self.obs_offset
+
+  def normalize_act(self, act: jax.Array) -> jax.Array:
+    return act * self.act_scale + self.act_offset
+
+  def unnormalize_act(self, act: jax.Array) -> jax.Array:
+    return (act - self.act_offset) / self.act_scale
+
+
+def _minmax(x: np.ndarray, range_eps: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+  x = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+  lo, hi = x.min(0), x.max(0)
+  rng = hi - lo
+  # Constant dimensions map to 0, as Diffusion Policy's LinearNormalizer does (range_eps).
+  flat = rng < range_eps
+  rng = np.where(flat, 2.0, rng)
+  scale = 2.0 / rng
+  offset = np.where(flat, -lo, -1.0 - scale * lo)
+  return scale.astype(np.float32), offset.astype(np.float32)
+
+
+def fit_normalizer(obs: np.ndarray, actions: np.ndarray) -> Normalizer:
+  """Fits min-max normalisation on training data.
+
+  Args:
+    obs: (..., obs_dim) every observation of the training set.
+    actions: (..., act_dim) every action.
+  """
+  if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(actions))):
+    raise ValueError("fit_normalizer: training observations or actions contain NaN or inf")
+  obs_scale, obs_offset = _minmax(np.asarray(obs))
+  act_scale, act_offset = _minmax(np.asarray(actions))
+  return Normalizer(jnp.asarray(obs_scale), jnp.asarray(obs_offset), jnp.asarray(act_scale),
+                    jnp.asarray(act_offset))
+
+
+@struct.dataclass
+class PolicyParams:
+  """Everything a trained policy needs at inference: network weights and the normaliser."""
+  net: dict
+  normalizer: Normalizer
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionPolicy:
+  """A policy = config + network + schedule. Its methods are pure functions of their arguments."""
+  config: PolicyConfig
+
+  @property
+  def network(self) -> ConditionalUnet1D:
+    c = self.config
+    return ConditionalUnet1D(input_dim=c.act_dim, down_dims=c.down_dims,
+                             diffusion_step_embed_dim=c.diffusion_step_embed_dim,
+                             kernel_size=c.kernel_size, n_groups=c.n_groups,
+                             cond_predict_scale=c.cond_predict_scale, conv_impl=c.conv_impl)
+
+  @property
+  def schedule(self) -> sched_lib.NoiseSchedule:
+    return sched_lib.make_schedule(self.config.schedule, self.config.num_train_steps)
+
+  def init(self, key: jax.Array) -> dict:
+    """Network parameters (the normaliser is fitted separately)."""
+    c = self.config
+    return self.network.init(key, jnp.zeros((1, c.pred_horizon, c.act_dim)),
+                             jnp.zeros((1,), jnp.int32), jnp.zeros((1, c.cond_dim)))
+
+  def eps(self, net_params, x: jax.Array, t: jax.Array, cond: jax.Array) -> jax.Array:
+    """x (B, T_p, act_dim), t (B,), cond (B, T_o*obs_dim) -> eps (B, T_p, act_dim)."""
+    return self.network.apply(net_params, x, t, cond)
+
+  def cond_from_obs(self, params: PolicyParams, obs_history: jax.Array) -> jax.Array:
+    """(B, T_o, obs_dim) raw observations -> (B, T_o*obs_dim) normalised flat condition."""
+    c = self.config
+    if obs_history.shape[-2:] != (c.obs_horizon, c.obs_dim):
+      raise ValueError(f"obs_history must be (B, {c.obs_horizon}, {c.obs_dim}), got {obs_history.shape}")
+    obs = params.normalizer.normalize_obs(obs_history)
+    return obs.reshape(obs.shape[:-2] + (c.cond_dim,))
+
+  def sample_chunk(self, params: PolicyParams, cond: jax.Array, key: jax.Array, *,
+                   guidance=None, guide_mask=None, stochastic_steps: int = 1,
+                   eta: float | jax.Array = 0.0) -> jax.Array:
+    """Normalised action chunks (B, T_p, act_dim) for normalised conditions (B, cond_dim)."""
+    c = self.config
+    return sampler_lib.sample(
+        self.network.apply, params.net, cond, key, self.schedule,
+        action_shape=(c.pred_horizon, c.act_dim), method=c.sampler,
+        num_inference_steps=c.num_inference_steps, eta=eta, stochastic_steps=stochastic_steps,
+        guidance=guidance, guide_mask=guide_mask)
+
+  def executed(self, params: PolicyParams, chunk: jax.Array) -> jax.Array:
+    """(…, T_p, act_dim) normalised chunk -> (…, T_a, act_dim) raw actions to execute."""
+    c = self.config
+    start = c.obs_horizon - 1
+    return params.normalizer.unnormalize_act(chunk[..., start:start + c.action_horizon, :])
+
+  def act_batch(self, params: PolicyParams, obs_history: jax.Array, key: jax.Array, **kwargs) -> jax.Array:
+    """Batched act: obs_history (B, T_o, obs_dim) raw -> actions (B, T_a, act_dim) raw."""
+    if obs_history.ndim != 3:
+      raise ValueError(f"obs_history must be (B, T_o, obs_dim), got {obs_history.shape}")
+    chunk = self.sample_chunk(params, self.cond_from_obs(params, obs_history), key, **kwargs)
+    return self.executed(params, chunk)
+
+  def act(self, params: PolicyParams, obs_history: jax.Array, key: jax.Array, **kwargs) -> jax.Array:
+    """obs_history (T_o, obs_dim) raw -> actions (T_a, act_dim) raw."""
+    return self.act_batch(params, obs_history[None], key, **kwargs)[0]

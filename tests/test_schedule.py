@@ -1,0 +1,70 @@
+"""Schedule and step math against numbers worked by hand (Diffusers' definitions)."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax.diffusion import schedule as S
+
+
+def test_cosine_betas_short_schedule():
+  s = S.make_schedule("squaredcos_cap_v2", 4)
+  # beta_i = min(1 - abar((i+1)/4) / abar(i/4), 0.999), abar(t) = cos((t + .008) / 1.008 * pi / 2)^2
+  np.testing.assert_allclose(s.betas, [0.15298784, 0.41695809, 0.70785871, 0.999], rtol=1e-6)
+  np.testing.assert_allclose(s.alphas_cumprod, np.cumprod(1 - np.array([0.15298784, 0.41695809, 0.70785871, 0.999])), rtol=1e-5)
+
+
+def test_linear_schedule():
+  s = S.make_schedule("linear", 3, beta_start=0.1, beta_end=0.3)
+  np.testing.assert_allclose(s.betas, [0.1, 0.2, 0.3], rtol=1e-6)
+  np.testing.assert_allclose(s.alphas, [0.9, 0.8, 0.7], rtol=1e-6)
+  np.testing.assert_allclose(s.alphas_cumprod, [0.9, 0.72, 0.504], rtol=1e-6)
+
+
+@pytest.fixture
+def lin3():
+  return S.make_schedule("linear", 3, beta_start=0.1, beta_end=0.3)
+
+
+def test_ddpm_step_hand_computed(lin3):
+  x, eps = jnp.array([0.3]), jnp.array([0.2])
+  out = S.ddpm_step(lin3, x, eps, 2, 1, jnp.array([-0.5]))
+  # x0 = 0.224171, mean = 0.256742, std = 0.411527
+  np.testing.assert_allclose(out, [0.0509782249], rtol=1e-5)
+  # Clipping of x0 does not bite here (x0 = 0.9126) but noise does: mean 0.940662 + std 0.411527.
+  out = S.ddpm_step(lin3, jnp.array([1.0]), jnp.array([0.5]), 2, 1, jnp.array([1.0]))
+  np.testing.assert_allclose(out, [1.3521894677], rtol=1e-5)
+
+
+def test_ddpm_final_step_returns_x0_without_noise(lin3):
+  out = S.ddpm_step(lin3, jnp.array([0.3]), jnp.array([0.2]), 0, -1, jnp.array([5.0]))
+  np.testing.assert_allclose(out, [0.2495610994], rtol=1e-5)
+
+
+def test_ddpm_clips_x0(lin3):
+  x0 = S.predict_x0(lin3, jnp.array([3.0]), jnp.array([0.0]), 2)
+  assert float(x0[0]) == 1.0
+  assert float(S.predict_x0(lin3, jnp.array([3.0]), jnp.array([0.0]), 2, clip_sample=False)[0]) > 1.0
+
+
+def test_ddim_steps_hand_computed(lin3):
+  x, eps = jnp.array([0.3]), jnp.array([0.2])
+  np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([1.0]), eta=0.0), [0.2759126264], rtol=1e-5)
+  np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([1.0]), eta=0.5), [0.4173813202], rtol=1e-5)
+
+
+def test_inference_timesteps_leading_spacing():
+  t, tp = S.inference_timesteps(100, 10)
+  np.testing.assert_array_equal(t, np.arange(90, -1, -10))
+  np.testing.assert_array_equal(tp, np.arange(80, -11, -10))
+  t, tp = S.inference_timesteps(4)
+  np.testing.assert_array_equal(t, [3, 2, 1, 0])
+  np.testing.assert_array_equal(tp, [2, 1, 0, -1])
+
+
+def test_bad_schedule_inputs():
+  with pytest.raises(ValueError, match="unknown noise schedule"):
+    S.make_schedule("cosine_typo", 10)
+  with pytest.raises(ValueError, match="num_steps"):
+    S.make_schedule("linear", 0)
+  with pytest.raises(ValueError, match="num_inference_steps"):
+    S.inference_timesteps(10, 11)
