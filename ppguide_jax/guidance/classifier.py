@@ -1,0 +1,294 @@
+"""The guide classifier: (observation chunk, action chunk[, diffusion step]) -> {SR, FR, IR}.
+
+Training (``train_guide_classifiers``) is one jitted function that vmaps over label sets: the
+instances are shared by every z threshold and only the labels change, so a whole z grid trains
+in one call and one compile.
+
+Class imbalance (IR outnumbers SR + FR by more than 10:1 in the paper): by default
+(``imbalance="weighted"``) the cross-entropy is weighted by inverse class frequency, computed
+per label set from its valid labels (w_c = n_valid / (n_present n_c), 0 for an absent class), with
+instances drawn uniformly. ``"balanced"`` instead draws a present class uniformly and then one of its
+instances uniformly (each class equally often) and leaves the loss unweighted;
+``"none"`` is plain cross-entropy.
+
+Noised training (``noise_actions=True``, the default): the classifier is queried during
+guidance on noisy chunks x_k, so each training chunk is replaced by
+``x_k = sqrt(abar_k) a + sqrt(1 - abar_k) eps`` with k ~ U{0, ..., K-1}, eps ~ N(0, I) drawn
+afresh at every step, and k is fed to the network (sinusoidal embedding).
+
+References:
+  Dhariwal & Nichol, Diffusion Models Beat GANs on Image Synthesis, 2021 (noise-aware
+  classifiers for guidance).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Optional, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ppguide_jax.mil.relabel import NUM_CLASSES
+
+IMBALANCE_MODES = ("weighted", "balanced", "none")
+
+
+def sinusoidal_embedding(k: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:
+  """Sinusoidal embedding of diffusion steps (Diffusion Policy's SinusoidalPosEmb).
+
+  Args:
+    k: (...,) step indices (int or float).
+    dim: embedding size (even, >= 4).
+
+  Returns:
+    (..., dim) float32: [sin(k f_i), cos(k f_i)], f_i = max_period^(-i / (dim/2 - 1)).
+  """
+  half = dim // 2
+  freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / (half - 1))
+  angles = jnp.asarray(k, jnp.float32)[..., None] * freqs
+  return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+class GuideClassifier(nn.Module):
+  """MLP over concat(flatten(obs chunk), flatten(action chunk)[, step embedding]) -> 3 logits.
+
+  Smooth activations (Mish) so that the input gradient used for guidance is smooth in x_k.
+
+  Attributes:
+    hidden_dims: MLP widths.
+    step_embed_dim: size of the sinusoidal embedding of the diffusion step k; 0 means the
+      network ignores k.
+  """
+  hidden_dims: Sequence[int] = (256, 256)
+  step_embed_dim: int = 32
+
+  @nn.compact
+  def __call__(self, obs: jax.Array, act: jax.Array, k: Optional[jax.Array] = None) -> jax.Array:
+    """Class logits.
+
+    Args:
+      obs: (B, T_o, obs_dim) normalised observation chunks.
+      act: (B, T_p, act_dim) (possibly noised) normalised action chunks.
+      k: (B,) or scalar int diffusion step of ``act``; None means clean chunks (k = 0).
+
+    Returns:
+      (B, 3) logits in the order SR, FR, IR.
+    """
+    if obs.ndim != 3 or act.ndim != 3 or obs.shape[0] != act.shape[0]:
+      raise ValueError(f"obs must be (B, T_o, obs_dim) and act (B, T_p, act_dim) with the same B, "
+                       f"got obs {obs.shape}, act {act.shape}")
+    batch = obs.shape[0]
+    feats = [obs.reshape(batch, -1), act.reshape(batch, -1)]
+    if self.step_embed_dim > 0:
+      k = jnp.zeros((batch,), jnp.int32) if k is None else jnp.broadcast_to(k, (batch,))
+      feats.append(sinusoidal_embedding(k, self.step_embed_dim))
+    h = jnp.concatenate(feats, axis=-1)
+    for i, width in enumerate(self.hidden_dims):
+      h = jax.nn.mish(nn.Dense(width, name=f"hidden_{i}")(h))
+    return nn.Dense(NUM_CLASSES, name="logits")(h)
+
+
+@dataclasses.dataclass(frozen=True)
+class GuideTrainConfig:
+  """Static settings of the guide classifier and its training.
+
+  Attributes:
+    hidden_dims: MLP widths.
+    step_embed_dim: step-embedding size (0 = no step input). Must be 0 when noise_actions is
+      False: a classifier that only ever saw k = 0 has an untrained response to other k.
+    steps: Adam steps.
+    batch_size: instances per step (drawn with replacement).
+    imbalance: "weighted" (default, inverse-frequency loss weights), "balanced" (class-balanced
+      sampling) or "none".
+    noise_actions: train on noised action chunks x_k (default True); needs alphas_cumprod.
+  """
+  hidden_dims: tuple[int, ...] = (256, 256)
+  step_embed_dim: int = 32
+  steps: int = 2000
+  batch_size: int = 256
+  imbalance: str = "weighted"
+  noise_actions: bool = True
+
+  def model(self) -> GuideClassifier:
+    return GuideClassifier(hidden_dims=tuple(self.hidden_dims), step_embed_dim=self.step_embed_dim)
+
+  def validate(self) -> None:
+    """Raises ValueError naming the field that is out of range."""
+    if self.imbalance not in IMBALANCE_MODES:
+      raise ValueError(f"GuideTrainConfig.imbalance must be one of {IMBALANCE_MODES}, got {self.imbalance!r}")
+    if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
+      raise ValueError(f"GuideTrainConfig.steps must be a positive integer, got {self.steps!r}")
+    if not isinstance(self.batch_size, (int, np.integer)) or self.batch_size < 1:
+      raise ValueError(f"GuideTrainConfig.batch_size must be a positive integer, got {self.batch_size!r}")
+    if any(d < 1 for d in self.hidden_dims):
+      raise ValueError(f"GuideTrainConfig.hidden_dims must be positive, got {self.hidden_dims}")
+    if self.step_embed_dim != 0 and (self.step_embed_dim < 4 or self.step_embed_dim % 2):
+      raise ValueError(f"GuideTrainConfig.step_embed_dim must be 0 or an even number >= 4, "
+                       f"got {self.step_embed_dim}")
+    if self.step_embed_dim and not self.noise_actions:
+      raise ValueError("GuideTrainConfig.step_embed_dim must be 0 when noise_actions is False "
+                       "(the step input would only ever see k = 0)")
+
+
+def class_weights(labels: jax.Array) -> jax.Array:
+  """Inverse-frequency class weights from valid labels (sklearn's "balanced" rule).
+
+  Args:
+    labels: (M,) int labels in {0, 1, 2}, -1 = ignore.
+
+  Returns:
+    (3,) float32 weights n_valid / (n_present n_c), n_present the number of classes that occur
+    (so the weights average to 1 over the valid instances); 0 for an absent class.
+  """
+  counts = jnp.sum(labels[:, None] == jnp.arange(NUM_CLASSES), axis=0).astype(jnp.float32)
+  total = jnp.sum(counts)
+  present = jnp.maximum(jnp.sum(counts > 0), 1)
+  return jnp.where(counts > 0, total / (present * jnp.maximum(counts, 1.0)), 0.0)
+
+
+def _instance_sampler(labels: jax.Array, imbalance: str, batch_size: int):
+  """draw(key) -> (batch_size,) row indices: uniform over valid rows, or class-balanced."""
+  num = labels.shape[0]
+  counts = jnp.sum(labels[:, None] == jnp.arange(NUM_CLASSES), axis=0)
+  # Rows grouped by label (ignored rows first, then SR, FR, IR): a draw is a uniform integer
+  # within a group, exact for any M (a float32 CDF over M rows would lose resolution).
+  order = jnp.argsort(labels, stable=True)
+  num_ignored = num - jnp.sum(counts)
+  starts = num_ignored + jnp.concatenate([jnp.zeros((1,), counts.dtype), jnp.cumsum(counts)[:-1]])
+  present = (counts > 0).astype(jnp.float32)
+
+  def draw(key):
+    key_class, key_row = jax.random.split(key)
+    if imbalance == "balanced":
+      cls = jax.random.choice(key_class, NUM_CLASSES, (batch_size,), p=present / jnp.sum(present))
+      pos = starts[cls] + jax.random.randint(key_row, (batch_size,), 0, jnp.maximum(counts[cls], 1))
+    else:
+      pos = num_ignored + jax.random.randint(key_row, (batch_size,), 0, jnp.maximum(jnp.sum(counts), 1))
+    return order[jnp.minimum(pos, num - 1)]
+
+  return draw
+
+
+def _train_one(key: jax.Array, labels: jax.Array, init_params: Any, obs: jax.Array,
+               act: jax.Array, alphas_cumprod: jax.Array, learning_rate: jax.Array,
+               weight_decay: jax.Array, cfg: GuideTrainConfig) -> tuple[Any, jax.Array]:
+  model = cfg.model()
+  if cfg.imbalance == "weighted":
+    loss_w = class_weights(labels)
+  else:
+    loss_w = jnp.ones((NUM_CLASSES,), jnp.float32)
+  draw = _instance_sampler(labels, cfg.imbalance, cfg.batch_size)
+  tx = optax.adamw(learning_rate, weight_decay=weight_decay)
+
+  def loss_fn(params, o, a, k, y):
+    logits = model.apply(params, o, a, k)
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits, jnp.maximum(y, 0))
+    w = jnp.where(y >= 0, loss_w[jnp.maximum(y, 0)], 0.0)
+    return jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
+
+  def step(carry, _):
+    params, opt_state, key = carry
+    key, key_idx, key_k, key_eps = jax.random.split(key, 4)
+    idx = draw(key_idx)
+    o, a, y = obs[idx], act[idx], labels[idx]
+    if cfg.noise_actions:
+      k = jax.random.randint(key_k, (cfg.batch_size,), 0, alphas_cumprod.shape[0])
+      abar = alphas_cumprod[k][:, None, None]
+      a = jnp.sqrt(abar) * a + jnp.sqrt(1.0 - abar) * jax.random.normal(key_eps, a.shape)
+    else:
+      k = jnp.zeros((cfg.batch_size,), jnp.int32)
+    loss, grads = jax.value_and_grad(loss_fn)(params, o, a, k, y)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state, key), loss
+
+  carry = (init_params, tx.init(init_params), key)
+  (params, _, _), losses = jax.lax.scan(step, carry, None, length=cfg.steps)
+  return params, losses
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _train_all(key, obs, act, labels, alphas_cumprod, learning_rate, weight_decay, cfg):
+  key_init, key_train = jax.random.split(key)
+  # One shared initialisation: differences across the z grid then come from the labels only.
+  init_params = cfg.model().init(key_init, obs[:1], act[:1], jnp.zeros((1,), jnp.int32))
+  keys = jax.random.split(key_train, labels.shape[0])
+  train = functools.partial(_train_one, init_params=init_params, obs=obs, act=act,
+                            alphas_cumprod=alphas_cumprod, learning_rate=learning_rate,
+                            weight_decay=weight_decay, cfg=cfg)
+  return jax.vmap(train)(keys, labels)
+
+
+def train_guide_classifiers(key: jax.Array, obs: jax.Array, act: jax.Array, labels: jax.Array,
+                            cfg: GuideTrainConfig = GuideTrainConfig(), *,
+                            alphas_cumprod: Optional[jax.Array] = None,
+                            learning_rate: float | jax.Array = 1e-3,
+                            weight_decay: float | jax.Array = 0.0) -> tuple[Any, jax.Array]:
+  """Trains one guide classifier per label set, all in one jitted, vmapped call.
+
+  Args:
+    key: PRNG key.
+    obs: (M, T_o, obs_dim) normalised observation chunks (e.g. ``flatten_instances(bags)``).
+    act: (M, T_p, act_dim) clean normalised action chunks.
+    labels: (N_z, M) int labels SR=0 / FR=1 / IR=2, -1 = ignore (padding), e.g.
+      ``relabel(...).reshape(N_z, -1)``.
+    cfg: static GuideTrainConfig.
+    alphas_cumprod: (K,) alpha-bar of the policy's noise schedule; required when
+      ``cfg.noise_actions``.
+    learning_rate: AdamW step size; may be traced.
+    weight_decay: AdamW decoupled weight decay; may be traced.
+
+  Returns:
+    params: parameters of ``cfg.model()`` with a leading (N_z,) axis on every leaf (all
+      classifiers share the same initialisation).
+    losses: (N_z, cfg.steps) training loss per step.
+
+  Raises:
+    ValueError: bad shapes, labels outside {-1, 0, 1, 2}, a label set without any valid
+      label, NaN in the inputs, a missing alphas_cumprod, or a non-positive learning rate.
+  """
+  cfg.validate()
+  obs, act, labels = jnp.asarray(obs), jnp.asarray(act), jnp.asarray(labels)
+  if obs.ndim != 3:
+    raise ValueError(f"obs must be (M, T_o, obs_dim), got shape {obs.shape}")
+  if act.ndim != 3 or act.shape[0] != obs.shape[0]:
+    raise ValueError(f"act must be (M, T_p, act_dim) with M = {obs.shape[0]}, got shape {act.shape}")
+  if labels.ndim != 2 or labels.shape[1] != obs.shape[0]:
+    raise ValueError(f"labels must be (N_z, M) with M = {obs.shape[0]}, got shape {labels.shape}")
+  if not jnp.issubdtype(labels.dtype, jnp.integer):
+    raise ValueError(f"labels must be integers, got dtype {labels.dtype}")
+  if cfg.noise_actions:
+    if alphas_cumprod is None:
+      raise ValueError("alphas_cumprod is required when GuideTrainConfig.noise_actions is True")
+    alphas_cumprod = jnp.asarray(alphas_cumprod, jnp.float32)
+    if alphas_cumprod.ndim != 1 or alphas_cumprod.shape[0] < 1:
+      raise ValueError(f"alphas_cumprod must be (K,), got shape {alphas_cumprod.shape}")
+  else:
+    alphas_cumprod = jnp.ones((1,), jnp.float32)
+  concrete = not any(isinstance(x, jax.core.Tracer) for x in (obs, act, labels, alphas_cumprod))
+  if concrete:
+    # Reductions on the device; only scalars and small vectors cross to the host.
+    if not bool(jnp.all((labels >= -1) & (labels < NUM_CLASSES))):
+      bad = np.unique(np.asarray(labels[(labels < -1) | (labels >= NUM_CLASSES)]))
+      raise ValueError(f"labels must be in {{-1, 0, 1, 2}}, found values {bad.tolist()}")
+    empty = np.flatnonzero(~np.asarray(jnp.any(labels >= 0, axis=1)))
+    if empty.size:
+      raise ValueError(f"labels has label sets without any valid label (rows {empty.tolist()})")
+    # Rows ignored by every label set (padding) are never drawn, so only used rows must be finite.
+    used = jnp.any(labels >= 0, axis=0)
+    for name, x in (("obs", obs), ("act", act)):
+      if not bool(jnp.all(jnp.isfinite(x) | ~used[:, None, None])):
+        raise ValueError(f"{name} has NaN or inf values in instances with a valid label")
+    if not bool(jnp.all((alphas_cumprod > 0) & (alphas_cumprod <= 1))):
+      raise ValueError("alphas_cumprod must lie in (0, 1] (and be finite)")
+  if not isinstance(learning_rate, jax.core.Tracer):
+    lr = np.asarray(learning_rate)
+    if lr.ndim != 0 or not np.isfinite(lr) or lr <= 0:
+      raise ValueError(f"learning_rate must be a positive finite scalar, got {learning_rate!r}")
+  return _train_all(key, obs, act, labels.astype(jnp.int32), alphas_cumprod,
+                    jnp.asarray(learning_rate, jnp.float32), jnp.asarray(weight_decay, jnp.float32),
+                    cfg=cfg)

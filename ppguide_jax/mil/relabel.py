@@ -1,0 +1,101 @@
+"""Relabelling instances as success-relevant, failure-relevant or irrelevant.
+
+Within each bag the attention weights are standardised over the bag's valid instances
+(z-score, population standard deviation, ddof = 0); an instance is relevant when its z-score
+is strictly above the threshold tau. Relevant instances of successful bags are SR, of failed
+bags FR; every other valid instance is IR; padding is IGNORE (-1).
+
+Note: with ddof = 0 the largest z-score a bag of n valid instances can reach is sqrt(n - 1), so
+a bag with n <= 1 + tau**2 valid instances never yields a relevant instance.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+SR = 0
+FR = 1
+IR = 2
+IGNORE = -1
+NUM_CLASSES = 3
+CLASS_NAMES = ("SR", "FR", "IR")
+
+# A bag whose attention spread is below this fraction of its mean is treated as flat
+# (std = 0): float32 rounding of equal weights (e.g. 1/3 each) must not make relevant instances.
+_FLAT_RTOL = 1e-5
+
+
+def attention_zscore(attention: jax.Array, mask: jax.Array) -> jax.Array:
+  """Z-score of attention within each bag over its valid instances.
+
+  Args:
+    attention: (N, L) attention weights.
+    mask: (N, L) bool.
+
+  Returns:
+    (N, L) z-scores; 0 on padding and for bags whose valid attention is constant (or that have
+    fewer than 2 valid instances).
+  """
+  mask = jnp.asarray(mask, bool)
+  attention = jnp.asarray(attention, jnp.float32)
+  count = jnp.maximum(jnp.sum(mask, axis=-1, keepdims=True), 1)
+  mean = jnp.sum(jnp.where(mask, attention, 0.0), axis=-1, keepdims=True) / count
+  dev = jnp.where(mask, attention - mean, 0.0)
+  std = jnp.sqrt(jnp.sum(dev * dev, axis=-1, keepdims=True) / count)
+  flat = std <= _FLAT_RTOL * jnp.abs(mean) + jnp.finfo(jnp.float32).tiny
+  return jnp.where(mask & ~flat, dev / jnp.where(flat, 1.0, std), 0.0)
+
+
+def relabel(attention: jax.Array, mask: jax.Array, success: jax.Array,
+            z: float | jax.Array) -> jax.Array:
+  """SR / FR / IR labels from MIL attention, for one threshold or a grid of thresholds.
+
+  Args:
+    attention: (N, L) attention weights from the MIL model.
+    mask: (N, L) bool, True for real instances.
+    success: (N,) bool bag labels.
+    z: z-score threshold tau, a scalar or a (N_z,) array (may be traced).
+
+  Returns:
+    int32 labels, (N, L) for a scalar z or (N_z, N, L) for a 1-D z: SR (0) for a relevant
+    instance of a successful bag, FR (1) for a relevant instance of a failed bag, IR (2) for the
+    other valid instances, IGNORE (-1) for padding. Relevant means zscore > tau (strict).
+  """
+  attention = jnp.asarray(attention)
+  mask = jnp.asarray(mask, bool)
+  success = jnp.asarray(success, bool)
+  z = jnp.asarray(z, jnp.float32)
+  if attention.ndim != 2:
+    raise ValueError(f"attention must be (N, L), got shape {attention.shape}")
+  if mask.shape != attention.shape:
+    raise ValueError(f"mask has shape {mask.shape}, expected attention's shape {attention.shape}")
+  if success.shape != attention.shape[:1]:
+    raise ValueError(f"success has shape {success.shape}, expected ({attention.shape[0]},)")
+  if z.ndim > 1:
+    raise ValueError(f"z must be a scalar or a 1-D grid of thresholds, got shape {z.shape}")
+  zscore = attention_zscore(attention, mask)
+  taus = jnp.reshape(z, (-1, 1, 1))
+  relevant = (zscore[None] > taus) & mask[None]
+  relevant_label = jnp.where(success[:, None], SR, FR)
+  labels = jnp.where(relevant, relevant_label[None], IR)
+  labels = jnp.where(mask[None], labels, IGNORE).astype(jnp.int32)
+  return labels[0] if z.ndim == 0 else labels
+
+
+def class_counts(labels: jax.Array, mask: jax.Array) -> jax.Array:
+  """Number of valid instances per class.
+
+  Args:
+    labels: (..., N, L) int labels from ``relabel`` (any leading axes, e.g. N_z).
+    mask: (N, L) bool (broadcast against labels).
+
+  Returns:
+    (..., 3) int32 counts in the order SR, FR, IR.
+  """
+  labels = jnp.asarray(labels)
+  mask = jnp.asarray(mask, bool)
+  if labels.ndim < 2 or labels.shape[-2:] != mask.shape[-2:]:
+    raise ValueError(f"labels has shape {labels.shape}, expected (..., {mask.shape[-2:]})")
+  valid = mask & (labels >= 0)
+  onehot = (labels[..., None] == jnp.arange(NUM_CLASSES)) & valid[..., None]
+  return jnp.sum(onehot, axis=(-3, -2), dtype=jnp.int32)

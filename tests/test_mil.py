@@ -1,0 +1,138 @@
+"""Gated-attention MIL: masking invariances, attention normalisation, and a learning test."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax.data.bags import Bags
+from ppguide_jax.mil.model import GatedAttentionMIL, masked_softmax
+from ppguide_jax.mil.train import MILConfig, mil_attention, mil_predict, train_mil
+
+T_O, OBS_DIM, T_P, ACT_DIM = 2, 3, 4, 2
+
+
+def _random_bags(key, n, l, lengths):
+  key_o, key_a, key_s = jax.random.split(key, 3)
+  mask = np.arange(l)[None, :] < np.asarray(lengths)[:, None]
+  return Bags(obs_chunks=jax.random.normal(key_o, (n, l, T_O, OBS_DIM)),
+              act_chunks=jax.random.normal(key_a, (n, l, T_P, ACT_DIM)),
+              mask=jnp.asarray(mask),
+              success=jax.random.bernoulli(key_s, 0.5, (n,)))
+
+
+@pytest.fixture(scope="module")
+def model_and_params():
+  model = GatedAttentionMIL(encoder_dims=(32, 16), attention_dim=8)
+  bags = _random_bags(jax.random.key(0), 1, 3, [3])
+  params = jax.jit(model.init)(jax.random.key(1), bags.obs_chunks, bags.act_chunks, bags.mask)
+  # Jitted: eager op-by-op dispatch is slower on CPU than one compile per shape.
+  return jax.jit(model.apply), params
+
+
+@pytest.mark.parametrize("extra", [1, 3, 17])
+def test_padding_changes_nothing(model_and_params, extra):
+  apply, params = model_and_params
+  bags = _random_bags(jax.random.key(2), 4, 6, [6, 4, 1, 3])
+  logits, att = apply(params, bags.obs_chunks, bags.act_chunks, bags.mask)
+  # Extra padded slots filled with garbage, including huge values and NaN.
+  junk_o = jnp.full((4, extra, T_O, OBS_DIM), 1e6).at[:, 0].set(jnp.nan)
+  junk_a = jax.random.normal(jax.random.key(3), (4, extra, T_P, ACT_DIM)) * 1e3
+  padded = Bags(obs_chunks=jnp.concatenate([bags.obs_chunks, junk_o], 1),
+                act_chunks=jnp.concatenate([bags.act_chunks, junk_a], 1),
+                mask=jnp.concatenate([bags.mask, jnp.zeros((4, extra), bool)], 1),
+                success=bags.success)
+  logits_p, att_p = apply(params, padded.obs_chunks, padded.act_chunks, padded.mask)
+  np.testing.assert_allclose(logits_p, logits, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(att_p[:, :6], att, rtol=1e-6, atol=1e-7)
+  assert np.all(np.asarray(att_p[:, 6:]) == 0.0)
+
+
+def test_permuting_instances_permutes_attention(model_and_params):
+  apply, params = model_and_params
+  bags = _random_bags(jax.random.key(4), 3, 7, [7, 5, 2])
+  logits, att = apply(params, bags.obs_chunks, bags.act_chunks, bags.mask)
+  perm = np.asarray(jax.random.permutation(jax.random.key(5), 7))
+  logits_p, att_p = apply(params, bags.obs_chunks[:, perm], bags.act_chunks[:, perm],
+                                bags.mask[:, perm])
+  np.testing.assert_allclose(att_p, att[:, perm], rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(logits_p, logits, rtol=1e-6, atol=1e-6)
+
+
+def test_attention_is_a_distribution_over_valid_instances(model_and_params):
+  apply, params = model_and_params
+  bags = _random_bags(jax.random.key(6), 4, 5, [5, 3, 1, 0])
+  logits, att = apply(params, bags.obs_chunks, bags.act_chunks, bags.mask)
+  att, mask = np.asarray(att), np.asarray(bags.mask)
+  np.testing.assert_allclose(att.sum(-1)[:3], 1.0, rtol=1e-6)
+  assert np.all(att[~mask] == 0.0)
+  assert np.all(att[mask] > 0.0)
+  assert att[3].sum() == 0.0  # the all-masked bag: zeros, not NaN
+  assert np.isfinite(np.asarray(logits)).all()
+
+
+def test_masked_softmax_gradient_is_finite_for_empty_rows():
+  scores = jnp.array([[1.0, 2.0, 3.0], [0.5, -1.0, 0.0]])
+  mask = jnp.array([[True, False, True], [False, False, False]])
+  g = jax.grad(lambda s: jnp.sum(masked_softmax(s, mask) * jnp.arange(3.0)))(scores)
+  assert np.isfinite(np.asarray(g)).all()
+  assert np.all(np.asarray(g)[~np.asarray(mask)] == 0.0)
+
+
+def _planted_bags(key, n=96, l=10):
+  """One planted instance per bag decides the label; the rest is label-independent noise.
+
+  The planted instance carries +2 (success) or -2 (failure) on action channel 0; all other
+  instances have N(0, 0.5^2) there, and every other feature is N(0, 1) noise.
+  """
+  key_len, key_pos, key_lab, key_o, key_a = jax.random.split(key, 5)
+  lengths = np.asarray(jax.random.randint(key_len, (n,), 5, l + 1))
+  pos = np.floor(np.asarray(jax.random.uniform(key_pos, (n,))) * lengths).astype(int)
+  success = np.asarray(jax.random.bernoulli(key_lab, 0.5, (n,)))
+  obs = np.asarray(jax.random.normal(key_o, (n, l, T_O, OBS_DIM)))
+  act = np.array(jax.random.normal(key_a, (n, l, T_P, ACT_DIM)))
+  act[..., 0] *= 0.5
+  act[np.arange(n), pos, :, 0] = np.where(success, 2.0, -2.0)[:, None]
+  mask = np.arange(l)[None, :] < lengths[:, None]
+  return Bags(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(mask), jnp.asarray(success)), pos
+
+
+def test_training_attends_to_the_planted_instance():
+  bags, pos = _planted_bags(jax.random.key(7))
+  cfg = MILConfig(encoder_dims=(64,), attention_dim=32, steps=300, batch_size=32)
+  params, losses = train_mil(jax.random.key(8), bags, cfg, learning_rate=3e-3)
+  losses = np.asarray(losses)
+  assert losses.shape == (300,) and np.isfinite(losses).all()
+  logits, att = mil_predict(params, bags, cfg)
+  np.testing.assert_array_equal(mil_attention(params, bags, cfg), att)
+  att = np.asarray(att)
+  planted = att[np.arange(len(pos)), pos]
+  uniform = 1.0 / np.asarray(bags.mask).sum(-1)
+  # Uniform attention would give the planted instance 1/n_valid (0.1 to 0.2); we require the
+  # trained model to give it > 0.7 of the mass on average (measured 0.93) and the argmax in
+  # >= 90% of bags (measured 100%).
+  assert planted.mean() > 0.7, (planted.mean(), uniform.mean())
+  assert np.mean(att.argmax(-1) == pos) >= 0.9
+  assert np.mean((np.asarray(logits) > 0) == np.asarray(bags.success)) >= 0.95
+
+
+def test_bad_inputs_raise():
+  bags, _ = _planted_bags(jax.random.key(10), n=4, l=6)
+  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, steps=2)
+  key = jax.random.key(0)
+  with pytest.raises(ValueError, match="obs_chunks"):
+    train_mil(key, bags.replace(obs_chunks=bags.obs_chunks[:, :5]), cfg)
+  with pytest.raises(ValueError, match="success"):
+    train_mil(key, bags.replace(success=bags.success[:3]), cfg)
+  with pytest.raises(ValueError, match="act_chunks.*NaN"):
+    train_mil(key, bags.replace(act_chunks=bags.act_chunks.at[0, 0, 0, 0].set(jnp.nan)), cfg)
+  with pytest.raises(ValueError, match="steps"):
+    train_mil(key, bags, MILConfig(steps=0))
+  with pytest.raises(ValueError, match="learning_rate"):
+    train_mil(key, bags, cfg, learning_rate=0.0)
+  with pytest.raises(ValueError, match="learning_rate"):
+    train_mil(key, bags, cfg, learning_rate=-1e-3)
+  # NaN in padding is fine (padding never reaches the model); this also runs full-batch mode.
+  padded = bags.replace(mask=bags.mask.at[0, -1].set(False),
+                        obs_chunks=bags.obs_chunks.at[0, -1].set(jnp.nan))
+  params, losses = train_mil(key, padded, cfg)
+  assert losses.shape == (2,) and np.isfinite(np.asarray(losses)).all()

@@ -1,0 +1,96 @@
+"""Relabelling: z-scores within bags and SR / FR / IR labels, against hand-computed numbers."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax.mil.relabel import FR, IGNORE, IR, SR, attention_zscore, class_counts, relabel
+
+P = 0.0  # padding value: irrelevant by construction
+
+# Hand-worked bags (L = 6), population std (ddof = 0):
+#  0 success [0, 0, 0, 0, 1 | pad]: mean 0.2, std 0.4, z = [-0.5 x4, 2.0].
+#  1 failure [.1, .1, .1, .7 | pad pad]: mean .25, std sqrt(.0675) = .259808, z = [-0.57735 x3, 1.73205].
+#  2 success [.25 x4 | pad pad]: std 0 -> all z = 0 (never relevant).
+#  3 failure [1 | pad x5]: a single instance, std 0.
+#  4 failure: all padding.
+#  5 failure [.05 x4, .3, .5]: mean 1/6, std sqrt(660)/(60 sqrt 6) = .174801,
+#    z = [-0.66742 x4, 0.76277, 1.90692].
+ATTENTION = np.array([
+    [0, 0, 0, 0, 1, P],
+    [.1, .1, .1, .7, P, P],
+    [.25, .25, .25, .25, P, P],
+    [1, P, P, P, P, P],
+    [P] * 6,
+    [.05, .05, .05, .05, .3, .5],
+], np.float32)
+LENGTHS = [5, 4, 4, 1, 0, 6]
+MASK = np.arange(6)[None, :] < np.array(LENGTHS)[:, None]
+SUCCESS = np.array([True, False, True, False, False, False])
+Z_EXPECTED = np.array([
+    [-.5, -.5, -.5, -.5, 2.0, 0],
+    [-.57735, -.57735, -.57735, 1.73205, 0, 0],
+    [0] * 6,
+    [0] * 6,
+    [0] * 6,
+    [-.66742, -.66742, -.66742, -.66742, .76277, 1.90692],
+])
+TAUS = np.array([1.5, 1.75, 2.25], np.float32)
+
+
+def _expected_labels():
+  base = np.where(MASK, IR, IGNORE)
+  out = np.stack([base.copy() for _ in TAUS])
+  out[0, 0, 4] = SR   # z 2.0   > 1.5
+  out[0, 1, 3] = FR   # z 1.732 > 1.5
+  out[0, 5, 5] = FR   # z 1.907 > 1.5
+  out[1, 0, 4] = SR   # z 2.0   > 1.75
+  out[1, 5, 5] = FR   # z 1.907 > 1.75; z 1.732 is not
+  return out          # tau 2.25: nothing relevant
+
+
+def test_zscore_matches_hand_computation():
+  np.testing.assert_allclose(attention_zscore(ATTENTION, MASK), Z_EXPECTED, atol=1e-4)
+
+
+def test_relabel_grid_matches_hand_computation():
+  labels = relabel(ATTENTION, MASK, SUCCESS, TAUS)
+  assert labels.shape == (3, 6, 6) and labels.dtype == jnp.int32
+  np.testing.assert_array_equal(labels, _expected_labels())
+
+
+def test_scalar_threshold_gives_one_label_set():
+  labels = relabel(ATTENTION, MASK, SUCCESS, 1.75)
+  assert labels.shape == (6, 6)
+  np.testing.assert_array_equal(labels, _expected_labels()[1])
+
+
+def test_class_counts_per_threshold():
+  labels = relabel(ATTENTION, MASK, SUCCESS, TAUS)
+  # 20 valid instances in all.
+  np.testing.assert_array_equal(class_counts(labels, MASK), [[1, 2, 17], [1, 1, 18], [0, 0, 20]])
+  np.testing.assert_array_equal(class_counts(labels[0], MASK), [1, 2, 17])
+
+
+def test_rounding_noise_in_flat_attention_is_not_relevance():
+  # Equal attention off by one ulp would otherwise have z = sqrt(6) = 2.45 at the odd entry.
+  att = np.full((1, 7), np.float32(1 / 7))
+  att[0, 3] = np.nextafter(att[0, 3], np.float32(1))
+  labels = relabel(att, np.ones((1, 7), bool), np.array([True]), 2.0)
+  np.testing.assert_array_equal(labels, np.full((1, 7), IR))
+
+
+def test_relabel_jits_with_traced_threshold():
+  fn = jax.jit(relabel)
+  np.testing.assert_array_equal(fn(ATTENTION, MASK, SUCCESS, jnp.asarray(TAUS)), _expected_labels())
+
+
+def test_bad_shapes_raise():
+  with pytest.raises(ValueError, match="mask"):
+    relabel(ATTENTION, MASK[:, :5], SUCCESS, 2.0)
+  with pytest.raises(ValueError, match="success"):
+    relabel(ATTENTION, MASK, SUCCESS[:5], 2.0)
+  with pytest.raises(ValueError, match="z must"):
+    relabel(ATTENTION, MASK, SUCCESS, np.ones((2, 2)))
+  with pytest.raises(ValueError, match="attention"):
+    relabel(ATTENTION[0], MASK[0], SUCCESS, 2.0)
