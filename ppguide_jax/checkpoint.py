@@ -1,4 +1,4 @@
-"""Checkpoint series on disk (orbax-checkpoint).
+"""Checkpoint series on disk (orbax-checkpoint) and atomic array / pytree files.
 
 A policy directory holds two orbax ``CheckpointManager`` folders:
   ``series/<epoch>/``  the EMA policy (``PolicyParams``: network + normaliser) at each saved epoch,
@@ -10,11 +10,14 @@ never leaves a half-written checkpoint that looks finished.
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+import tempfile
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
+from flax import serialization
 
 
 class CheckpointError(RuntimeError):
@@ -66,3 +69,53 @@ def restore_stacked(directory: str, steps: Sequence[int], like: Any) -> Any:
   """Restores several steps and stacks them: every leaf gets a leading axis of len(steps)."""
   trees = [restore(directory, s, like) for s in steps]
   return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _atomic_write(path: str, write: Callable[[Any], None]) -> None:
+  directory = os.path.dirname(os.path.abspath(path))
+  os.makedirs(directory, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".")
+  try:
+    with os.fdopen(fd, "wb") as f:
+      write(f)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def save_arrays(path: str, arrays: Mapping[str, Any]) -> None:
+  """Writes a dict of arrays as .npz, atomically (temporary file + rename)."""
+  host = {k: np.asarray(jax.device_get(v)) for k, v in arrays.items()}
+  _atomic_write(path, lambda f: np.savez(f, **host))
+
+
+def load_arrays(path: str) -> dict[str, np.ndarray]:
+  """Reads an .npz written by ``save_arrays``; CheckpointError naming the file if missing or corrupt."""
+  if not os.path.exists(path):
+    raise CheckpointError(f"missing file {path}")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      return {k: z[k] for k in z.files}
+  except Exception as e:
+    raise CheckpointError(f"cannot read {path} (corrupt or not an .npz file): {e}") from e
+
+
+def save_tree(path: str, tree: Any) -> None:
+  """Serialises a pytree of arrays (flax msgpack) atomically."""
+  data = serialization.to_bytes(jax.device_get(tree))
+  _atomic_write(path, lambda f: f.write(data))
+
+
+def load_tree(path: str, like: Any) -> Any:
+  """Reads a pytree written by ``save_tree`` into the structure of ``like``."""
+  if not os.path.exists(path):
+    raise CheckpointError(f"missing file {path}")
+  try:
+    with open(path, "rb") as f:
+      return serialization.from_bytes(like, f.read())
+  except Exception as e:
+    raise CheckpointError(f"cannot read {path} (corrupt or of another structure): {e}") from e

@@ -1,0 +1,22 @@
+"""The main job: the PPGuide pipeline for one task, resumable, into a work directory.
+
+  python -m experiments.sweep --config=configs/square.py:smoke --workdir=workdir/square_smoke
+"""
+from absl import app, flags
+from ml_collections import config_flags
+
+from ppguide_jax import pipeline
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py:smoke.",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Folder for the stages' outputs (resumable).")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv):
+  del argv
+  pipeline.run(_CONFIG.value, _WORKDIR.value)
+
+
+if __name__ == "__main__":
+  app.run(main)

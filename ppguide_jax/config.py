@@ -1,0 +1,191 @@
+"""Experiment configuration: the shared structure of ``configs/<task>.py`` and its validation.
+
+A task config file calls ``base_config(task, preset)`` and overrides a few fields. Presets:
+  "full"  (default) the paper's protocol: reference network, 100 DDPM steps, rollouts of
+          epochs 250..450, evaluation at 500 and 550, 200 test episodes per cell.
+  "hetero" as full, evaluated on much later checkpoints (1300..1600), the guide still trained
+          on rollouts of 250..450 (the paper's heterogeneous setting).
+  "smoke" CPU, the whole pipeline in minutes: tiny networks, few episodes.
+  "ci"    smaller still, for the end-to-end test.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+from ppguide_jax.methods import METHODS
+
+PRESETS = ("full", "hetero", "smoke", "ci")
+
+
+def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
+  """Returns a fresh config for ``task`` at ``preset`` (see the module docstring)."""
+  if preset not in PRESETS:
+    raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+  c = ml_collections.ConfigDict()
+  c.task = task
+  c.preset = preset
+  c.seed = 0
+  # Overrides of the task's default_config() (e.g. episode_length).
+  c.env = ml_collections.ConfigDict()
+
+  # Expert demonstrations; the base policy trains on `fraction` of the successful ones.
+  c.demos = ml_collections.ConfigDict()
+  c.demos.num_episodes = 200
+  c.demos.noise_std = 0.1
+  c.demos.fraction = 0.1
+
+  # Base diffusion policy (Diffusion Policy's low-dim CNN defaults).
+  c.policy = ml_collections.ConfigDict()
+  c.policy.obs_horizon = 2
+  c.policy.pred_horizon = 16
+  c.policy.action_horizon = 8
+  c.policy.down_dims = (256, 512, 1024)
+  c.policy.diffusion_step_embed_dim = 256
+  c.policy.kernel_size = 5
+  c.policy.n_groups = 8
+  c.policy.num_train_steps = 100
+  c.policy.schedule = "squaredcos_cap_v2"
+  c.policy.sampler = "ddpm"
+  c.policy.num_inference_steps = ml_collections.config_dict.placeholder(int)
+  c.policy.conv_impl = "im2col"
+
+  c.train = ml_collections.ConfigDict()
+  c.train.num_epochs = 550
+  c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 500, 550)
+  c.train.batch_size = 256
+  c.train.learning_rate = 1e-4
+  c.train.weight_decay = 1e-6
+  c.train.warmup_steps = 500
+  c.train.resume_every = 50
+
+  # Rollouts of early checkpoints: the MIL's training bags.
+  c.rollouts = ml_collections.ConfigDict()
+  c.rollouts.epochs = (250, 300, 350, 400, 450)
+  c.rollouts.episodes_per_checkpoint = 100
+
+  # Gated-attention MIL and the z-score relabelling grid.
+  c.mil = ml_collections.ConfigDict()
+  c.mil.encoder_dims = (256,)
+  c.mil.attention_dim = 128
+  c.mil.num_steps = 2000
+  c.mil.learning_rate = 1e-3
+  c.z_grid = (1.5, 1.75, 2.0, 2.25)
+
+  # Guide classifiers, one per z threshold, trained in one vmapped call.
+  c.classifier = ml_collections.ConfigDict()
+  c.classifier.hidden_dims = (256, 256)
+  c.classifier.num_steps = 3000
+  c.classifier.batch_size = 512
+  c.classifier.learning_rate = 1e-3
+  c.classifier.imbalance = "weighted"
+  c.classifier.noise_actions = True  # train on noised chunks x_k at random diffusion steps
+
+  # Evaluation grid: methods x checkpoints x z x w_sr x w_fr x episodes.
+  c.eval = ml_collections.ConfigDict()
+  c.eval.epochs = (500, 550)
+  c.eval.methods = tuple(METHODS)
+  c.eval.w_sr_grid = (0.0, 0.03)
+  c.eval.w_fr_grid = (0.25, 0.3, 0.35)
+  c.eval.scale_by_sigma = False  # eq. 6's magnitudes (see guidance/steer.py)
+  c.eval.ss_steps = 4
+  c.eval.val_episodes = 100  # per grid cell, to choose the cell
+  c.eval.test_episodes = 200  # fresh seeds, to report the chosen cell
+  c.eval.chunk = 2048  # rollout items (cell x episode) per compiled call
+
+  if preset == "hetero":
+    c.train.num_epochs = 1600
+    c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 1300, 1400, 1500, 1600)
+    c.eval.epochs = (1300, 1400, 1500, 1600)
+  elif preset in ("smoke", "ci"):
+    c.policy.down_dims = (32, 64, 128) if preset == "smoke" else (16, 32)
+    c.policy.diffusion_step_embed_dim = 32 if preset == "smoke" else 16
+    c.policy.num_train_steps = 20 if preset == "smoke" else 10
+    c.train.warmup_steps = 50 if preset == "smoke" else 5
+    c.train.learning_rate = 1e-3
+    c.mil.encoder_dims, c.mil.attention_dim = (64,), 32
+    c.classifier.hidden_dims = (64, 64)
+    c.classifier.batch_size = 256
+    c.eval.chunk = 128
+    if preset == "smoke":
+      c.env.episode_length = 240
+      c.demos.num_episodes = 100
+      c.train.num_epochs = 150
+      c.train.checkpoint_epochs = (50, 75, 100, 125, 150)
+      c.rollouts.epochs = (50, 75, 100)
+      c.rollouts.episodes_per_checkpoint = 16
+      c.mil.num_steps = 500
+      c.classifier.num_steps = 500
+      c.z_grid = (1.5, 2.0)
+      c.eval.epochs = (125, 150)
+      c.eval.w_sr_grid = (0.03,)
+      c.eval.w_fr_grid = (0.25, 0.35)
+      c.eval.val_episodes = 16
+      c.eval.test_episodes = 32
+    else:
+      c.env.episode_length = 32
+      c.demos.num_episodes = 8
+      c.demos.fraction = 0.5
+      c.train.num_epochs = 6
+      c.train.checkpoint_epochs = (2, 4, 6)
+      c.train.resume_every = 2
+      c.rollouts.epochs = (2, 4)
+      c.rollouts.episodes_per_checkpoint = 4
+      c.mil.num_steps = 50
+      c.classifier.num_steps = 50
+      c.z_grid = (1.0, 1.5)
+      c.eval.epochs = (4, 6)
+      c.eval.w_sr_grid = (0.03,)
+      c.eval.w_fr_grid = (0.3,)
+      c.eval.val_episodes = 2
+      c.eval.test_episodes = 4
+      c.eval.chunk = 8
+  return c
+
+
+def validate_config(c: ml_collections.ConfigDict) -> None:
+  """Checks a config once, before any work; raises ValueError naming the offending field."""
+  from ppguide_jax.envs import list_envs
+
+  def fail(field, msg):
+    raise ValueError(f"config.{field}: {msg}")
+
+  if c.task not in list_envs():
+    fail("task", f"unknown task {c.task!r}; registered: {list_envs()}")
+  if not c.eval.methods:
+    fail("eval.methods", "empty")
+  for m in c.eval.methods:
+    if m not in METHODS:
+      fail("eval.methods", f"unknown method {m!r}; expected some of {list(METHODS)}")
+  for field in ("eval.w_sr_grid", "eval.w_fr_grid", "z_grid", "eval.epochs", "rollouts.epochs"):
+    values = c[field.split(".")[0]][field.split(".")[1]] if "." in field else c[field]
+    if len(values) == 0:
+      fail(field, "empty grid")
+  for field, grid in (("eval.w_sr_grid", c.eval.w_sr_grid), ("eval.w_fr_grid", c.eval.w_fr_grid)):
+    if any(w < 0 for w in grid):
+      fail(field, f"guidance weights must be >= 0, got {tuple(grid)}")
+  if any(not 0.0 < z < 5.0 for z in c.z_grid):
+    fail("z_grid", f"z thresholds must lie in (0, 5), got {tuple(c.z_grid)}")
+  if c.policy.action_horizon > c.policy.pred_horizon:
+    fail("policy.action_horizon", f"T_a={c.policy.action_horizon} > T_p={c.policy.pred_horizon}")
+  saved = set(c.train.checkpoint_epochs)
+  for field, epochs in (("rollouts.epochs", c.rollouts.epochs), ("eval.epochs", c.eval.epochs)):
+    missing = [e for e in epochs if e not in saved]
+    if missing:
+      fail(field, f"epochs {missing} are not in train.checkpoint_epochs {tuple(sorted(saved))}")
+  if any(e > c.train.num_epochs for e in saved):
+    fail("train.checkpoint_epochs", f"epochs beyond train.num_epochs={c.train.num_epochs}")
+  for field, value in (("demos.num_episodes", c.demos.num_episodes),
+                       ("rollouts.episodes_per_checkpoint", c.rollouts.episodes_per_checkpoint),
+                       ("eval.val_episodes", c.eval.val_episodes), ("eval.test_episodes", c.eval.test_episodes),
+                       ("eval.chunk", c.eval.chunk), ("eval.ss_steps", c.eval.ss_steps),
+                       ("mil.num_steps", c.mil.num_steps), ("classifier.num_steps", c.classifier.num_steps)):
+    if int(value) < 1:
+      fail(field, f"must be >= 1, got {value}")
+  if not 0.0 < c.demos.fraction <= 1.0:
+    fail("demos.fraction", f"must be in (0, 1], got {c.demos.fraction}")
+  if c.demos.noise_std < 0:
+    fail("demos.noise_std", f"must be >= 0, got {c.demos.noise_std}")
+  for field in ("train.learning_rate", "mil.learning_rate", "classifier.learning_rate"):
+    section, name = field.split(".")
+    if not c[section][name] > 0:
+      fail(field, f"must be > 0, got {c[section][name]}")

@@ -1,0 +1,143 @@
+"""Closed-loop, action-chunked rollouts of a diffusion policy in a brax ``Env``.
+
+Every T_a env steps the policy samples a T_p chunk from the last T_o observations (the first
+observation repeated at the start, as in Diffusion Policy) and the env executes
+``chunk[T_o-1 : T_o-1+T_a]``. One ``lax.scan`` runs over policy calls with an inner scan over
+the executed steps. Episodes stop counting at success: later steps and calls are masked out.
+Each episode returns its success flag, the step of success and its trajectory bag (the
+normalised (obs chunk, action chunk) of each call with a validity mask).
+
+The same episode index gets the same key whatever the policy or guidance, so different methods
+are compared on the same initial states and the same sampling noise (paired evaluation).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env
+from flax import struct
+
+from ppguide_jax.data.bags import Bags
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
+
+# guidance_builder(guide_args) -> guidance(cond, x_k, k) -> delta_eps, or None for no guidance.
+GuidanceBuilder = Callable[[Any], Optional[Callable]]
+
+
+@struct.dataclass
+class RolloutResult:
+  """Per-episode outcome.
+
+  Attributes:
+    success: (..., E) bool, succeeded within the horizon.
+    success_step: (..., E) int32, number of env steps until success (horizon + 1 if never).
+    bags: the trajectory bags, leading axes (..., E).
+  """
+  success: jax.Array
+  success_step: jax.Array
+  bags: Bags
+
+
+def num_calls(horizon: int, action_horizon: int) -> int:
+  """Policy calls per episode: ceil(horizon / T_a)."""
+  return math.ceil(horizon / action_horizon)
+
+
+def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
+                 guidance_builder: Optional[GuidanceBuilder] = None) -> Callable:
+  """Builds the pure single-episode function.
+
+  Returns:
+    ``episode(params, key, guide_mask, guide_args) -> RolloutResult`` with unbatched outputs
+    (success (), success_step (), bags with leading axis max_calls dropped into (L, ...)).
+    ``guide_mask`` is the sampler's (S,) per-step mask; ``guide_args`` goes to
+    ``guidance_builder`` (e.g. classifier params and the weights w_sr, w_fr).
+  """
+  c = policy.config
+  if horizon < 1:
+    raise ValueError(f"horizon must be >= 1, got {horizon}")
+  if env.observation_size != c.obs_dim or env.action_size != c.act_dim:
+    raise ValueError(f"policy is for obs_dim={c.obs_dim}, act_dim={c.act_dim} but the env has "
+                     f"observation_size={env.observation_size}, action_size={env.action_size}")
+  calls = num_calls(horizon, c.action_horizon)
+
+  def episode(params: PolicyParams, key: jax.Array, guide_mask: jax.Array, guide_args: Any) -> RolloutResult:
+    key_reset, key_policy = jax.random.split(key)
+    state = env.reset(key_reset)
+    history = jnp.repeat(state.obs[None], c.obs_horizon, axis=0)  # (T_o, obs_dim)
+    guidance = guidance_builder(guide_args) if guidance_builder is not None else None
+
+    def env_step(carry, action):
+      state, history, done, t, success_step = carry
+      state = env.step(state, action)
+      t = t + 1
+      history = jnp.concatenate([history[1:], state.obs[None]], axis=0)
+      newly = (state.metrics["success"] > 0) & ~done & (t <= horizon)
+      success_step = jnp.where(newly, t, success_step)
+      done = done | newly | (t >= horizon)
+      return (state, history, done, t, success_step), None
+
+    def policy_call(carry, key_call):
+      state, history, done, t, success_step = carry
+      valid = ~done
+      cond = policy.cond_from_obs(params, history[None])
+      chunk = policy.sample_chunk(params, cond, key_call, guidance=guidance, guide_mask=guide_mask,
+                                  stochastic_steps=stochastic_steps)
+      actions = policy.executed(params, chunk)[0]
+      carry, _ = jax.lax.scan(env_step, (state, history, done, t, success_step), actions)
+      obs_chunk = cond.reshape(c.obs_horizon, c.obs_dim)
+      return carry, (obs_chunk, chunk[0], valid)
+
+    init = (state, history, jnp.zeros((), bool), jnp.zeros((), jnp.int32),
+            jnp.full((), horizon + 1, jnp.int32))
+    (_, _, _, _, success_step), (obs_chunks, act_chunks, mask) = jax.lax.scan(
+        policy_call, init, jax.random.split(key_policy, calls))
+    success = success_step <= horizon
+    return RolloutResult(success=success, success_step=success_step,
+                         bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success))
+
+  return episode
+
+
+def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Array, num_episodes: int, *,
+            horizon: Optional[int] = None, stochastic_steps: int = 1,
+            guidance_builder: Optional[GuidanceBuilder] = None, guide_args: Any = None,
+            guide_mask: Optional[jax.Array] = None, stacked_params: bool = False) -> RolloutResult:
+  """Runs ``num_episodes`` episodes in parallel (vmap over seeds), optionally over checkpoints.
+
+  Args:
+    env: a brax Env (e.g. ``make_env("square")``).
+    policy: the DiffusionPolicy.
+    params: PolicyParams; with ``stacked_params`` every leaf has a leading checkpoint axis C.
+    key: PRNG key; episode i uses ``split(key, num_episodes)[i]`` for every checkpoint.
+    num_episodes: E.
+    horizon: env steps per episode (default ``env.episode_length``).
+    stochastic_steps: M of stochastic sampling (1 = off).
+    guidance_builder, guide_args: see ``make_episode``; guide_args is shared by all episodes.
+    guide_mask: (S,) per-denoising-step guidance mask; default all False (no guidance).
+    stacked_params: vmap over a leading checkpoint axis of ``params``.
+
+  Returns:
+    RolloutResult with leading axes (E,) or (C, E); bags have (…, L, T_o, obs_dim) and
+    (…, L, T_p, act_dim) chunks, L = ceil(horizon / T_a).
+  """
+  horizon = int(env.episode_length if horizon is None else horizon)
+  if guide_mask is None:
+    guide_mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  episode = make_episode(env, policy, horizon=horizon, stochastic_steps=stochastic_steps,
+                         guidance_builder=guidance_builder)
+  keys = jax.random.split(key, num_episodes)
+  over_seeds = jax.vmap(episode, in_axes=(None, 0, None, None))
+  if stacked_params:
+    over_seeds = jax.vmap(over_seeds, in_axes=(0, None, None, None))
+  return over_seeds(params, keys, guide_mask, guide_args)
+
+
+def jit_rollout(env: Env, policy: DiffusionPolicy, num_episodes: int, **static) -> Callable:
+  """A jitted ``fn(params, key, guide_mask=None, guide_args=None) -> RolloutResult`` (see ``rollout``)."""
+  def fn(params, key, guide_mask=None, guide_args=None):
+    return rollout(env, policy, params, key, num_episodes, guide_mask=guide_mask, guide_args=guide_args, **static)
+  return jax.jit(fn)

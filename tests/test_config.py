@@ -1,0 +1,63 @@
+import importlib.util
+import os
+
+import pytest
+
+from ppguide_jax.config import base_config, validate_config
+from ppguide_jax.pipeline import fingerprints
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_task_config(task, arg):
+  spec = importlib.util.spec_from_file_location(f"cfg_{task}", os.path.join(ROOT, "configs", f"{task}.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config(arg)
+
+
+@pytest.mark.parametrize("preset", ["full", "hetero", "smoke", "ci"])
+def test_square_presets_validate(preset):
+  c = load_task_config("square", preset)
+  validate_config(c)
+  if preset == "full":
+    assert c.eval.test_episodes >= 50 and c.policy.down_dims == (256, 512, 1024)
+    assert c.policy.num_train_steps == 100 and tuple(c.eval.epochs) == (500, 550)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("eval.methods", ("DP", "PPGuide-XL"), "eval.methods"),
+    ("eval.methods", (), "eval.methods"),
+    ("eval.w_fr_grid", (), "eval.w_fr_grid"),
+    ("eval.w_sr_grid", (-0.1,), "eval.w_sr_grid"),
+    ("z_grid", (2.0, 5.5), "z_grid"),
+    ("z_grid", (0.0,), "z_grid"),
+    ("policy.action_horizon", 20, "policy.action_horizon"),
+    ("eval.epochs", (500, 600), "eval.epochs"),
+    ("task", "sqaure", "task"),
+    ("demos.fraction", 0.0, "demos.fraction"),
+    ("train.learning_rate", -1e-4, "train.learning_rate"),
+])
+def test_bad_config_fields_are_named(field, value, match):
+  c = base_config("square", "full")
+  section, _, name = field.rpartition(".")
+  (c[section] if section else c)[name] = value
+  with pytest.raises(ValueError, match=match.replace(".", r"\.")):
+    validate_config(c)
+
+
+def test_fingerprints_change_only_downstream():
+  a = fingerprints(base_config("square", "smoke"))
+  c = base_config("square", "smoke")
+  c.eval.w_fr_grid = (0.1, 0.2)
+  b = fingerprints(c)
+  assert all(a[s] == b[s] for s in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"))
+  assert a["evaluation"] != b["evaluation"] and a["report"] != b["report"]
+  c.mil.num_steps = 7
+  b = fingerprints(c)
+  assert a["rollouts"] == b["rollouts"] and a["mil"] != b["mil"] and a["classifiers"] != b["classifiers"]
+
+
+def test_unknown_preset():
+  with pytest.raises(ValueError, match="preset"):
+    base_config("square", "huge")

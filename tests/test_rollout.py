@@ -1,0 +1,79 @@
+"""Closed-loop chunked rollouts of a tiny policy in `square`: shapes, masks, determinism, vmaps."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax import make_env
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
+from ppguide_jax.rollout import num_calls, rollout
+
+HORIZON = 20
+
+
+@pytest.fixture(scope="module")
+def setup():
+  env = make_env("square", episode_length=HORIZON)
+  cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8, action_horizon=4,
+                     down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=4)
+  policy = DiffusionPolicy(cfg)
+  rng = np.random.default_rng(0)
+  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
+  params = [PolicyParams(net=policy.init(jax.random.key(i)), normalizer=norm) for i in range(2)]
+  stacked = jax.tree.map(lambda *x: jnp.stack(x), *params)
+  fn = jax.jit(lambda p, k: rollout(env, policy, p, k, 3, stacked_params=True))
+  return env, policy, params, stacked, fn
+
+
+def test_rollout_shapes_and_determinism(setup):
+  env, policy, params, stacked, fn = setup
+  res = fn(stacked, jax.random.key(0))
+  c = policy.config
+  calls = num_calls(HORIZON, c.action_horizon)
+  assert res.success.shape == (2, 3) and res.success_step.shape == (2, 3)
+  assert res.bags.obs_chunks.shape == (2, 3, calls, c.obs_horizon, c.obs_dim)
+  assert res.bags.act_chunks.shape == (2, 3, calls, c.pred_horizon, c.act_dim)
+  assert res.bags.mask.shape == (2, 3, calls)
+  assert np.all(np.isfinite(res.bags.act_chunks))
+  # A random policy fails: every call is valid and success_step says "never".
+  assert not res.success.any() and res.bags.mask.all()
+  assert (res.success_step == HORIZON + 1).all()
+  again = fn(stacked, jax.random.key(0))
+  np.testing.assert_array_equal(res.bags.act_chunks, again.bags.act_chunks)
+  # The checkpoint axis is a plain vmap: checkpoint 1 alone gives the same episodes.
+  single = rollout(env, policy, params[1], jax.random.key(0), 3)
+  np.testing.assert_allclose(single.bags.act_chunks, res.bags.act_chunks[1], atol=1e-4)
+  # The first call's observation history repeats the initial observation (T_o copies).
+  o = res.bags.obs_chunks[0, :, 0]
+  np.testing.assert_allclose(o[:, 0], o[:, 1])
+
+
+def test_episode_mask_after_success():
+  """An env that succeeds at step 6 masks every call after the one that reached it."""
+  from brax.envs.base import Env, State
+
+  class Toy(Env):
+    observation_size = 2
+    action_size = 1
+    backend = "toy"
+    def reset(self, rng):
+      return State(pipeline_state=None, obs=jnp.zeros(2), reward=jnp.zeros(()), done=jnp.zeros(()),
+                   metrics={"success": jnp.zeros(())}, info={"t": jnp.zeros((), jnp.int32)})
+    def step(self, state, action):
+      t = state.info["t"] + 1
+      return state.replace(obs=jnp.array([t, 0.0], jnp.float32), info={"t": t},
+                           metrics={"success": (t >= 6).astype(jnp.float32)})
+
+  cfg = PolicyConfig(obs_dim=2, act_dim=1, pred_horizon=4, action_horizon=2, down_dims=(8,),
+                     diffusion_step_embed_dim=8, num_train_steps=2)
+  policy = DiffusionPolicy(cfg)
+  params = PolicyParams(net=policy.init(jax.random.key(0)),
+                        normalizer=fit_normalizer(np.array([[0.0, 0], [10, 1]]), np.array([[-1.0], [1.0]])))
+  res = rollout(Toy(), policy, params, jax.random.key(1), 2, horizon=12)
+  np.testing.assert_array_equal(res.success, [True, True])
+  np.testing.assert_array_equal(res.success_step, [6, 6])
+  # Calls at steps 0, 2, 4 are valid; the call at step 6 starts after success.
+  np.testing.assert_array_equal(res.bags.mask[0], [True, True, True, False, False, False])
+  # Observation history: (T_o = 2) last observations, normalised; call 1 saw steps 1 and 2.
+  raw = (res.bags.obs_chunks[0, 1, :, 0] - params.normalizer.obs_offset[0]) / params.normalizer.obs_scale[0]
+  np.testing.assert_allclose(raw, [1.0, 2.0], atol=1e-5)
