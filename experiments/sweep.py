@@ -2,7 +2,7 @@
 
   python -m experiments.sweep --config=configs/square.py:smoke --workdir=workdir/square_smoke
 """
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from ppguide_jax import pipeline
@@ -15,6 +15,9 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 def main(argv):
   del argv
+  # orbax logs every checkpoint operation at INFO; progress bars and stage summaries say enough.
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)
   pipeline.run(_CONFIG.value, _WORKDIR.value)
 
 

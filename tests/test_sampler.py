@@ -115,8 +115,8 @@ def test_guidance_with_stochastic_steps_runs_per_inner_step():
 
 
 def test_guide_mask_kinds_and_errors():
-  np.testing.assert_array_equal(sampler_lib.make_guide_mask("alternating", 100, 10),
-                                np.ones(10, bool))  # DDIM timesteps 90, 80, ... are all even
+  # DDIM visits 90, 80, ..., 0: alternating guides 80, 60, ..., 0 (not every even timestep).
+  np.testing.assert_array_equal(sampler_lib.make_guide_mask("alternating", 100, 10), np.arange(10) % 2 == 1)
   assert not sampler_lib.make_guide_mask("none", 100).any()
   with pytest.raises(ValueError, match="guidance schedule"):
     sampler_lib.make_guide_mask("every_other", 100)

@@ -41,8 +41,11 @@ def make_guide_mask(kind: str, num_train_steps: int, num_inference_steps: int | 
   """Per-step guidance mask, in the order the sampler visits the timesteps.
 
   Args:
-    kind: "none" (DP), "constant" (every step; PPGuide-CG) or "alternating" (steps with an
-      even timestep k, k = 0 included; PPGuide).
+    kind: "none" (DP), "constant" (every step; PPGuide-CG) or "alternating" (every other
+      visited step, counted from the last one, which is guided; PPGuide). With plain DDPM the
+      visited steps are all timesteps, so "alternating" guides the even timesteps k = 0, 2, 4...
+      (the paper's "even-numbered denoising steps"); with a strided DDIM subset it still guides
+      every other visited step rather than every (even) strided timestep.
     num_train_steps, num_inference_steps: as in ``inference_timesteps``.
 
   Returns:
@@ -51,11 +54,12 @@ def make_guide_mask(kind: str, num_train_steps: int, num_inference_steps: int | 
   if kind not in GUIDE_SCHEDULES:
     raise ValueError(f"unknown guidance schedule {kind!r}; expected one of {GUIDE_SCHEDULES}")
   timesteps, _ = sched_lib.inference_timesteps(num_train_steps, num_inference_steps)
+  num_visits = timesteps.shape[0]
   if kind == "none":
-    return np.zeros(timesteps.shape, bool)
+    return np.zeros((num_visits,), bool)
   if kind == "constant":
-    return np.ones(timesteps.shape, bool)
-  return timesteps % 2 == 0
+    return np.ones((num_visits,), bool)
+  return (num_visits - 1 - np.arange(num_visits)) % 2 == 0
 
 
 @functools.partial(jax.jit, static_argnames=(

@@ -1,0 +1,88 @@
+"""End to end: the whole pipeline on `square` (ci preset), killed mid-run and resumed.
+
+The uninterrupted run goes first and fills a shared XLA compilation cache, so the killed run and
+its resumption mostly reuse compiled code. The final numbers of the resumed run must equal those
+of the uninterrupted one (same config, same seed).
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def sweep(workdir, cache, *extra, wait=True):
+  cmd = [sys.executable, "-m", "experiments.sweep", "--config=configs/square.py:ci", f"--workdir={workdir}", *extra]
+  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
+  proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  if not wait:
+    return proc
+  out, _ = proc.communicate(timeout=1200)
+  assert proc.returncode == 0, out[-4000:]
+  return out
+
+
+def read_csv(path):
+  with open(path) as f:
+    return f.read()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+  root = tmp_path_factory.mktemp("pipeline")
+  out = sweep(root / "a", root / "cache")
+  return root, out
+
+
+def test_pipeline_writes_report(uninterrupted):
+  root, out = uninterrupted
+  report = root / "a" / "report"
+  for name in ("report.md", "results.csv", "success_vs_strength.png", "success_vs_z.png", "mil_attention.png"):
+    assert (report / name).exists(), name
+  text = (report / "report.md").read_text()
+  for method in ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide"):
+    assert f"| {method} |" in text
+  rows = read_csv(report / "results.csv").strip().splitlines()
+  assert len(rows) == 1 + 2 * 5  # header + 2 eval checkpoints x 5 methods
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report"):
+    assert f"[{stage}] done" in out
+
+
+def test_rerun_skips_everything(uninterrupted):
+  root, _ = uninterrupted
+  out = sweep(root / "a", root / "cache")
+  assert "done in" not in out and out.count("cached") >= 8
+
+
+def test_kill_and_resume_gives_identical_numbers(uninterrupted):
+  root, _ = uninterrupted
+  work = root / "b"
+  proc = sweep(work, root / "cache", wait=False)
+  deadline = time.time() + 900
+  # Kill as soon as the rollouts stage has committed, i.e. in the middle of the run.
+  while not (work / "rollouts" / "stage.json").exists():
+    assert proc.poll() is None, proc.stdout.read()[-4000:]
+    assert time.time() < deadline
+    time.sleep(0.2)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert not (work / "report").exists()
+  out = sweep(work, root / "cache")
+  assert "[demos] cached" in out and "[policy] cached" in out and "[rollouts] cached" in out
+  assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
+  a = np.load(root / "a" / "mil" / "attention.npz")["attention"]
+  b = np.load(work / "mil" / "attention.npz")["attention"]
+  np.testing.assert_array_equal(a, b)
+
+
+def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
+  root, _ = uninterrupted
+  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)")
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
+    assert f"[{stage}] cached" in out
+  assert "[evaluation] done" in out and "[report] done" in out
