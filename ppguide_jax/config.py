@@ -88,9 +88,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.eval.w_fr_grid = (0.25, 0.3, 0.35)
   c.eval.scale_by_sigma = False  # eq. 6's magnitudes (see guidance/steer.py)
   c.eval.ss_steps = 4
-  c.eval.val_episodes = 100  # per grid cell, to choose the cell
+  c.eval.val_episodes = 50  # per grid cell and checkpoint, to choose the cell
   c.eval.test_episodes = 200  # fresh seeds, to report the chosen cell
-  c.eval.chunk = 2048  # rollout items (cell x episode) per compiled call
+  c.eval.chunk = 1024  # rollout items (cell x episode) per compiled call, per checkpoint
 
   if preset == "hetero":
     c.train.num_epochs = 1600
@@ -105,18 +105,21 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     c.mil.encoder_dims, c.mil.attention_dim = (64,), 32
     c.classifier.hidden_dims = (64, 64)
     c.classifier.batch_size = 256
-    c.eval.chunk = 128
     if preset == "smoke":
-      c.env.episode_length = 240
+      c.env.episode_length = 200
+      c.eval.chunk = 32  # divides every item count below: one compiled shape, no padded work
       c.demos.num_episodes = 100
-      c.train.num_epochs = 150
-      c.train.checkpoint_epochs = (50, 75, 100, 125, 150)
-      c.rollouts.epochs = (50, 75, 100)
+      # Measured on 2 CPU cores: batch 64 x 11 steps/epoch reaches 19-25% success by epoch 100-200
+      # with this tiny network (batch 256 x 3 steps/epoch for 150 epochs stayed at 0%).
+      c.train.batch_size = 64
+      c.train.num_epochs = 200
+      c.train.checkpoint_epochs = (100, 125, 150, 175, 200)
+      c.rollouts.epochs = (100, 125, 150)
       c.rollouts.episodes_per_checkpoint = 16
       c.mil.num_steps = 500
       c.classifier.num_steps = 500
       c.z_grid = (1.5, 2.0)
-      c.eval.epochs = (125, 150)
+      c.eval.epochs = (175, 200)
       c.eval.w_sr_grid = (0.03,)
       c.eval.w_fr_grid = (0.25, 0.35)
       c.eval.val_episodes = 16
@@ -138,7 +141,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.eval.w_fr_grid = (0.3,)
       c.eval.val_episodes = 2
       c.eval.test_episodes = 4
-      c.eval.chunk = 8
+      c.eval.chunk = 4
   return c
 
 

@@ -342,8 +342,11 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   copies of the first item, whose results are dropped, so every chunk has the compiled shape.
   """
   sharding, ndev = _mesh_sharding()
-  chunk = max(ndev, (chunk // ndev) * ndev)
   n = keys.shape[0]
+  # A set smaller than the chunk runs at its own size (one more compiled shape, cached by jit)
+  # rather than padded: padding 200 test episodes to 1024 items cost more than a compile on the GPU.
+  chunk = min(chunk, n)
+  chunk = max(ndev, -(-chunk // ndev) * ndev)
   n_pad = -(-n // chunk) * chunk
   pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x
   keys, z_idx, w_sr, w_fr = map(pad, (keys, z_idx, w_sr, w_fr))
