@@ -28,6 +28,7 @@ import numpy as np
 from ppguide_jax import checkpoint
 from ppguide_jax import config as config_lib
 from ppguide_jax import envs
+from ppguide_jax import report
 from ppguide_jax.data import demos as demos_lib
 from ppguide_jax.data.bags import Bags, flatten_instances
 from ppguide_jax.data.windows import make_windows
@@ -37,8 +38,8 @@ from ppguide_jax.guidance.classifier import GuideTrainConfig, train_guide_classi
 from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import get_method
 from ppguide_jax.mil.relabel import class_counts, relabel
-from ppguide_jax.mil.train import MILConfig, mil_attention, mil_predict, train_mil
-from ppguide_jax.rollout import rollout
+from ppguide_jax.mil.train import MILConfig, mil_predict, train_mil
+from ppguide_jax.rollout import make_episode, rollout
 
 STAGES = ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report")
 # The config fields each stage reads (besides the stages it depends on).
@@ -317,7 +318,6 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int) -> 
     return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar,
                          obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=cfg.eval.scale_by_sigma)
 
-  from ppguide_jax.rollout import make_episode
   episode = make_episode(env, policy, horizon=env.episode_length, stochastic_steps=stochastic_steps,
                          guidance_builder=builder)
 
@@ -446,7 +446,6 @@ def run(cfg: ml_collections.ConfigDict, workdir: str) -> dict:
       cfg, policy, d["rollouts"], d["relabel"], out), timings)
   d["evaluation"] = _run_stage(wd, "evaluation", lambda out: stage_evaluation(
       cfg, env, policy, d["policy"], d["classifiers"], out), timings)
-  from ppguide_jax import report
   d["report"] = _run_stage(wd, "report", lambda out: report.write_report(cfg, wd.root, d, timings, out), timings)
   log(f"report: {os.path.join(d['report'], 'report.md')}")
   return {"timings": timings, "dirs": d}

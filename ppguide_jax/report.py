@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 
+import jax
 import numpy as np
 
 from ppguide_jax import checkpoint
@@ -124,7 +126,6 @@ def _plots(cfg, results, dirs, out) -> list[str]:
 
 def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   """Writes report.md, results.csv and PNG plots into ``out``."""
-  import json
   results = _load_methods(cfg, dirs["evaluation"])
   rows = table_rows(cfg, results)
   fields = ["task", "epoch", "method", "success", "ci_low", "ci_high", "diff_vs_dp", "p_vs_dp", "episodes",
@@ -165,7 +166,6 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
             "episodes/s, compile included); per method: " + ", ".join(f"{k} {v:.1f} s" for k, v in ev.items()), ""]
   lines += [f"![{p}]({p})" for p in plots]
-  import jax
   lines += ["", f"JAX {jax.__version__}, backend {jax.default_backend()}, devices: "
             f"{', '.join(d.device_kind for d in jax.local_devices())}."]
   with open(os.path.join(out, "report.md"), "w") as f:
