@@ -1,0 +1,73 @@
+"""MJX tasks with a floating parallel-jaw gripper, one file each, and their registry.
+
+    env = make_env("square", episode_length=200)
+    state = jax.jit(env.reset)(jax.random.key(0))
+    state = jax.jit(env.step)(state, jnp.zeros(env.action_size))
+
+Names ending in ``_d1`` / ``_d2`` are the wider-randomisation variants (MimicGen's D1 / D2).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import ml_collections
+
+from ppguide_jax.envs import base, coffee, coffee_prep, mug_cleanup, square, stack, stack_three, transport
+from ppguide_jax.envs.base import GripperEnv
+from ppguide_jax.envs.experts import Expert, ExpertState, get_expert, list_experts
+
+
+class _Entry(NamedTuple):
+  env_class: type[GripperEnv]
+  config_fn: Callable[[], ml_collections.ConfigDict]
+
+
+_REGISTRY: dict[str, _Entry] = {
+    "square": _Entry(square.Square, square.default_config),
+    "stack": _Entry(stack.Stack, stack.default_config),
+    "stack_d1": _Entry(stack.Stack, stack.d1_config),
+    "stack_three": _Entry(stack_three.StackThree, stack_three.default_config),
+    "stack_three_d1": _Entry(stack_three.StackThree, stack_three.d1_config),
+    "transport": _Entry(transport.Transport, transport.default_config),
+    "coffee": _Entry(coffee.Coffee, coffee.default_config),
+    "coffee_d2": _Entry(coffee.Coffee, coffee.d2_config),
+    "coffee_prep": _Entry(coffee_prep.CoffeePrep, coffee_prep.default_config),
+    "coffee_prep_d1": _Entry(coffee_prep.CoffeePrep, coffee_prep.d1_config),
+    "mug_cleanup": _Entry(mug_cleanup.MugCleanup, mug_cleanup.default_config),
+    "mug_cleanup_d1": _Entry(mug_cleanup.MugCleanup, mug_cleanup.d1_config),
+}
+
+
+def list_envs() -> list[str]:
+  """Names of the registered tasks (variants included)."""
+  return sorted(_REGISTRY)
+
+
+def _entry(name: str) -> _Entry:
+  if name not in _REGISTRY:
+    raise ValueError(f"unknown env {name!r}; valid names: {list_envs()}")
+  return _REGISTRY[name]
+
+
+def get_default_config(name: str) -> ml_collections.ConfigDict:
+  """Returns a fresh default config of task ``name``.
+
+  Raises:
+    ValueError: listing the valid names, for an unknown task.
+  """
+  return _entry(name).config_fn()
+
+
+def make_env(name: str, **overrides: Any) -> GripperEnv:
+  """Builds task ``name`` with config ``overrides`` (dotted keys reach nested fields).
+
+  Raises:
+    ValueError: for an unknown name (listing the valid ones) or an unknown override key (naming it).
+  """
+  entry = _entry(name)
+  config = base.apply_overrides(entry.config_fn(), overrides, name)
+  return entry.env_class(config)
+
+
+__all__ = ["Expert", "ExpertState", "GripperEnv", "get_default_config", "get_expert",
+           "list_envs", "list_experts", "make_env"]

@@ -1,0 +1,167 @@
+"""Expert demonstrations: generation (one jitted vmap over episodes of one lax.scan over steps),
+filtering, the paper's subset, and atomic npz storage.
+
+Episodes always run the full horizon (static shapes); ``length`` marks where the task was first
+solved, and the steps after it are real continuation data (the expert idles with the gripper
+open), not padding.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+import zipfile
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env
+from flax import struct
+
+from ppguide_jax.envs.experts import Expert
+
+
+@struct.dataclass
+class Demos:
+  """A batch of expert episodes.
+
+  Attributes:
+    obs: (N, H, obs_dim) observation before each action.
+    actions: (N, H, act_dim) the actions actually executed (noise included, clipped to [-1, 1]).
+    length: (N,) int32, steps until success inclusive, or H for an episode that never succeeded.
+    success: (N,) bool.
+  """
+  obs: jax.Array
+  actions: jax.Array
+  length: jax.Array
+  success: jax.Array
+
+  @property
+  def num_episodes(self) -> int:
+    return self.obs.shape[0]
+
+  @property
+  def horizon(self) -> int:
+    return self.obs.shape[1]
+
+
+@functools.lru_cache(maxsize=16)
+def _make_generate(env: Env, expert: Expert, horizon: int):
+  """One compiled generator per (env, expert, horizon); noise_std is traced, so levels share it."""
+
+  def episode(key, noise_std):
+    key_reset, key_run = jax.random.split(key)
+    env_state = env.reset(key_reset)
+    expert_state = expert.init(env_state)
+
+    def body(carry, _):
+      env_state, expert_state, key = carry
+      key, key_act = jax.random.split(key)
+      expert_state, action = expert.step(expert_state, env_state, key_act, noise_std)
+      next_state = env.step(env_state, action)
+      return (next_state, expert_state, key), (env_state.obs, action, next_state.metrics["success"])
+
+    _, (obs, actions, success) = jax.lax.scan(body, (env_state, expert_state, key_run), None,
+                                              length=horizon)
+    solved = success > 0
+    length = jnp.where(solved.any(), jnp.argmax(solved) + 1, horizon).astype(jnp.int32)
+    return Demos(obs=obs, actions=actions, length=length, success=solved.any())
+
+  return jax.jit(jax.vmap(episode, in_axes=(0, None)))
+
+
+def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
+                   noise_std: float | jax.Array, horizon: Optional[int] = None) -> Demos:
+  """Rolls out the scripted expert from ``num_episodes`` random initial states.
+
+  Args:
+    env: an env of ``ppguide_jax.envs`` (brax Env interface; ``episode_length`` used by default).
+    expert: its scripted expert, from ``get_expert``.
+    key: PRNG key; episode i uses ``split(key, num_episodes)[i]`` for its reset and its noise.
+    num_episodes: N.
+    noise_std: std of the Gaussian action noise, in action units.
+    horizon: H, control steps per episode; defaults to ``env.episode_length``.
+
+  Returns:
+    Demos with obs (N, H, obs_dim), actions (N, H, act_dim), length (N,), success (N,).
+  """
+  horizon = int(env.episode_length if horizon is None else horizon)
+  keys = jax.random.split(key, num_episodes)
+  demos = _make_generate(env, expert, horizon)(keys, jnp.asarray(noise_std, jnp.float32))
+  assert demos.obs.shape == (num_episodes, horizon, env.observation_size), demos.obs.shape
+  return demos
+
+
+def keep_successful(demos: Demos) -> Demos:
+  """The successful episodes only (a host-side filter: the result's N depends on the data)."""
+  idx = np.flatnonzero(np.asarray(demos.success))
+  return jax.tree_util.tree_map(lambda x: x[idx], demos)
+
+
+def subset(demos: Demos, fraction: float, key: jax.Array) -> Demos:
+  """A random ``fraction`` of the episodes (the paper trains on 10%), at least one episode.
+
+  Args:
+    demos: N episodes.
+    fraction: in (0, 1].
+    key: PRNG key of the draw (without replacement).
+
+  Returns:
+    Demos with max(1, round(fraction * N)) episodes.
+  """
+  if not 0.0 < fraction <= 1.0:
+    raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+  n = demos.num_episodes
+  if n == 0:
+    raise ValueError("cannot take a subset of zero episodes")
+  k = max(1, int(round(fraction * n)))
+  idx = jnp.sort(jax.random.permutation(key, n)[:k])
+  return jax.tree_util.tree_map(lambda x: x[idx], demos)
+
+
+_FIELDS = ("obs", "actions", "length", "success")
+
+
+def save_demos(path: str | os.PathLike, demos: Demos) -> None:
+  """Writes ``demos`` to ``path`` (npz) atomically: a temp file in the same folder, then os.replace."""
+  path = os.fspath(path)
+  folder = os.path.dirname(os.path.abspath(path))
+  os.makedirs(folder, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=folder, prefix=".demos-", suffix=".npz.tmp")
+  try:
+    with os.fdopen(fd, "wb") as fh:
+      np.savez(fh, **{k: np.asarray(getattr(demos, k)) for k in _FIELDS})
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def load_demos(path: str | os.PathLike) -> Demos:
+  """Reads demos written by ``save_demos``.
+
+  Raises:
+    FileNotFoundError: naming the file, when it does not exist.
+    ValueError: naming the file, when it is not a readable demos npz.
+  """
+  path = os.fspath(path)
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"demos file not found: {path}")
+  try:
+    with np.load(path, allow_pickle=False) as data:
+      missing = [k for k in _FIELDS if k not in data.files]
+      if missing:
+        raise ValueError(f"missing arrays {missing}")
+      arrays = {k: data[k] for k in _FIELDS}
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+    raise ValueError(f"corrupt or unreadable demos file {path}: {e}") from e
+  n, h = arrays["obs"].shape[:2]
+  if (arrays["actions"].shape[:2] != (n, h) or arrays["length"].shape != (n,)
+      or arrays["success"].shape != (n,)):
+    raise ValueError(f"corrupt demos file {path}: inconsistent shapes "
+                     f"{ {k: v.shape for k, v in arrays.items()} }")
+  return Demos(obs=jnp.asarray(arrays["obs"]), actions=jnp.asarray(arrays["actions"]),
+               length=jnp.asarray(arrays["length"], jnp.int32),
+               success=jnp.asarray(arrays["success"], bool))

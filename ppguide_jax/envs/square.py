@@ -1,0 +1,203 @@
+"""Square: put a square nut with a handle over a square peg (robosuite NutAssemblySquare).
+
+The nut is four wall boxes around a 45.5 mm hole plus a handle box along the nut's +x axis; the
+peg is a fixed 32 mm box, so the nut must be centred within +-6.75 mm to go down. The typical
+failure is the nut stuck on top of the peg after a misaligned descent. The nut touches the table
+through ten small spheres (the ring's corners and the handle's tip) instead of box faces: one
+contact each instead of four.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+from mujoco import mjx
+
+from ppguide_jax.envs import base
+
+
+def default_config() -> ml_collections.ConfigDict:
+  """Returns the square task's default config (a fresh ConfigDict)."""
+  c = base.gripper_config()
+  # Episode horizon in control steps (robomimic: 400; the expert needs ~60-80, ~180 at noise 0.3).
+  c.episode_length = 300
+  # Default action-noise std (action units) for scripted-expert demos.
+  c.expert_noise_std = 0.0
+  c.init_pose = (-0.05, 0.0, 0.15, 0.0)
+  # Peg: centre (x, y) on the table, half side and height (m). robosuite: 32 mm box.
+  c.peg_pos = (0.15, 0.10)
+  c.peg_half = 0.016
+  c.peg_height = 0.10
+  # Nut: side of the square hole (robosuite: 45.5 mm), wall thickness, height; handle size.
+  c.hole = 0.0455
+  c.wall = 0.012
+  c.nut_height = 0.02
+  c.handle_length = 0.06
+  c.handle_width = 0.02
+  c.nut_density = 1000.0
+  # Initial nut pose: uniform ranges of the centre (m) and yaw (rad); robosuite draws any yaw.
+  c.nut_x_range = (-0.13, -0.09)
+  c.nut_y_range = (0.05, 0.17)
+  c.nut_yaw_range = (-3.14159, 3.14159)
+  # Friction of the nut on the peg and on the table.
+  c.peg_friction = 0.3
+  c.table_friction = 0.5
+  # Success: nut centre within this xy distance of the peg axis (each axis) and within
+  # success_height of resting on the table (i.e. slid down the peg).
+  c.success_xy = 0.012
+  c.success_height = 0.02
+  # Grasp model: "friction" (finger contacts only) or "weld" (an equality constraint is switched
+  # on while the closed fingers hold the handle; more robust at high action noise).
+  c.grasp = "friction"
+  return c
+
+
+class Square(base.GripperEnv):
+  """The square nut-on-peg task."""
+
+  name = "square"
+  _obs_keys = ("eef_pos", "eef_yaw_cs", "fingers", "nut_pos", "nut_quat", "handle_rel",
+               "nut_to_peg")
+
+  def __init__(self, config: ml_collections.ConfigDict):
+    if config.grasp not in ("friction", "weld"):
+      raise ValueError(f"config.grasp must be 'friction' or 'weld', got {config.grasp!r}")
+    super().__init__(config)
+    self._nut = self._body("nut")
+    self._gripper = self._body("gripper")
+    self._handle = self._geom("handle")
+    self._nut_qadr = self._qadr("nut_free")
+
+  def _objects_xml(self) -> str:
+    c = self.config
+    h = c.hole / 2
+    t = c.wall
+    hz = c.nut_height / 2
+    px, py = c.peg_pos
+    hl = c.handle_length / 2
+    hw = c.handle_width / 2
+    r = 0.004  # radius of the table-contact spheres
+    outer = h + t
+    # Feet at the eight corners of the ring and the two ends of the handle tip, so that the
+    # nut rests on the table whichever way it lands.
+    spots = [(sx * (outer - r), sy * (outer - r), sz * (hz - r))
+             for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]
+    spots += [(outer + 2 * hl - r, 0.0, sz * (hz - r)) for sz in (1, -1)]
+    feet = "".join(f'<geom name="nut_foot{i}" type="sphere" size="{r}" pos="{x} {y} {z}" density="0"/>'
+                   for i, (x, y, z) in enumerate(spots))
+    return f"""
+    <geom name="peg" type="box" size="{c.peg_half} {c.peg_half} {c.peg_height / 2}"
+          pos="{px} {py} {c.peg_height / 2}" rgba="0.4 0.4 0.45 1"/>
+    <body name="nut" pos="0 0 {hz}">
+      <freejoint name="nut_free"/>
+      <geom name="nut_wall_px" type="box" size="{t / 2} {outer} {hz}" pos="{h + t / 2} 0 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
+      <geom name="nut_wall_nx" type="box" size="{t / 2} {outer} {hz}" pos="{-h - t / 2} 0 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
+      <geom name="nut_wall_py" type="box" size="{h} {t / 2} {hz}" pos="0 {h + t / 2} 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
+      <geom name="nut_wall_ny" type="box" size="{h} {t / 2} {hz}" pos="0 {-h - t / 2} 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
+      <geom name="handle" type="box" size="{hl} {hw} {hz}" pos="{outer + hl} 0 0" density="{c.nut_density}" rgba="0.7 0.5 0.2 1"/>
+      {feet}
+    </body>"""
+
+  def _contacts_xml(self) -> str:
+    c = self.config
+    walls = ["nut_wall_px", "nut_wall_nx", "nut_wall_py", "nut_wall_ny"]
+    feet = [f"nut_foot{i}" for i in range(10)]
+    return (base.pairs(walls, ["peg"], c.peg_friction)
+            + base.pairs(feet, ["table"], c.table_friction)
+            + base.finger_pairs(["handle"], c))
+
+  def _equality_xml(self) -> str:
+    if self.config.grasp != "weld":
+      return ""
+    # The relative pose (eq_data) is set per episode at the moment of the grasp.
+    return '<weld name="grasp" body1="gripper" body2="nut" active="false" solref="0.01 1"/>'
+
+  def _reset_objects(self, key: jax.Array, qpos: jax.Array) -> jax.Array:
+    c = self.config
+    key_x, key_y, key_yaw = jax.random.split(key, 3)
+    x = base.uniform(key_x, c.nut_x_range)
+    y = base.uniform(key_y, c.nut_y_range)
+    yaw = base.uniform(key_yaw, c.nut_yaw_range)
+    pos = jnp.stack([x, y, jnp.asarray(c.nut_height / 2)])
+    a = self._nut_qadr
+    return qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(base.yaw_quat(yaw))
+
+  def _features(self, data: mjx.Data) -> dict[str, jax.Array]:
+    c = self.config
+    f = self._robot_features(data)
+    nut_pos = data.xpos[self._nut]
+    handle_pos = data.geom_xpos[self._handle]
+    peg_top = jnp.array([c.peg_pos[0], c.peg_pos[1], c.peg_height])
+    f.update(
+        nut_pos=nut_pos,  # (3,) centre of the hole
+        nut_quat=data.xquat[self._nut],  # (4,) w, x, y, z
+        nut_yaw=base.yaw_of(data.xmat[self._nut]),  # () the handle points along this yaw
+        nut_up=data.xmat[self._nut][2, 2],  # () cos of the nut's tilt
+        handle_pos=handle_pos,  # (3,) handle centre
+        handle_rel=handle_pos - f["eef_pos"],  # (3,)
+        nut_to_peg=nut_pos - peg_top,  # (3,)
+        peg_top=peg_top,  # (3,) constant
+        nut_rest_z=jnp.asarray(c.nut_height / 2, jnp.float32),  # () nut height resting on the table
+    )
+    return f
+
+  def _success(self, data: mjx.Data, features: Mapping[str, jax.Array]) -> jax.Array:
+    c = self.config
+    d = features["nut_to_peg"]
+    on_peg = jnp.all(jnp.abs(d[:2]) < c.success_xy)
+    down = features["nut_pos"][2] < c.nut_height / 2 + c.success_height
+    return on_peg & down
+
+  # --- weld grasp ---------------------------------------------------------------------------------
+
+  def _init_info(self, data: mjx.Data, info: dict[str, Any]) -> dict[str, Any]:
+    if self.config.grasp == "weld":
+      info["eq_data"] = jnp.asarray(self.mjx_model.eq_data, jnp.float32)  # (1, mjNEQDATA)
+    return info
+
+  def _post_control(self, data, info, grip, finger_target, model):
+    if self.config.grasp != "weld":
+      return data, info, model
+    c = self.config
+    f = info["features"]
+    yaw = f["eef_yaw"]
+    rel = f["handle_rel"]
+    # Handle centre in the gripper frame: between the pads, and the pads squeezing it.
+    local_x = jnp.cos(yaw) * rel[0] + jnp.sin(yaw) * rel[1]
+    local_y = -jnp.sin(yaw) * rel[0] + jnp.cos(yaw) * rel[1]
+    hw = c.handle_width / 2
+    between = ((jnp.abs(local_x) < c.handle_length / 2) & (jnp.abs(local_y) < 0.006)
+               & (jnp.abs(rel[2]) < 0.02))
+    squeezing = jnp.all(jnp.abs(f["fingers"] - hw) < 0.004) & (finger_target < hw - 0.002)
+    active = data.eq_active[0]
+    grab = (grip > 0) & between & squeezing & ~active
+    release = grip <= 0
+    # Relative pose at the grab: the nut origin in the gripper frame, and q_grip^-1 * q_nut.
+    g = self._gripper
+    anchor = data.xmat[g].T @ (data.xpos[self._nut] - data.xpos[g])
+    relquat = _quat_mul(_quat_inv(data.xquat[g]), data.xquat[self._nut])
+    # Layout of a weld's eq_data: anchor on body2 (3), anchor on body1 (3), relative quat (4),
+    # torque scale (1); any further entries are kept from the model.
+    new_eq = info["eq_data"].at[0, :11].set(jnp.concatenate([jnp.zeros(3), anchor, relquat, jnp.ones(1)]))
+    eq_data = jnp.where(grab, new_eq, info["eq_data"])
+    active = (active | grab) & ~release
+    data = data.replace(eq_active=data.eq_active.at[0].set(active))
+    info["eq_data"] = eq_data
+    return data, info, model.replace(eq_data=eq_data)
+
+
+def _quat_inv(q: jax.Array) -> jax.Array:
+  return q * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+  w1, x1, y1, z1 = a
+  w2, x2, y2, z2 = b
+  return jnp.array([
+      w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+  ])

@@ -1,0 +1,109 @@
+"""Every registered task: builds, jits reset and step, declares its observation size, stays
+finite, and its scripted expert solves it.
+
+MJX compiles are slow on CPU (~30-50 s a task), so each task compiles one function: the vmapped
+expert rollout of ``ppguide_jax.data.demos``, which jits reset and step inside it. Horizons are
+cut to what the noise-free expert needs (with margin), not the episode length.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax import envs
+from ppguide_jax.data.demos import generate_demos
+
+# Control steps the noise-free experts get in this test: their longest episodes, with margin.
+TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 110, "coffee": 130,
+                "coffee_prep": 300, "mug_cleanup": 200}
+# Tasks whose 32-episode expert rollout is too slow for the default suite (~40-60 s each, mostly
+# the compile): the wider-randomisation variants, stack_three (stack's code with a third cube)
+# and coffee_prep (coffee's and mug_cleanup's phases plus lifting the lid). Run them with
+# `pytest -m slow`; their "trace" case always runs.
+SLOW = {"stack_d1", "stack_three", "stack_three_d1", "coffee_d2", "coffee_prep", "coffee_prep_d1",
+        "mug_cleanup_d1"}
+NUM_EPISODES = 32
+
+
+def _task(name: str) -> str:
+  return name.rsplit("_d", 1)[0] if name[-3:-1] == "_d" else name
+
+
+CASES = [pytest.param(n, "trace", id=f"{n}-trace") for n in envs.list_envs()] + [
+    pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow] if n in SLOW else [])
+    for n in envs.list_envs()]
+
+
+@pytest.mark.parametrize("name,mode", CASES)
+def test_env(name, mode):
+  """trace: reset and step trace with the declared shapes (no compile). rollout: the jitted,
+  vmapped expert rollout stays finite and succeeds in >= 90% of 32 noise-free episodes."""
+  env = envs.make_env(name)
+  key = jax.random.key(0)
+  state = jax.eval_shape(env.reset, key)
+  assert state.obs.shape == (env.observation_size,)
+  assert env.action_size == 5
+  next_state = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
+  assert next_state.obs.shape == (env.observation_size,)
+  assert next_state.metrics["success"].shape == ()
+  if mode == "trace":
+    return
+  horizon = TEST_HORIZON[_task(name)]
+  demos = generate_demos(env, envs.get_expert(name), key, NUM_EPISODES, 0.0, horizon=horizon)
+  assert demos.obs.shape == (NUM_EPISODES, horizon, env.observation_size)
+  assert demos.actions.shape == (NUM_EPISODES, horizon, env.action_size)
+  assert np.isfinite(np.asarray(demos.obs)).all(), f"{name}: non-finite observations"
+  assert np.all(np.abs(np.asarray(demos.actions)) <= 1.0)
+  rate = float(np.mean(np.asarray(demos.success)))
+  assert rate >= 0.9, f"{name}: expert success {rate:.2f} < 0.9 over {NUM_EPISODES} episodes"
+
+
+def test_registry_errors_name_the_problem():
+  with pytest.raises(ValueError, match="valid names: .*square"):
+    envs.make_env("no_such_task")
+  with pytest.raises(ValueError, match="no_such_task"):
+    envs.get_default_config("no_such_task")
+  with pytest.raises(ValueError, match="'no_such_key'"):
+    envs.make_env("square", no_such_key=1.0)
+  with pytest.raises(ValueError, match="no expert"):
+    envs.get_expert("no_such_task")
+
+
+def test_overrides_apply_and_do_not_leak():
+  env = envs.make_env("square", episode_length=50, peg_height=0.08)
+  assert env.episode_length == 50 and env.config.peg_height == 0.08
+  config = envs.get_default_config("square")
+  config.episode_length = 7
+  assert envs.get_default_config("square").episode_length != 7
+  assert envs.make_env("square").episode_length != 50
+
+
+def test_d1_variants_widen_randomisation():
+  assert (envs.get_default_config("stack_d1").placement_half
+          > envs.get_default_config("stack").placement_half)
+  assert envs.get_expert("stack_d1") is envs.get_expert("stack")
+
+
+@pytest.mark.slow
+def test_square_weld_grasp_engages_and_releases():
+  env = envs.make_env("square", grasp="weld")
+  expert = envs.get_expert("square")
+
+  def episode(key):
+    state = env.reset(key)
+
+    def body(carry, _):
+      state, expert_state, key = carry
+      key, key_act = jax.random.split(key)
+      expert_state, action = expert.step(expert_state, state, key_act, 0.0)
+      state = env.step(state, action)
+      return (state, expert_state, key), state.pipeline_state.eq_active[0]
+
+    (state, _, _), active = jax.lax.scan(body, (state, expert.init(state), key), None, length=100)
+    return state.metrics["success"], active
+
+  success, active = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(0), 4))
+  active = np.asarray(active)
+  assert np.all(np.asarray(success) == 1.0)
+  assert active.any(axis=1).all(), "the weld never switched on"
+  assert not active[:, -1].any(), "the weld is still on after the release"
