@@ -40,9 +40,10 @@ def test_rollout_shapes_and_determinism(setup):
   assert (res.success_step == HORIZON + 1).all()
   again = fn(stacked, jax.random.key(0))
   np.testing.assert_array_equal(res.bags.act_chunks, again.bags.act_chunks)
-  # The checkpoint axis is a plain vmap: checkpoint 1 alone gives the same episodes.
-  single = rollout(env, policy, params[1], jax.random.key(0), 3)
-  np.testing.assert_allclose(single.bags.act_chunks, res.bags.act_chunks[1], atol=1e-4)
+  # Checkpoints are independent along their axis: swapping them swaps the results.
+  swapped = fn(jax.tree.map(lambda x: x[::-1], stacked), jax.random.key(0))
+  np.testing.assert_allclose(swapped.bags.act_chunks[0], res.bags.act_chunks[1], atol=1e-5)
+  assert not np.allclose(res.bags.act_chunks[0], res.bags.act_chunks[1])
   # The first call's observation history repeats the initial observation (T_o copies).
   o = res.bags.obs_chunks[0, :, 0]
   np.testing.assert_allclose(o[:, 0], o[:, 1])
