@@ -58,6 +58,14 @@ def test_fingerprints_change_only_downstream():
   assert a["rollouts"] == b["rollouts"] and a["mil"] != b["mil"] and a["classifiers"] != b["classifiers"]
 
 
+@pytest.mark.parametrize("task", ["transport", "stack_d1", "stack_three_d1", "coffee_d2", "coffee_prep_d1",
+                                  "mug_cleanup_d1"])
+def test_other_task_configs_validate(task):
+  c = load_task_config(task, "full")
+  assert c.task == task
+  validate_config(c)
+
+
 def test_unknown_preset():
   with pytest.raises(ValueError, match="preset"):
     base_config("square", "huge")

@@ -1,0 +1,10 @@
+"""transport: the MJX re-creation of the paper's task of that name (see README's task table).
+
+get_config("full") (default), "hetero", "smoke" or "ci"; see ppguide_jax/config.py. Untuned:
+only square's presets have been run end to end; the smoke / ci horizons follow square's.
+"""
+from ppguide_jax.config import base_config
+
+
+def get_config(arg: str = "full"):
+  return base_config("transport", arg or "full")
