@@ -67,38 +67,34 @@ def _plots(cfg, results, dirs, out) -> list[str]:
   guided = {m: r for m, r in results.items() if "val" in r}
   dp = results.get("DP")
   z_grid, w_sr_grid, w_fr_grid = np.asarray(cfg.z_grid), np.asarray(cfg.eval.w_sr_grid), np.asarray(cfg.eval.w_fr_grid)
+  def sensitivity_plot(x, curves, xlabel, ylabel, title, name):
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for label, y in curves:
+      ax.plot(x, y, "o-", label=label)
+    if dp is not None:
+      ax.axhline(np.asarray(dp["test"]).mean(), color="k", ls="--", label="DP (test seeds)")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{cfg.task}: {title}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, name), dpi=120)
+    plt.close(fig)
+    written.append(name)
+
   if guided:
-    # Figure 4: validation success vs guidance strength w_fr (mean over checkpoints, at each method's best z, w_sr).
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for m, r in guided.items():
-      val = np.asarray(r["val"]).mean(axis=(0, 2)).reshape(len(z_grid), len(w_sr_grid), len(w_fr_grid))
-      zb, sb, _ = np.unravel_index(int(r["best"]), val.shape)
-      ax.plot(w_fr_grid, val[zb, sb], "o-", label=f"{m} (z={z_grid[zb]}, w_sr={w_sr_grid[sb]})")
-    if dp is not None:
-      ax.axhline(np.asarray(dp["test"]).mean(), color="k", ls="--", label="DP (test seeds)")
-    ax.set_xlabel("w_fr (guidance strength)")
-    ax.set_ylabel("success rate (validation)")
-    ax.set_title(f"{cfg.task}: success vs guidance strength")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "success_vs_strength.png"), dpi=120)
-    plt.close(fig)
-    written.append("success_vs_strength.png")
+    shape = (len(z_grid), len(w_sr_grid), len(w_fr_grid))
+    val = {m: np.asarray(r["val"]).mean(axis=(0, 2)).reshape(shape) for m, r in guided.items()}
+    # Figure 4: validation success vs w_fr (mean over checkpoints) at each method's best z and w_sr.
+    best = {m: np.unravel_index(int(r["best"]), shape) for m, r in guided.items()}
+    sensitivity_plot(w_fr_grid, [(f"{m} (z={z_grid[best[m][0]]}, w_sr={w_sr_grid[best[m][1]]})",
+                                  val[m][best[m][0], best[m][1]]) for m in guided],
+                     "w_fr (guidance strength)", "success rate (validation)", "success vs guidance strength",
+                     "success_vs_strength.png")
     # Figure 5: validation success vs z threshold (mean over checkpoints and the weight grid).
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for m, r in guided.items():
-      val = np.asarray(r["val"]).mean(axis=(0, 2)).reshape(len(z_grid), -1)
-      ax.plot(z_grid, val.mean(1), "o-", label=m)
-    if dp is not None:
-      ax.axhline(np.asarray(dp["test"]).mean(), color="k", ls="--", label="DP (test seeds)")
-    ax.set_xlabel("z-score threshold")
-    ax.set_ylabel("success rate (validation, mean over weights)")
-    ax.set_title(f"{cfg.task}: success vs z threshold")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "success_vs_z.png"), dpi=120)
-    plt.close(fig)
-    written.append("success_vs_z.png")
+    sensitivity_plot(z_grid, [(m, val[m].reshape(len(z_grid), -1).mean(1)) for m in guided],
+                     "z-score threshold", "success rate (validation, mean over weights)", "success vs z threshold",
+                     "success_vs_z.png")
   # MIL attention along a few successful and failed trajectories, SR / FR instances marked.
   att = checkpoint.load_arrays(os.path.join(dirs["mil"], "attention.npz"))["attention"]
   bags = checkpoint.load_arrays(os.path.join(dirs["rollouts"], "bags.npz"))
