@@ -125,7 +125,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.eval.val_episodes = 16
       c.eval.test_episodes = 32
     else:
-      c.env.episode_length = 160
+      c.env.episode_length = 100  # the square expert needs at most 76 steps
       c.demos.num_episodes = 8
       c.demos.fraction = 0.5
       c.train.num_epochs = 6
