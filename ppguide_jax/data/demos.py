@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import functools
 import os
-import tempfile
-import zipfile
 from typing import Optional
 
 import jax
@@ -19,6 +17,7 @@ import numpy as np
 from brax.envs.base import Env
 from flax import struct
 
+from ppguide_jax import checkpoint
 from ppguide_jax.envs.experts import Expert
 
 
@@ -125,18 +124,7 @@ _FIELDS = ("obs", "actions", "length", "success")
 
 def save_demos(path: str | os.PathLike, demos: Demos) -> None:
   """Writes ``demos`` to ``path`` (npz) atomically: a temp file in the same folder, then os.replace."""
-  path = os.fspath(path)
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=folder, prefix=".demos-", suffix=".npz.tmp")
-  try:
-    with os.fdopen(fd, "wb") as fh:
-      np.savez(fh, **{k: np.asarray(getattr(demos, k)) for k in _FIELDS})
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
+  checkpoint.save_arrays(os.fspath(path), {k: getattr(demos, k) for k in _FIELDS})
 
 
 def load_demos(path: str | os.PathLike) -> Demos:
@@ -150,13 +138,13 @@ def load_demos(path: str | os.PathLike) -> Demos:
   if not os.path.exists(path):
     raise FileNotFoundError(f"demos file not found: {path}")
   try:
-    with np.load(path, allow_pickle=False) as data:
-      missing = [k for k in _FIELDS if k not in data.files]
-      if missing:
-        raise ValueError(f"missing arrays {missing}")
-      arrays = {k: data[k] for k in _FIELDS}
-  except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+    arrays = checkpoint.load_arrays(path)
+  except checkpoint.CheckpointError as e:
     raise ValueError(f"corrupt or unreadable demos file {path}: {e}") from e
+  missing = [k for k in _FIELDS if k not in arrays]
+  if missing:
+    raise ValueError(f"corrupt or unreadable demos file {path}: missing arrays {missing}")
+  arrays = {k: arrays[k] for k in _FIELDS}
   n, h = arrays["obs"].shape[:2]
   if (arrays["actions"].shape[:2] != (n, h) or arrays["length"].shape != (n,)
       or arrays["success"].shape != (n,)):
