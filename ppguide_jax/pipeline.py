@@ -42,11 +42,14 @@ from ppguide_jax.mil.train import MILConfig, mil_predict, train_mil
 from ppguide_jax.rollout import make_episode, rollout
 
 STAGES = ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report")
-# The config fields each stage reads (besides the stages it depends on).
+# The config fields each stage reads (besides the stages it depends on). "section.-a,b" is the
+# section without fields a and b. How the policy samples (DDPM/DDIM, step count) does not change
+# its training, so a DDIM sweep reuses the trained checkpoints and re-runs from the rollouts on.
+_INFERENCE_FIELDS = ("sampler", "num_inference_steps")
 _STAGE_FIELDS = {
     "demos": ("task", "env", "seed", "demos"),
-    "policy": ("policy", "train"),
-    "rollouts": ("rollouts",),
+    "policy": ("policy.-" + ",".join(_INFERENCE_FIELDS), "train"),
+    "rollouts": ("rollouts",) + tuple("policy." + f for f in _INFERENCE_FIELDS),
     "mil": ("mil",),
     "relabel": ("z_grid",),
     "classifiers": ("classifier",),
@@ -104,11 +107,22 @@ def _canonical(value: Any) -> Any:
   return value
 
 
+def _field(cfg: ml_collections.ConfigDict, name: str) -> Any:
+  """``cfg[name]`` canonicalised; "a.b" is a field of section a, "a.-b,c" section a without b, c."""
+  if "." not in name:
+    return _canonical(cfg[name])
+  section, field = name.split(".", 1)
+  if field.startswith("-"):
+    dropped = set(field[1:].split(","))
+    return {k: v for k, v in _canonical(cfg[section]).items() if k not in dropped}
+  return _canonical(cfg[section][field])
+
+
 def fingerprints(cfg: ml_collections.ConfigDict) -> dict[str, str]:
   """Stage -> hash of the config fields it reads, chained through the stages before it."""
   out, previous = {}, ""
   for stage in STAGES:
-    fields = {f: _canonical(cfg[f]) for f in _STAGE_FIELDS[stage]}
+    fields = {f: _field(cfg, f) for f in _STAGE_FIELDS[stage]}
     blob = json.dumps({"previous": previous, "fields": fields}, sort_keys=True, default=str)
     previous = out[stage] = hashlib.sha256(blob.encode()).hexdigest()[:16]
   return out

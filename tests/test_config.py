@@ -58,6 +58,18 @@ def test_fingerprints_change_only_downstream():
   assert a["rollouts"] == b["rollouts"] and a["mil"] != b["mil"] and a["classifiers"] != b["classifiers"]
 
 
+def test_fingerprints_sampler_is_not_training():
+  """DDIM instead of DDPM reuses demos and the trained series; everything that samples re-runs."""
+  a = fingerprints(base_config("square", "smoke"))
+  c = base_config("square", "smoke")
+  c.policy.sampler, c.policy.num_inference_steps = "ddim", 10
+  b = fingerprints(c)
+  assert a["demos"] == b["demos"] and a["policy"] == b["policy"]
+  assert all(a[s] != b[s] for s in ("rollouts", "mil", "evaluation", "report"))
+  c.policy.kernel_size = 3
+  assert fingerprints(c)["policy"] != a["policy"]
+
+
 @pytest.mark.parametrize("task", ["transport", "stack_d1", "stack_three_d1", "coffee_d2", "coffee_prep_d1",
                                   "mug_cleanup_d1"])
 def test_other_task_configs_validate(task):
