@@ -1,37 +1,61 @@
-"""Figure 2 (speed half): DDIM with 10 and 16 steps against DDPM with 100, chunks per second.
+"""Figure 2: DDIM with 10 and 16 steps against DDPM with 100: speed, and success on trained checkpoints.
 
-    python -m benchmarks.ddim --out=$OUT/ddim.json
+    python -m benchmarks.ddim --out=$OUT/ddim.json                                  # speed
+    python -m benchmarks.ddim --parts=success --workdir=workdir/square_full --out=$OUT/ddim_success.json
 
-The reference ConditionalUnet1D with random (untrained) weights, unguided, at each batch of
---batches; the samplers are timed side by side (interleaved) in one process. The success-rate
-half of the figure comes from the sweep, not from here (see NOTE).
+speed: the reference ConditionalUnet1D with random (untrained) weights, unguided, at each batch
+of --batches; the samplers are timed side by side (interleaved) in one process.
+
+success: the trained evaluation checkpoints of a sweep's work directory (its config.json and
+policy series), unguided (DP), each sampler on the same test episodes (the sweep's test seeds,
+so the DDPM row equals the sweep's DP test numbers when the sweep ran DDPM), with 95% Wilson
+intervals and the exact McNemar p-value against DDPM on the paired episodes.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 
 from benchmarks import common
 from benchmarks import sampler as sampler_bench
 
-NOTE = ("Success rates of DDIM vs DDPM are not measured here: they come from the sweep on trained "
-        "checkpoints, e.g. python -m experiments.sweep --config=configs/square.py "
-        "--config.policy.sampler=ddim --config.policy.num_inference_steps=10 --workdir=workdir/square_ddim10 "
-        "(and =16), against the DDPM run of configs/square.py.")
+NOTE = ("Success rates on trained checkpoints: python -m benchmarks.ddim --parts=success "
+        "--workdir=<a finished sweep's workdir>.")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--batches", type=common.int_list, default=(256, 1024))
   p.add_argument("--ddim_steps", type=common.int_list, default=(10, 16), help="DDIM inference step counts")
+  p.add_argument("--parts", type=common.str_list, default=("speed",), help="speed, success (comma-separated)")
+  p.add_argument("--workdir", default=None, help="success: a sweep's work directory with a trained policy series")
+  p.add_argument("--episodes", type=int, default=0, help="success: test episodes per checkpoint (0 = the "
+                 "sweep's eval.test_episodes)")
   common.add_network_flags(p)
   common.add_timing_flags(p, "ddim", max_group_s=120.0)
   return p.parse_args(argv)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+  unknown = set(args.parts) - {"speed", "success"}
+  if unknown:
+    raise SystemExit(f"--parts: unknown {sorted(unknown)}; expected speed and/or success")
+  if "success" in args.parts and not args.workdir:
+    raise SystemExit("--parts=success needs --workdir=<a sweep's work directory>")
+  result = {}
+  if "speed" in args.parts:
+    result["speed"] = run_speed(args)
+  if "success" in args.parts:
+    result["success"] = run_success(args)
+  return result
+
+
+def run_speed(args: argparse.Namespace) -> dict[str, Any]:
   env = common.setup(args, "DDIM vs DDPM sampling speed (benchmarks/ddim.py)")
   key_net, key_cond, key_sample = jax.random.split(jax.random.key(args.seed), 3)
   net = sampler_bench.make_network(args, args.conv_impl)
@@ -78,6 +102,79 @@ def report(result: dict, args: argparse.Namespace) -> str:
   if notes:
     out += ["", "Notes: " + "; ".join(notes)]
   return "\n".join(out)
+
+
+def run_success(args: argparse.Namespace) -> dict[str, Any]:
+  """DP success of the sweep's evaluation checkpoints with each sampler, on the same test episodes."""
+  import time
+
+  import numpy as np
+
+  from ppguide_jax import pipeline
+  from ppguide_jax import report as report_lib
+  from ppguide_jax.config import config_from_dict
+  from ppguide_jax.methods import get_method
+
+  env_info = common.setup(args, "DDIM vs DDPM success on trained checkpoints (benchmarks/ddim.py)")
+  path = os.path.join(args.workdir, "config.json")
+  if not os.path.exists(path):
+    raise SystemExit(f"--workdir={args.workdir}: no config.json (not a sweep work directory)")
+  with open(path) as f:
+    cfg = config_from_dict(json.load(f))
+  wd = pipeline.Workdir(args.workdir, pipeline.fingerprints(cfg))
+  if wd.record("policy") is None:
+    raise SystemExit(f"--workdir={args.workdir}: the policy stage is not finished for its config.json")
+  base_sampler = (cfg.policy.sampler, cfg.policy.num_inference_steps)
+  n = args.episodes or cfg.eval.test_episodes
+  epochs = tuple(cfg.eval.epochs)
+  keys = pipeline._episode_keys(cfg, 1, n)  # the sweep's test seeds
+  env = pipeline.make_task_env(cfg)
+  variants = [("ddpm", None)] + [("ddim", s) for s in args.ddim_steps]
+  result = {"figure": "ddim_success", "env": env_info, "flags": vars(args), "task": cfg.task, "epochs": epochs,
+            "episodes": n, "sweep_sampler": list(base_sampler), "rows": {}}
+  success = {}
+  for sampler, steps in variants:
+    name = f"DDPM {cfg.policy.num_train_steps}" if sampler == "ddpm" else f"DDIM {steps}"
+    with cfg.unlocked():
+      cfg.policy.sampler, cfg.policy.num_inference_steps = sampler, steps
+    policy = pipeline.DiffusionPolicy(pipeline.policy_config(cfg, env))
+    params = pipeline.load_policy_series(policy, wd.done_dir("policy"), epochs)
+    guide = pipeline.guide_params_like(cfg, policy)  # zeros: DP never calls the classifier
+    fn = pipeline.make_evaluator(cfg, env, policy, 1)
+    mask = jnp.asarray(get_method("DP").guide_mask(cfg.policy.num_train_steps, steps))
+    zeros = np.zeros((n,), np.float32)
+    start = time.perf_counter()
+    out = pipeline.run_items(fn, params, guide, mask, keys, zeros.astype(np.int32), zeros, zeros,
+                             cfg.eval.chunk, name)
+    wall = time.perf_counter() - start
+    success[name] = out
+    result["rows"][name] = {"success_by_epoch": out.mean(axis=1).tolist(), "wall_s_incl_compile": wall,
+                            "success": out.astype(int).tolist()}
+    print(f"{name}: success {out.mean():.3f} over {out.size} episodes in {wall:.1f} s (incl. compile)", flush=True)
+    common.write_json(args.out, result)
+  ref = next(iter(success))
+  sweep_dp = os.path.join(wd.done_dir("evaluation"), "DP.npz")
+  if base_sampler == ("ddpm", None) and wd.record("evaluation") is not None and os.path.exists(sweep_dp):
+    same = bool(np.array_equal(np.load(sweep_dp)["test"][:, :n].astype(bool), success[ref][:, :n]))
+    result["ddpm_equals_sweep_dp"] = same
+    print(f"{ref} rows equal the sweep's DP test results: {same}")
+  rows = []
+  for ci, epoch in enumerate(epochs):
+    for name, out in success.items():
+      k = int(out[ci].sum())
+      lo, hi = report_lib.wilson_interval(k, n)
+      p = report_lib.mcnemar_exact(success[ref][ci], out[ci]) if name != ref else float("nan")
+      rows.append([epoch, name, f"{k}/{n}", f"{k / n:.1%}", f"[{lo:.1%}, {hi:.1%}]",
+                   f"{(k - int(success[ref][ci].sum())) / n:+.1%}", "-" if name == ref else f"{p:.3f}",
+                   f"{result['rows'][name]['wall_s_incl_compile']:.1f}"])
+  table = [f"## DP success with DDPM vs DDIM, {cfg.task}, trained checkpoints of {args.workdir}, "
+           f"on {env_info['device_kind']} ({env_info['backend']}), jax {env_info['jax']}", "",
+           common.markdown_table(["epoch", "sampler", "successes", "rate", "95% Wilson", f"vs {ref}",
+                                  f"McNemar p vs {ref}", "wall s, all epochs (incl. compile)"], rows)]
+  print("\n".join(table))
+  common.write_json(args.out, result)
+  print(f"\nwrote {args.out}")
+  return result
 
 
 def main(argv=None):

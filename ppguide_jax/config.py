@@ -145,6 +145,20 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   return c
 
 
+def config_from_dict(d: dict) -> ml_collections.ConfigDict:
+  """The inverse of the pipeline's ``config.json``: nested dicts -> ConfigDict, lists -> tuples.
+
+  ``pipeline.fingerprints`` of the result equal those of the config that wrote the JSON.
+  """
+  def conv(v):
+    if isinstance(v, dict):
+      return ml_collections.ConfigDict({k: conv(x) for k, x in v.items()})
+    if isinstance(v, list):
+      return tuple(conv(x) for x in v)
+    return v
+  return conv(d)
+
+
 def validate_config(c: ml_collections.ConfigDict) -> None:
   """Checks a config once, before any work; raises ValueError naming the offending field."""
   from ppguide_jax.envs import list_envs

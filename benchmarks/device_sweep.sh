@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# One device call of the full square sweep (issue 5/6): installs the carried wheels once into
+# workdir_site/ (git-ignored, kept while the machine stays warm), runs or resumes the sweep under
+# a time limit, and copies the small results to $OUT. A call cut by the limit is resumed by the
+# next call on the same warm machine (the pipeline resumes from its finished stages).
+#   bash benchmarks/device_sweep.sh <limit_s> [extra sweep flags...]
+set -u
+limit=${1:-540}; shift || true
+wd=${WD:-workdir/square_full}
+if [ ! -d workdir_site/flax ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target workdir_site .whl/*.whl
+fi
+export PYTHONPATH=$PWD/workdir_site:$PWD
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
+mkdir -p "$wd"
+start=$(date +%s)
+timeout "$limit" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+  >>"$wd/sweep.log" 2>&1
+echo "sweep rc=$? after $(( $(date +%s) - start )) s"
+tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60
+mkdir -p "$OUT"
+tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
+python3 - "$wd" "$OUT/stages.json" <<'PY'
+import glob, json, os, sys
+wd, out = sys.argv[1:]
+stages = {os.path.basename(os.path.dirname(p)): json.load(open(p)) for p in glob.glob(os.path.join(wd, "*", "stage.json"))}
+json.dump(stages, open(out, "w"), indent=1)
+PY
+[ -d "$wd/report" ] && cp "$wd/report/"*.md "$wd/report/"*.csv "$wd/report/"*.png "$OUT/" 2>/dev/null
+ls -la "$OUT"
