@@ -59,6 +59,33 @@ def table_rows(cfg, results) -> list[dict]:
   return rows
 
 
+def mil_diagnostics(attention: np.ndarray, mask: np.ndarray, success: np.ndarray, labels: np.ndarray,
+                    z_grid) -> dict:
+  """Where the MIL's attention and the SR / FR labels sit along the trajectories.
+
+  attention, mask: (B, L); success: (B,); labels: (Z, B, L) with 0 = SR, 1 = FR, 2 = IR.
+  Returns the mean attention on the first policy call (whose observation history is the initial
+  observation repeated: a signature the MIL can latch onto) for successful and failed bags, the
+  uniform share 1 / length for comparison, and per z the share of SR / FR labels at call 0 and
+  their mean relative position along the trajectory (0 = first call, 1 = last).
+  """
+  mask, success = np.asarray(mask, bool), np.asarray(success, bool)
+  length = mask.sum(1)
+  pos = np.arange(mask.shape[1])[None, :] / np.maximum(length - 1, 1)[:, None]
+  out = {}
+  for name, sel in (("successful", success), ("failed", ~success)):
+    if sel.any():
+      out[f"attention_call0_{name}"] = float(np.asarray(attention)[sel, 0].mean())
+      out[f"uniform_share_{name}"] = float(np.mean(1.0 / length[sel]))
+  for zi, z in enumerate(z_grid):
+    for c, cname in ((0, "SR"), (1, "FR")):
+      hit = (np.asarray(labels[zi]) == c) & mask
+      n = int(hit.sum())
+      out[f"z{float(z):g}_{cname}"] = {"count": n, "share_at_call0": float(hit[:, 0].sum() / n) if n else float("nan"),
+                                       "mean_position": float(pos[hit].mean()) if n else float("nan")}
+  return out
+
+
 def _plots(cfg, results, dirs, out) -> list[str]:
   import matplotlib
   matplotlib.use("Agg")
@@ -156,6 +183,21 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
       continue
     summary = json.dumps(stage_summaries.get(stage, {}), default=str)
     lines.append(f"| {stage} | {timings.get(stage, float('nan')):.1f} | {summary} |")
+  att = checkpoint.load_arrays(os.path.join(dirs["mil"], "attention.npz"))["attention"]
+  bags = checkpoint.load_arrays(os.path.join(dirs["rollouts"], "bags.npz"))
+  labels = checkpoint.load_arrays(os.path.join(dirs["relabel"], "labels.npz"))["labels"]
+  diag = mil_diagnostics(att, bags["mask"], bags["success"], labels, cfg.z_grid)
+  lines += ["", "## Where the MIL looks", "",
+            "Mean attention on the first policy call (initial observation repeated T_o times) against the "
+            "uniform share 1/length: "
+            + "; ".join(f"{k} bags {diag[f'attention_call0_{k}']:.3f} (uniform {diag[f'uniform_share_{k}']:.3f})"
+                        for k in ("successful", "failed") if f"attention_call0_{k}" in diag) + ".", "",
+            "| z | class | instances | share at call 0 | mean position (0 first call, 1 last) |",
+            "| --- | --- | --- | --- | --- |"]
+  for z in cfg.z_grid:
+    for cname in ("SR", "FR"):
+      d = diag[f"z{float(z):g}_{cname}"]
+      lines.append(f"| {float(z):g} | {cname} | {d['count']} | {d['share_at_call0']:.2f} | {d['mean_position']:.2f} |")
   ev = stage_summaries.get("evaluation", {}).get("wall_s_by_method", {})
   total_eps = sum(int(r["episodes"]) for r in results.values())
   total_s = sum(float(r["wall_s"]) for r in results.values())
