@@ -255,6 +255,32 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
   return "\n".join(lines)
 
 
+def group_notes(groups: Mapping[str, Any], prefix: str = "") -> list[str]:
+  """Markdown lines ("", "Notes: ...") for the groups that ran short or recompiled; [] if none."""
+  notes = []
+  for b, g in groups.items():
+    if isinstance(g, dict) and g.get("note"):
+      notes.append(f"{prefix}batch {b}: {g['note']}")
+    if isinstance(g, dict) and g.get("recompiled"):
+      notes.append(f"{prefix}batch {b}: recompiled while timing {g['recompiled']}")
+  return ["", "Notes: " + "; ".join(notes)] if notes else []
+
+
+def finish(path: str, result: Any, text: str) -> Any:
+  """The epilogue of every benchmark: prints the report text, writes the JSON, says where."""
+  print(text)
+  write_json(path, result)
+  print(f"\nwrote {path}")
+  return result
+
+
+def main_of(parse_args: Callable, run: Callable) -> Callable:
+  """``main(argv=None)`` of a benchmark module: ``run(parse_args(argv))``."""
+  def main(argv=None):
+    run(parse_args(argv))
+  return main
+
+
 def write_json(path: str, obj: Any) -> None:
   """Writes ``obj`` as indented JSON (numpy scalars converted), creating folders; atomic rename."""
   folder = os.path.dirname(os.path.abspath(path))

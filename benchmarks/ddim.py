@@ -77,10 +77,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
     result["groups"][str(b)] = res
     common.write_json(args.out, result)
   result["peak_bytes"] = common.peak_bytes()
-  print(report(result, args))
-  common.write_json(args.out, result)
-  print(f"\nwrote {args.out}")
-  return result
+  return common.finish(args.out, result, report(result, args))
 
 
 def report(result: dict, args: argparse.Namespace) -> str:
@@ -98,9 +95,7 @@ def report(result: dict, args: argparse.Namespace) -> str:
          common.markdown_table(["batch", "sampler", "time / call (median [min, max])", "chunks / s",
                                 "speed-up vs DDPM (median [min, max])", "rounds"], rows),
          "", f"Peak device memory in use: {common.fmt_bytes(result['peak_bytes'])}.", "", f"Note: {NOTE}"]
-  notes = [f"batch {b}: {g['note']}" for b, g in result["groups"].items() if g["note"]]
-  if notes:
-    out += ["", "Notes: " + "; ".join(notes)]
+  out += common.group_notes(result["groups"])
   return "\n".join(out)
 
 
@@ -171,14 +166,10 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
            f"on {env_info['device_kind']} ({env_info['backend']}), jax {env_info['jax']}", "",
            common.markdown_table(["epoch", "sampler", "successes", "rate", "95% Wilson", f"vs {ref}",
                                   f"McNemar p vs {ref}", "wall s, all epochs (incl. compile)"], rows)]
-  print("\n".join(table))
-  common.write_json(args.out, result)
-  print(f"\nwrote {args.out}")
-  return result
+  return common.finish(args.out, result, "\n".join(table))
 
 
-def main(argv=None):
-  run(parse_args(argv))
+main = common.main_of(parse_args, run)
 
 
 if __name__ == "__main__":

@@ -249,10 +249,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     run_policy(env, args, key_pol, result)
   result["peak_bytes"] = common.peak_bytes()
   print()
-  print(report(result, args))
-  common.write_json(args.out, result)
-  print(f"\nwrote {args.out}")
-  return result
+  return common.finish(args.out, result, report(result, args))
 
 
 # --- report ----------------------------------------------------------------------------------------
@@ -295,20 +292,12 @@ def report(result: dict, args: argparse.Namespace) -> str:
                                    "rounds"], rows)]
   out += ["", f"Peak device memory in use (allocator, whole process, largest batch last): "
           f"{common.fmt_bytes(result['peak_bytes'])}."]
-  notes = []
   for part in ("physics", "policy"):
-    for b, g in result.get(part, {}).items():
-      if isinstance(g, dict) and g.get("note"):
-        notes.append(f"{part} batch {b}: {g['note']}")
-      if isinstance(g, dict) and g.get("recompiled"):
-        notes.append(f"{part} batch {b}: recompiled while timing {g['recompiled']}")
-  if notes:
-    out += ["", "Notes: " + "; ".join(notes)]
+    out += common.group_notes(result.get(part, {}), prefix=f"{part} ")
   return "\n".join(out)
 
 
-def main(argv=None):
-  run(parse_args(argv))
+main = common.main_of(parse_args, run)
 
 
 if __name__ == "__main__":

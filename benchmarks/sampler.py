@@ -190,10 +190,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result["profile"] = profile_guided(args, guided, params, guide_params, w_sr, w_fr, key_cond, key_sample,
                                        masks["alternating"])
   print()
-  print(report(result, args))
-  common.write_json(args.out, result)
-  print(f"\nwrote {args.out}")
-  return result
+  return common.finish(args.out, result, report(result, args))
 
 
 def profile_guided(args, guided, params, guide_params, w_sr, w_fr, key_cond, key_sample, mask) -> dict:
@@ -275,15 +272,11 @@ def report(result: dict, args: argparse.Namespace) -> str:
   mem = result["memory"]
   out += ["", f"Peak device memory in use (allocator, whole process, up to batch {mem['largest_batch']}): "
           f"{common.fmt_bytes(mem['peak_bytes'])}."]
-  notes = [f"batch {b}: {g['note']}" for b, g in result["groups"].items() if g["note"]]
-  notes += [f"batch {b}: recompiled {g['recompiled']}" for b, g in result["groups"].items() if g["recompiled"]]
-  if notes:
-    out += ["", "Notes: " + "; ".join(notes)]
+  out += common.group_notes(result["groups"])
   return "\n".join(out)
 
 
-def main(argv=None):
-  run(parse_args(argv))
+main = common.main_of(parse_args, run)
 
 
 if __name__ == "__main__":
