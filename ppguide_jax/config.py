@@ -90,7 +90,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.eval.ss_steps = 4
   c.eval.val_episodes = 50  # per grid cell and checkpoint, to choose the cell
   c.eval.test_episodes = 200  # fresh seeds, to report the chosen cell
-  c.eval.chunk = 1024  # rollout items (cell x episode) per compiled call, per checkpoint
+  c.eval.chunk = 1024  # at most this many rollout items (cell x episode) per compiled call and checkpoint, split evenly
 
   if preset == "hetero":
     c.train.num_epochs = 1600

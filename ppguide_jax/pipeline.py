@@ -350,16 +350,18 @@ def _mesh_sharding():
 
 
 def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: int, desc: str) -> np.ndarray:
-  """Runs items in fixed-size chunks (one compile), sharded over local devices; -> (C, n) bool.
+  """Runs items in equal chunks of at most ``chunk`` (one compile), sharded over local devices.
 
-  keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr: (n,). The last chunk is padded with
-  copies of the first item, whose results are dropped, so every chunk has the compiled shape.
+  keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr: (n,). Returns (C, n) bool.
+  The n items are split into ceil(n / chunk) equal chunks (rounded up to a multiple of the
+  device count), so 1200 items with chunk 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
+  a set smaller than ``chunk`` runs at its own size (one more compiled shape, cached by jit).
+  The last chunk is padded with copies of the first item, whose results are dropped.
   """
   sharding, ndev = _mesh_sharding()
   n = keys.shape[0]
-  # A set smaller than the chunk runs at its own size (one more compiled shape, cached by jit)
-  # rather than padded: padding 200 test episodes to 1024 items cost more than a compile on the GPU.
-  chunk = min(chunk, n)
+  n_chunks = -(-n // max(1, min(chunk, n)))
+  chunk = -(-n // n_chunks)
   chunk = max(ndev, -(-chunk // ndev) * ndev)
   n_pad = -(-n // chunk) * chunk
   pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x

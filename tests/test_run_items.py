@@ -1,0 +1,24 @@
+import numpy as np
+import pytest
+
+from ppguide_jax import pipeline
+
+
+@pytest.mark.parametrize("n,chunk,shapes", [(1200, 1024, [600, 600]), (200, 1024, [200]), (5, 2, [2, 2, 2]),
+                                            (64, 32, [32, 32])])
+def test_run_items_splits_evenly_and_keeps_item_order(n, chunk, shapes):
+  seen = []
+
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, mask):
+    seen.append(keys.shape[0])
+    # (C=2, chunk): a deterministic function of each item alone.
+    v = np.asarray(keys)[:, 0].astype(np.int64) + 1000 * np.asarray(z_idx)
+    return np.stack([v % 3 == 0, v % 5 == 0])
+
+  keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
+  z = (np.arange(n) % 4).astype(np.int32)
+  w = np.zeros(n, np.float32)
+  out = pipeline.run_items(fn, None, None, None, keys, z, w, w, chunk, "test")
+  assert seen == shapes
+  v = np.arange(n) + 1000 * z
+  np.testing.assert_array_equal(out, np.stack([v % 3 == 0, v % 5 == 0]))
