@@ -59,7 +59,8 @@ _STAGE_FIELDS = {
 
 
 def log(msg: str) -> None:
-  print(msg, flush=True)
+  from tqdm.auto import tqdm
+  tqdm.write(msg)  # a line of its own even while (or just after) a progress bar draws
 
 
 # --- configuration -> library objects -------------------------------------------------------------
@@ -194,7 +195,17 @@ def _run_stage(wd: Workdir, stage: str, fn: Callable[[str], dict], timings: dict
 
 
 def _short(summary: dict) -> str:
-  return ", ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (list, dict)))
+  """One line: scalars as k=v (floats to 4 significant digits), dicts one level deep, no lists."""
+  def fmt(v):
+    if isinstance(v, float):
+      return f"{v:.4g}"
+    if isinstance(v, dict):
+      inner = [f"{k}: {fmt(x)}" for k, x in v.items() if not isinstance(x, (list, dict))]
+      inner += [f"{k}: {'/'.join(fmt(y) for y in x)}" for k, x in v.items()
+                if isinstance(x, list) and len(x) <= 4]
+      return "{" + ", ".join(inner) + "}"
+    return str(v)
+  return ", ".join(f"{k}={fmt(v)}" for k, v in summary.items() if not isinstance(v, list))
 
 
 # --- stages ------------------------------------------------------------------------------------
@@ -463,6 +474,10 @@ def run(cfg: ml_collections.ConfigDict, workdir: str) -> dict:
   d["evaluation"] = _run_stage(wd, "evaluation", lambda out: stage_evaluation(
       cfg, env, policy, d["policy"], d["classifiers"], out), timings)
   d["report"] = _run_stage(wd, "report", lambda out: report.write_report(cfg, wd.root, d, timings, out), timings)
+  log("summary:")
+  for stage in STAGES:
+    rec = wd.record(stage) or {}
+    log(f"  {stage:<12} {timings[stage]:8.1f} s  {_short(rec.get('summary', {}))}")
   log(f"report: {os.path.join(d['report'], 'report.md')}")
   return {"timings": timings, "dirs": d}
 
