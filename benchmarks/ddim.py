@@ -47,6 +47,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     raise SystemExit(f"--parts: unknown {sorted(unknown)}; expected speed and/or success")
   if "success" in args.parts and not args.workdir:
     raise SystemExit("--parts=success needs --workdir=<a sweep's work directory>")
+  if "success" in args.parts:  # the sweep's setting, before JAX starts (ppguide_jax/runtime.py)
+    from ppguide_jax import runtime
+    runtime.request_deterministic_gpu()
   result = {}
   if "speed" in args.parts:
     result["speed"] = run_speed(args)

@@ -6,6 +6,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from ppguide_jax import pipeline
+from ppguide_jax import runtime
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py:smoke.",
                                           lock_config=True)
@@ -18,6 +19,8 @@ def main(argv):
   # orbax logs every checkpoint operation at INFO; progress bars and stage summaries say enough.
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
+  if _CONFIG.value.deterministic:
+    runtime.request_deterministic_gpu()  # before the first JAX computation
   pipeline.run(_CONFIG.value, _WORKDIR.value)
 
 

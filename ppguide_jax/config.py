@@ -25,6 +25,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.task = task
   c.preset = preset
   c.seed = 0
+  # Deterministic XLA:GPU kernels (ppguide_jax/runtime.py): same config and seed, same numbers on
+  # the GPU too. Set False to trade that for the speed of XLA's default GPU kernels.
+  c.deterministic = True
   # Overrides of the task's default_config() (e.g. episode_length).
   c.env = ml_collections.ConfigDict()
 
