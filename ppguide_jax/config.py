@@ -72,6 +72,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.mil.attention_dim = 128
   c.mil.num_steps = 2000
   c.mil.learning_rate = 1e-3
+  # Mask the first calls of every bag out of the MIL, relabelling and classifier training
+  # (0 = the paper's bags; see pipeline.load_bags for why 1 is worth trying).
+  c.mil.skip_calls = 0
   c.z_grid = (1.5, 1.75, 2.0, 2.25)
 
   # Guide classifiers, one per z threshold, trained in one vmapped call.
@@ -201,6 +204,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
                        ("mil.num_steps", c.mil.num_steps), ("classifier.num_steps", c.classifier.num_steps)):
     if int(value) < 1:
       fail(field, f"must be >= 1, got {value}")
+  if int(c.mil.skip_calls) < 0:
+    fail("mil.skip_calls", f"must be >= 0, got {c.mil.skip_calls}")
   if not 0.0 < c.demos.fraction <= 1.0:
     fail("demos.fraction", f"must be in (0, 1], got {c.demos.fraction}")
   if c.demos.noise_std < 0:

@@ -264,14 +264,25 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
           "num_bags": int(arrays["mask"].shape[0])}
 
 
-def load_bags(rollouts_dir: str) -> Bags:
+def load_bags(rollouts_dir: str, skip_calls: int = 0) -> Bags:
+  """The rollouts' bags; with ``skip_calls`` > 0 the first calls of each bag are masked out.
+
+  Why skip: on square the MIL put ~0.9 of every successful bag's attention on call 0, whose
+  observation history is the initial observation repeated T_o times, so every SR label marked an
+  initial state (results/square/h100_partial_2026-12-14). A bag keeps at least its last call.
+  """
   a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
-  return Bags(obs_chunks=a["obs_chunks"], act_chunks=a["act_chunks"], mask=a["mask"].astype(bool),
+  mask = a["mask"].astype(bool)
+  if skip_calls > 0:
+    length = mask.sum(axis=1, keepdims=True)
+    calls = np.arange(mask.shape[1])[None, :]
+    mask = mask & (calls >= np.minimum(skip_calls, length - 1))
+  return Bags(obs_chunks=a["obs_chunks"], act_chunks=a["act_chunks"], mask=mask,
               success=a["success"].astype(bool))
 
 
 def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
-  bags = load_bags(rollouts_dir)
+  bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   if bags.success.all() or not bags.success.any():
     log(f"[mil] warning: all {bags.num_bags} rollout bags have the same label "
         f"(success={bool(bags.success[0])}); the MIL has nothing to contrast")
@@ -287,7 +298,7 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
 
 
 def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:
-  bags = load_bags(rollouts_dir)
+  bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   attention = checkpoint.load_arrays(os.path.join(mil_dir, "attention.npz"))["attention"]
   z = jnp.asarray(cfg.z_grid, jnp.float32)
   labels = np.asarray(relabel(jnp.asarray(attention), jnp.asarray(bags.mask), jnp.asarray(bags.success), z))
@@ -297,7 +308,7 @@ def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:
 
 
 def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
-  bags = load_bags(rollouts_dir)
+  bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   labels = checkpoint.load_arrays(os.path.join(relabel_dir, "labels.npz"))["labels"]
   obs, act, _ = flatten_instances(bags)
   labels = labels.reshape(labels.shape[0], -1)

@@ -26,6 +26,7 @@ def test_square_presets_validate(preset):
 
 
 @pytest.mark.parametrize("field,value,match", [
+    ("mil.skip_calls", -1, "mil.skip_calls"),
     ("eval.methods", ("DP", "PPGuide-XL"), "eval.methods"),
     ("eval.methods", (), "eval.methods"),
     ("eval.w_fr_grid", (), "eval.w_fr_grid"),

@@ -22,3 +22,16 @@ def test_run_items_splits_evenly_and_keeps_item_order(n, chunk, shapes):
   assert seen == shapes
   v = np.arange(n) + 1000 * z
   np.testing.assert_array_equal(out, np.stack([v % 3 == 0, v % 5 == 0]))
+
+
+def test_load_bags_skip_calls_masks_first_calls_but_keeps_one(tmp_path):
+  from ppguide_jax import checkpoint
+  mask = np.array([[1, 1, 1, 0], [1, 0, 0, 0], [1, 1, 1, 1]], bool)
+  checkpoint.save_arrays(str(tmp_path / "bags.npz"), {
+      "obs_chunks": np.zeros((3, 4, 2, 1), np.float32), "act_chunks": np.zeros((3, 4, 16, 1), np.float32),
+      "mask": mask, "success": np.array([1, 0, 1], bool)})
+  np.testing.assert_array_equal(pipeline.load_bags(str(tmp_path)).mask, mask)
+  skipped = pipeline.load_bags(str(tmp_path), skip_calls=1).mask
+  np.testing.assert_array_equal(skipped, [[0, 1, 1, 0], [1, 0, 0, 0], [0, 1, 1, 1]])
+  skipped = pipeline.load_bags(str(tmp_path), skip_calls=3).mask
+  np.testing.assert_array_equal(skipped, [[0, 0, 1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
