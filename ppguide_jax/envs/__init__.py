@@ -12,7 +12,8 @@ from typing import Any, Callable, NamedTuple
 
 import ml_collections
 
-from ppguide_jax.envs import base, coffee, coffee_prep, mug_cleanup, square, stack, stack_three, transport
+from ppguide_jax.envs import (base, coffee, coffee_prep, kitchen, mug_cleanup, square, stack, stack_three,
+                              transport)
 from ppguide_jax.envs.base import GripperEnv
 from ppguide_jax.envs.experts import Expert, ExpertState, get_expert, list_experts
 
@@ -35,6 +36,8 @@ _REGISTRY: dict[str, _Entry] = {
     "coffee_prep_d1": _Entry(coffee_prep.CoffeePrep, coffee_prep.d1_config),
     "mug_cleanup": _Entry(mug_cleanup.MugCleanup, mug_cleanup.default_config),
     "mug_cleanup_d1": _Entry(mug_cleanup.MugCleanup, mug_cleanup.d1_config),
+    "kitchen": _Entry(kitchen.Kitchen, kitchen.default_config),
+    "kitchen_d1": _Entry(kitchen.Kitchen, kitchen.d1_config),
 }
 
 

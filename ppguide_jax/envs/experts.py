@@ -162,13 +162,15 @@ def _wrap_period(a: jax.Array, period: float) -> jax.Array:
 
 def _pick_place(f, state: ExpertState, offset: int, obj: str, place_pos: jax.Array,
                 place_yaw: jax.Array | None, carry_z: jax.Array, yaw_period: float,
-                grasp_dz: float = 0.0, place_tol: float = 0.003, lower_rate: float = 0.01):
+                grasp_dz: float = 0.0, place_tol: float = 0.003, lower_rate: float = 0.01,
+                placed_xy: float | jax.Array = 0.015):
   """The seven phases (from ``offset``) that move object ``obj`` until its centre is at ``place_pos``.
 
   approach above it, descend, close, lift to ``carry_z``, carry (the object's centre over the
   goal, its yaw aligned with ``place_yaw`` modulo ``yaw_period`` if given), lower until it stops,
   release and back off; then phase ``offset + 7`` if the object stayed at its goal, else back
-  to ``offset`` (it toppled or slid off). Losing the object also sends it back to ``offset``.
+  to ``offset`` (it toppled or slid off more than ``placed_xy``). Losing the object also sends it
+  back to ``offset``.
   Positions are steered by the object's error, not the gripper's, so a grasp that is off centre
   or has slipped still places correctly.
   """
@@ -214,7 +216,7 @@ def _pick_place(f, state: ExpertState, offset: int, obj: str, place_pos: jax.Arr
   n5 = jnp.where(lost, o, _stay_or((pos[2] - place_pos[2] < 0.004) | (t > 30), o + 5, o + 6))
   a6 = _pose_action(f, jnp.stack([eef[0], eef[1], jnp.where(t > 4, hover_z + 0.02, eef[2])]),
                     f["eef_yaw"], OPEN)
-  placed = (place_err < 0.015) & (jnp.abs(pos[2] - place_pos[2]) < 0.01)
+  placed = (place_err < placed_xy) & (jnp.abs(pos[2] - place_pos[2]) < 0.01)
   n6 = _stay_or(t > 8, o + 6, jnp.where(placed, o + 7, o))
   return [(a0, n0), (a1, n1), (a2, n2), (a3, n3), (a4, n4), (a5, n5), (a6, n6)]
 
@@ -392,6 +394,72 @@ def _mug_cleanup_step(state: ExpertState, env_state: State, key: jax.Array, nois
   return _transition(state, nxt), _add_noise(action, key, noise_std)
 
 
+# --- kitchen ---------------------------------------------------------------------------------------
+
+KITCHEN_HOVER = 0.09  # grip height of the closed-finger paddle travelling to the switch (m)
+SWITCH_PHASES = 4
+
+
+def _push_switch(f, state: ExpertState, o: int, turn_on: bool):
+  """Four phases from ``o``: above the knob's -x (on) or +x (off) side with the fingers shut,
+  down, push the knob to the end of its slide, back off and up; then ``o + 4``, or ``o`` again
+  if the switch did not stay on (off)."""
+  eef = f["eef_pos"]
+  knob = f["knob_pos"]
+  q = f["switch"]
+  t = state.phase_steps
+  side = -1.0 if turn_on else 1.0
+  yaw = f["eef_yaw"] - _wrap_period(f["eef_yaw"], jnp.pi / 2)  # nearest quarter turn
+  pre = knob + jnp.array([side * 0.035, 0.0, 0.0])
+  xy_err = jnp.linalg.norm(pre[:2] - eef[:2])
+  travel_z = jnp.where(xy_err > 0.01, jnp.maximum(KITCHEN_HOVER, eef[2]), KITCHEN_HOVER)
+  a0 = _pose_action(f, pre.at[2].set(travel_z), yaw, CLOSE)
+  n0 = _stay_or((xy_err < 0.005) & jnp.all(f["fingers"] < 0.01), o, o + 1)
+  a1 = _pose_action(f, pre, yaw, CLOSE)
+  n1 = jnp.where(xy_err > 0.01, o, _stay_or((jnp.abs(eef[2] - knob[2]) < 0.004) | (t > 25), o + 1, o + 2))
+  if turn_on:
+    remaining, done, ok = f["switch_travel"] - q, q > f["switch_travel"] - 0.004, f["stove_on"]
+  else:
+    remaining, done, ok = q, q < 0.004, f["stove_off"]
+  push = jnp.stack([eef[0] - side * (remaining + 0.01), knob[1], knob[2]])
+  a2 = _pose_action(f, push, yaw, CLOSE)
+  n2 = _stay_or(done | (t > 30), o + 2, o + 3)
+  back = jnp.stack([eef[0] + side * 0.03, eef[1], jnp.where(t > 3, KITCHEN_HOVER, eef[2])])
+  a3 = _pose_action(f, back, yaw, CLOSE)
+  n3 = _stay_or(t > 8, o + 3, jnp.where(ok, o + 4, o))
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3)]
+
+
+def _pot_to(f, state: ExpertState, o: int, pot_goal: jax.Array):
+  """Pick and place (seven phases from ``o``) of the pot by its handle, until the pot's centre is
+  at ``pot_goal``: the handle's goal is the pot's plus the handle's current offset."""
+  place = pot_goal + (f["handle_pos"] - f["pot_pos"])
+  # The pot's bottom clears the stove by 3 cm while carried.
+  carry_z = f["stove_rest"][2] + (f["handle_pos"][2] - f["pot_pos"][2]) + 0.03
+  return _pick_place(f, state, o, "handle", place, None, carry_z, jnp.pi, place_tol=0.005)
+
+
+def _kitchen_step(state: ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  f = env_state.info["features"]
+  branches = _push_switch(f, state, 0, turn_on=True)
+  o = SWITCH_PHASES
+  branches += _pot_to(f, state, o, f["stove_rest"])
+  o += PICK_PLACE_PHASES
+  bread_place = f["pot_floor_top"] + jnp.array([0.0, 0.0, 1.0]) * f["bread_half"]
+  # Carry height from the stove, not the pot's rim: a roll wedged in the pot lifts the pot with it,
+  # and a target that follows the rim would then climb to the ceiling. The roll may roll on the
+  # pot's floor after the release: anywhere on it counts as placed.
+  carry_z = f["stove_rest"][2] + f["pot_depth"] + f["bread_half"] + 0.03
+  branches += _pick_place(f, state, o, "bread", bread_place, None, carry_z, jnp.pi,
+                          placed_xy=f["pot_inner"])
+  o += PICK_PLACE_PHASES
+  branches += _pot_to(f, state, o, f["serving_rest"])
+  o += PICK_PLACE_PHASES
+  branches += _push_switch(f, state, o, turn_on=False) + [_idle(f, o + SWITCH_PHASES)]
+  action, nxt = _select(state.phase, branches)
+  return _transition(state, nxt), _add_noise(action, key, noise_std)
+
+
 _EXPERTS: dict[str, Expert] = {
     "square": Expert(init=_init, step=_square_step),
     "stack": Expert(init=_init, step=_stack_step),
@@ -400,6 +468,7 @@ _EXPERTS: dict[str, Expert] = {
     "coffee": Expert(init=_init, step=_coffee_step),
     "coffee_prep": Expert(init=_init, step=_coffee_prep_step),
     "mug_cleanup": Expert(init=_init, step=_mug_cleanup_step),
+    "kitchen": Expert(init=_init, step=_kitchen_step),
 }
 
 
