@@ -72,7 +72,7 @@ def test_fingerprints_sampler_is_not_training():
 
 
 @pytest.mark.parametrize("task", ["transport", "stack_d1", "stack_three_d1", "coffee_d2", "coffee_prep_d1",
-                                  "mug_cleanup_d1"])
+                                  "mug_cleanup_d1", "kitchen_d1"])
 def test_other_task_configs_validate(task):
   c = load_task_config(task, "full")
   assert c.task == task

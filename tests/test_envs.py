@@ -15,15 +15,15 @@ from ppguide_jax.data.demos import generate_demos
 
 # Control steps the noise-free experts get in this test: their longest episodes, with margin.
 TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 110, "coffee": 130,
-                "coffee_prep": 300, "mug_cleanup": 200}
+                "coffee_prep": 300, "mug_cleanup": 200, "kitchen": 330}
 # Tasks whose 32-episode expert rollout is too slow for the default suite (~40-60 s each, mostly
 # the compile): the wider-randomisation variants, stack_three (stack's code with a third cube)
 # and coffee_prep (coffee's and mug_cleanup's phases plus lifting the lid); and, to keep the default
 # suite well under 20 minutes on 2 cores, stack, transport and coffee (square, the pipeline's task,
-# and mug_cleanup, articulated and long, stay). Run them with `pytest -m slow`; their "trace" case
-# always runs.
+# and mug_cleanup, articulated and long, stay); kitchen and kitchen_d1 (the longest experts, ~270
+# steps: ~60 s each). Run them with `pytest -m slow`; their "trace" case always runs.
 SLOW = {"stack", "stack_d1", "stack_three", "stack_three_d1", "transport", "coffee", "coffee_d2", "coffee_prep",
-        "coffee_prep_d1", "mug_cleanup_d1"}
+        "coffee_prep_d1", "mug_cleanup_d1", "kitchen", "kitchen_d1"}
 NUM_EPISODES = 32
 
 
@@ -109,3 +109,36 @@ def test_square_weld_grasp_engages_and_releases():
   assert np.all(np.asarray(success) == 1.0)
   assert active.any(axis=1).all(), "the weld never switched on"
   assert not active[:, -1].any(), "the weld is still on after the release"
+
+
+@pytest.mark.slow
+def test_kitchen_success_needs_the_cooking_latch():
+  """The served end state (bread in the pot on the mat, stove off) counts only once the bread has
+  been in the pot on the lit stove; ``info['cooked']`` latches that."""
+  env = envs.make_env("kitchen")
+  c = env.config
+  model = env.mj_model
+  adr = {j: int(model.jnt_qposadr[model.joint(j).id]) for j in ("pot_free", "bread_free", "switch_slide")}
+  step = jax.jit(env.step)
+  hold = jnp.array([0.0, 0.0, 0.0, 0.0, -1.0])
+
+  def place(state, pot_xy, pot_z, switch):
+    qpos = state.pipeline_state.qpos
+    pot = jnp.array([pot_xy[0], pot_xy[1], pot_z])
+    bread = pot + jnp.array([0.0, 0.0, c.pot_floor + c.bread_size[0]])
+    qpos = qpos.at[adr["pot_free"]:adr["pot_free"] + 7].set(jnp.concatenate([pot, jnp.array([1.0, 0, 0, 0])]))
+    qpos = qpos.at[adr["bread_free"]:adr["bread_free"] + 7].set(
+        jnp.concatenate([bread, jnp.array([1.0, 0, 0, 0])]))
+    qpos = qpos.at[adr["switch_slide"]].set(switch)
+    return state.replace(pipeline_state=state.pipeline_state.replace(qpos=qpos, qvel=jnp.zeros_like(
+        state.pipeline_state.qvel)))
+
+  state = jax.jit(env.reset)(jax.random.key(0))
+  assert not bool(state.info["cooked"]) and float(state.metrics["success"]) == 0.0
+  served = (c.serving_pos, c.pot_floor, 0.0)
+  skipped = step(place(state, *served), hold)
+  assert not bool(skipped.info["cooked"]) and float(skipped.metrics["success"]) == 0.0
+  cooking = step(place(state, c.stove_pos, 2 * c.stove_half[1] + c.pot_floor, c.switch_travel), hold)
+  assert bool(cooking.info["cooked"]) and float(cooking.metrics["success"]) == 0.0
+  done = step(place(cooking, *served), hold)
+  assert bool(done.info["cooked"]) and float(done.metrics["success"]) == 1.0
