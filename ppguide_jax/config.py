@@ -36,6 +36,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.demos.num_episodes = 200
   c.demos.noise_std = 0.1
   c.demos.fraction = 0.1
+  # Episodes per compiled expert rollout (0 = all at once). The CPU presets use 50: jaxlib 0.10's
+  # batched CPU Cholesky (MJX's Newton solver) was seen to deadlock at 100+ parallel episodes.
+  c.demos.batch_size = 0
 
   # Base diffusion policy (Diffusion Policy's low-dim CNN defaults).
   c.policy = ml_collections.ConfigDict()
@@ -103,6 +106,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 1300, 1400, 1500, 1600)
     c.eval.epochs = (1300, 1400, 1500, 1600)
   elif preset in ("smoke", "ci"):
+    c.demos.batch_size = 50
     c.policy.down_dims = (32, 64, 128) if preset == "smoke" else (16, 32)
     c.policy.diffusion_step_embed_dim = 32 if preset == "smoke" else 16
     c.policy.num_train_steps = 20 if preset == "smoke" else 10
@@ -204,6 +208,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
                        ("mil.num_steps", c.mil.num_steps), ("classifier.num_steps", c.classifier.num_steps)):
     if int(value) < 1:
       fail(field, f"must be >= 1, got {value}")
+  if int(c.demos.batch_size) < 0:
+    fail("demos.batch_size", f"must be >= 0 (0 = all episodes at once), got {c.demos.batch_size}")
   if int(c.mil.skip_calls) < 0:
     fail("mil.skip_calls", f"must be >= 0, got {c.mil.skip_calls}")
   if not 0.0 < c.demos.fraction <= 1.0:

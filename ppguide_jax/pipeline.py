@@ -214,7 +214,8 @@ def stage_demos(cfg, env, out: str) -> dict:
   expert = envs.get_expert(cfg.task)
   key = jax.random.fold_in(jax.random.key(cfg.seed), 0)
   key_gen, key_subset = jax.random.split(key)
-  demos = demos_lib.generate_demos(env, expert, key_gen, cfg.demos.num_episodes, cfg.demos.noise_std)
+  demos = demos_lib.generate_demos(env, expert, key_gen, cfg.demos.num_episodes, cfg.demos.noise_std,
+                                   batch_size=cfg.demos.batch_size)
   ok = demos_lib.keep_successful(demos)
   if ok.obs.shape[0] == 0:
     raise RuntimeError(f"the {cfg.task} expert succeeded in 0 of {cfg.demos.num_episodes} demos at "

@@ -27,6 +27,7 @@ def test_square_presets_validate(preset):
 
 @pytest.mark.parametrize("field,value,match", [
     ("mil.skip_calls", -1, "mil.skip_calls"),
+    ("demos.batch_size", -5, "demos.batch_size"),
     ("eval.methods", ("DP", "PPGuide-XL"), "eval.methods"),
     ("eval.methods", (), "eval.methods"),
     ("eval.w_fr_grid", (), "eval.w_fr_grid"),

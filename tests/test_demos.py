@@ -70,6 +70,14 @@ def test_shapes_and_lengths(demos):
   np.testing.assert_allclose(np.asarray(demos.obs[:, 1, 0]), x0 + 0.1, atol=1e-6)
 
 
+@pytest.mark.parametrize("batch_size", [3, 4, 10])
+def test_batched_generation_equals_one_call(demos, batch_size):
+  noisy_one = demos_lib.generate_demos(ENV, FORWARD, jax.random.key(0), 10, 0.3)
+  noisy = demos_lib.generate_demos(ENV, FORWARD, jax.random.key(0), 10, 0.3, batch_size=batch_size)
+  for a, b in zip(jax.tree_util.tree_leaves(noisy_one), jax.tree_util.tree_leaves(noisy)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_failures_have_full_length_and_are_filtered(demos):
   failed = demos_lib.generate_demos(ENV, BACKWARD, jax.random.key(1), 4, 0.0)
   assert not bool(failed.success.any())

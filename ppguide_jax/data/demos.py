@@ -71,7 +71,8 @@ def _make_generate(env: Env, expert: Expert, horizon: int):
 
 
 def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
-                   noise_std: float | jax.Array, horizon: Optional[int] = None) -> Demos:
+                   noise_std: float | jax.Array, horizon: Optional[int] = None,
+                   batch_size: int = 0) -> Demos:
   """Rolls out the scripted expert from ``num_episodes`` random initial states.
 
   Args:
@@ -81,13 +82,25 @@ def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
     num_episodes: N.
     noise_std: std of the Gaussian action noise, in action units.
     horizon: H, control steps per episode; defaults to ``env.episode_length``.
+    batch_size: at most this many episodes per compiled call, in equal batches (0 = all in
+      one). On CPU, jaxlib 0.10's batched LAPACK Cholesky (MJX's Newton solver) was seen to
+      deadlock at 100+ parallel kitchen episodes; smaller batches avoid it.
 
   Returns:
     Demos with obs (N, H, obs_dim), actions (N, H, act_dim), length (N,), success (N,).
   """
   horizon = int(env.episode_length if horizon is None else horizon)
   keys = jax.random.split(key, num_episodes)
-  demos = _make_generate(env, expert, horizon)(keys, jnp.asarray(noise_std, jnp.float32))
+  fn = _make_generate(env, expert, horizon)
+  noise = jnp.asarray(noise_std, jnp.float32)
+  if batch_size <= 0 or batch_size >= num_episodes:
+    demos = fn(keys, noise)
+  else:
+    n_batches = -(-num_episodes // batch_size)
+    size = -(-num_episodes // n_batches)
+    padded = jnp.concatenate([keys, jnp.repeat(keys[:1], n_batches * size - num_episodes, axis=0)])
+    parts = [fn(padded[i * size:(i + 1) * size], noise) for i in range(n_batches)]
+    demos = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:num_episodes], *parts)
   assert demos.obs.shape == (num_episodes, horizon, env.observation_size), demos.obs.shape
   return demos
 
