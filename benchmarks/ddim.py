@@ -108,6 +108,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
 
   import numpy as np
 
+  from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
   from ppguide_jax import report as report_lib
   from ppguide_jax.config import config_from_dict
@@ -153,7 +154,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   ref = next(iter(success))
   sweep_dp = os.path.join(wd.done_dir("evaluation"), "DP.npz")
   if base_sampler == ("ddpm", None) and wd.record("evaluation") is not None and os.path.exists(sweep_dp):
-    same = bool(np.array_equal(np.load(sweep_dp)["test"][:, :n].astype(bool), success[ref][:, :n]))
+    same = bool(np.array_equal(checkpoint.load_arrays(sweep_dp)["test"][:, :n].astype(bool), success[ref][:, :n]))
     result["ddpm_equals_sweep_dp"] = same
     print(f"{ref} rows equal the sweep's DP test results: {same}")
   rows = []

@@ -39,7 +39,7 @@ from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import get_method
 from ppguide_jax.mil.relabel import class_counts, relabel
 from ppguide_jax.mil.train import MILConfig, mil_predict, train_mil
-from ppguide_jax.rollout import make_episode, rollout
+from ppguide_jax.rollout import even_batches, make_episode, rollout
 
 STAGES = ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report")
 # The config fields each stage reads (besides the stages it depends on). "section.-a,b" is the
@@ -383,10 +383,7 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   """
   sharding, ndev = _mesh_sharding()
   n = keys.shape[0]
-  n_chunks = -(-n // max(1, min(chunk, n)))
-  chunk = -(-n // n_chunks)
-  chunk = max(ndev, -(-chunk // ndev) * ndev)
-  n_pad = -(-n // chunk) * chunk
+  chunk, n_pad = even_batches(n, chunk, ndev)
   pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x
   keys, z_idx, w_sr, w_fr = map(pad, (keys, z_idx, w_sr, w_fr))
   from tqdm.auto import tqdm

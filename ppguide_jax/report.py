@@ -86,7 +86,15 @@ def mil_diagnostics(attention: np.ndarray, mask: np.ndarray, success: np.ndarray
   return out
 
 
-def _plots(cfg, results, dirs, out) -> list[str]:
+def _load_mil_outputs(dirs) -> tuple[np.ndarray, dict, np.ndarray]:
+  """(attention (B, L), the rollouts' bag arrays, labels (Z, B, L)) of a pipeline run."""
+  att = checkpoint.load_arrays(os.path.join(dirs["mil"], "attention.npz"))["attention"]
+  bags = checkpoint.load_arrays(os.path.join(dirs["rollouts"], "bags.npz"))
+  labels = checkpoint.load_arrays(os.path.join(dirs["relabel"], "labels.npz"))["labels"]
+  return att, bags, labels
+
+
+def _plots(cfg, results, mil_outputs, out) -> list[str]:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -123,9 +131,7 @@ def _plots(cfg, results, dirs, out) -> list[str]:
                      "z-score threshold", "success rate (validation, mean over weights)", "success vs z threshold",
                      "success_vs_z.png")
   # MIL attention along a few successful and failed trajectories, SR / FR instances marked.
-  att = checkpoint.load_arrays(os.path.join(dirs["mil"], "attention.npz"))["attention"]
-  bags = checkpoint.load_arrays(os.path.join(dirs["rollouts"], "bags.npz"))
-  labels = checkpoint.load_arrays(os.path.join(dirs["relabel"], "labels.npz"))["labels"]
+  att, bags, labels = mil_outputs
   zi = int(np.argmin(np.abs(z_grid - 2.0)))
   fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), sharey=True)
   for ax, want, title in ((axes[0], True, "successful"), (axes[1], False, "failed")):
@@ -157,7 +163,8 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
-  plots = _plots(cfg, results, dirs, out)
+  mil_outputs = _load_mil_outputs(dirs)
+  plots = _plots(cfg, results, mil_outputs, out)
   stage_summaries = {}
   for stage, d in dirs.items():
     path = os.path.join(d, "stage.json")
@@ -183,9 +190,7 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
       continue
     summary = json.dumps(stage_summaries.get(stage, {}), default=str)
     lines.append(f"| {stage} | {timings.get(stage, float('nan')):.1f} | {summary} |")
-  att = checkpoint.load_arrays(os.path.join(dirs["mil"], "attention.npz"))["attention"]
-  bags = checkpoint.load_arrays(os.path.join(dirs["rollouts"], "bags.npz"))
-  labels = checkpoint.load_arrays(os.path.join(dirs["relabel"], "labels.npz"))["labels"]
+  att, bags, labels = mil_outputs
   diag = mil_diagnostics(att, bags["mask"], bags["success"], labels, cfg.z_grid)
   lines += ["", "## Where the MIL looks", "",
             "Mean attention on the first policy call (initial observation repeated T_o times) against the "

@@ -19,6 +19,7 @@ from flax import struct
 
 from ppguide_jax import checkpoint
 from ppguide_jax.envs.experts import Expert
+from ppguide_jax.rollout import even_batches
 
 
 @struct.dataclass
@@ -93,13 +94,12 @@ def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
   keys = jax.random.split(key, num_episodes)
   fn = _make_generate(env, expert, horizon)
   noise = jnp.asarray(noise_std, jnp.float32)
-  if batch_size <= 0 or batch_size >= num_episodes:
+  size, n_pad = even_batches(num_episodes, batch_size)
+  if size == num_episodes:
     demos = fn(keys, noise)
   else:
-    n_batches = -(-num_episodes // batch_size)
-    size = -(-num_episodes // n_batches)
-    padded = jnp.concatenate([keys, jnp.repeat(keys[:1], n_batches * size - num_episodes, axis=0)])
-    parts = [fn(padded[i * size:(i + 1) * size], noise) for i in range(n_batches)]
+    padded = jnp.concatenate([keys, jnp.repeat(keys[:1], n_pad - num_episodes, axis=0)])
+    parts = [fn(padded[s:s + size], noise) for s in range(0, n_pad, size)]
     demos = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:num_episodes], *parts)
   assert demos.obs.shape == (num_episodes, horizon, env.observation_size), demos.obs.shape
   return demos
