@@ -4,10 +4,7 @@
 # (.whl) into workdir_site/ once; every benchmark runs under its own time limit and writes its
 # JSON and log to $OUT.   bash benchmarks/device_figures.sh
 set -u
-if [ ! -d workdir_site/flax ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target workdir_site .whl/*.whl
-fi
-export PYTHONPATH=$PWD/workdir_site:$PWD PYTHONUNBUFFERED=1
+source benchmarks/device_site.sh
 export JAX_COMPILATION_CACHE_DIR=$PWD/workdir_site/.jax_cache
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 mkdir -p "$OUT"

@@ -7,10 +7,7 @@
 set -u
 limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}
-if [ ! -d workdir_site/flax ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target workdir_site .whl/*.whl
-fi
-export PYTHONPATH=$PWD/workdir_site:$PWD
+source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 mkdir -p "$wd"
