@@ -30,6 +30,16 @@ def int_list(text: str) -> tuple[int, ...]:
   return tuple(int(t) for t in text.split(",") if t.strip())
 
 
+def bool_flag(text: str) -> bool:
+  """'true'/'1'/'yes' -> True, 'false'/'0'/'no' -> False; anything else is an error."""
+  t = text.strip().lower()
+  if t in ("true", "1", "yes"):
+    return True
+  if t in ("false", "0", "no"):
+    return False
+  raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def str_list(text: str) -> tuple[str, ...]:
   """'a,b' -> ('a', 'b')."""
   return tuple(t.strip() for t in text.split(",") if t.strip())

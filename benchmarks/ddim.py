@@ -2,6 +2,8 @@
 
     python -m benchmarks.ddim --out=$OUT/ddim.json                                  # speed
     python -m benchmarks.ddim --parts=success --workdir=workdir/square_full --out=$OUT/ddim_success.json
+    python -m benchmarks.ddim --parts=success --workdir=workdir/square_full --ddim_steps= [--deterministic=false]
+                                                 # DDPM only: a rerun of the sweep's DP test episodes
 
 speed: the reference ConditionalUnet1D with random (untrained) weights, unguided, at each batch
 of --batches; the samplers are timed side by side (interleaved) in one process.
@@ -36,6 +38,9 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--workdir", default=None, help="success: a sweep's work directory with a trained policy series")
   p.add_argument("--episodes", type=int, default=0, help="success: test episodes per checkpoint (0 = the "
                  "sweep's eval.test_episodes)")
+  p.add_argument("--deterministic", type=common.bool_flag, default=True,
+                 help="success: deterministic XLA:GPU kernels, as the sweep's default config.deterministic; "
+                 "false measures XLA's default kernels (speed, and whether the episodes change)")
   common.add_network_flags(p)
   common.add_timing_flags(p, "ddim", max_group_s=120.0)
   return p.parse_args(argv)
@@ -47,7 +52,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     raise SystemExit(f"--parts: unknown {sorted(unknown)}; expected speed and/or success")
   if "success" in args.parts and not args.workdir:
     raise SystemExit("--parts=success needs --workdir=<a sweep's work directory>")
-  if "success" in args.parts:  # the sweep's setting, before JAX starts (ppguide_jax/runtime.py)
+  if "success" in args.parts and args.deterministic:  # before JAX starts (ppguide_jax/runtime.py)
     from ppguide_jax import runtime
     runtime.request_deterministic_gpu()
   result = {}
@@ -130,6 +135,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   env = pipeline.make_task_env(cfg)
   variants = [("ddpm", None)] + [("ddim", s) for s in args.ddim_steps]
   result = {"figure": "ddim_success", "env": env_info, "flags": vars(args), "task": cfg.task, "epochs": epochs,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "episodes": n, "sweep_sampler": list(base_sampler), "rows": {}}
   success = {}
   for sampler, steps in variants:
