@@ -1,21 +1,32 @@
 #!/usr/bin/env bash
-# One device call for the issue-6 figures not yet measured on the GPU: conv_impl (1c) and the
-# policy in the loop at 256 and 4096 parallel episodes (3b, 5). Installs the carried wheels
-# (.whl) into workdir_site/ once; every benchmark runs under its own time limit and writes its
-# JSON and log to $OUT.   bash benchmarks/device_figures.sh
+# One device call for the issue-6 figures that need no trained policy: reproducibility and the
+# cost of deterministic kernels (benchmarks/repro.py: three processes), the policy in the loop at
+# 4096 and 256 parallel episodes (3b, 5) and conv_impl (1c), in that order of priority, each under
+# its own time limit (the sum stays under 570 s). Everything lands in one archive,
+# $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables).
+#   bash benchmarks/device_figures.sh
 set -u
 source benchmarks/device_site.sh
-export JAX_COMPILATION_CACHE_DIR=$PWD/workdir_site/.jax_cache
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-mkdir -p "$OUT"
-bench() {  # name limit_s args...
+d=workdir/figures
+mkdir -p "$d" "$OUT"
+bench() {  # name limit_s module args...
   local name=$1 limit=$2; shift 2
-  echo "== $name: python3 -m benchmarks.$* (limit ${limit} s)"
-  timeout "$limit" python3 -m benchmarks."$@" --out="$OUT/$name.json" 2>&1 | grep -v -i "warp" | tee "$OUT/$name.log" \
-    | grep -v -E '^flags:'
+  echo "== $name: python3 -m benchmarks.$* (limit ${limit} s)" | tee -a "$d/figures.md"
+  timeout "$limit" python3 -m benchmarks."$@" --out="$d/$name.json" 2>&1 | grep -v -i "warp" >"$d/$name.log"
+  echo "rc=${PIPESTATUS[0]}" >>"$d/$name.log"
+  grep -v -E '^flags:' "$d/$name.log" | tail -n 30 | tee -a "$d/figures.md"
 }
-bench sampler_conv 150 sampler --parts=conv --repeats=3
-bench rollout_policy_256 170 rollout --parts=policy --policy_batches=256 --repeats=3 --max_group_s=60
-# 4096 episodes with 100-step episodes (13 policy calls): env steps/s does not
-# depend on the horizon (fixed-length scan), and a 400-step batch would take ~90 s a call.
-bench rollout_policy_4096 260 rollout --parts=policy --policy_batches=4096 --horizon=100 --repeats=3 --max_group_s=100
+bench repro_det_1 80 repro --deterministic=true
+bench repro_det_2 80 repro --deterministic=true
+bench repro_default_1 80 repro --deterministic=false
+python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
+# 4096 episodes with 100-step episodes (13 policy calls): env steps/s does not depend on the
+# horizon (fixed-length scan); PPGuide only, to stay inside the limit.
+bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
+  --policy_variants=ppguide --repeats=2 --max_group_s=60
+bench rollout_policy_256 100 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
+bench sampler_conv 80 sampler --parts=conv --repeats=3
+cp "$d/figures.md" "$OUT/"
+tar czf "$OUT/figures.tgz" -C workdir figures
+ls -la "$OUT"
