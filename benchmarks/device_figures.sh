@@ -3,7 +3,8 @@
 # cost of deterministic kernels (benchmarks/repro.py: three processes), the policy in the loop at
 # 4096 and 256 parallel episodes (3b, 5) and conv_impl (1c), in that order of priority, each under
 # its own time limit (the sum stays under 570 s). Everything lands in one archive,
-# $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables).
+# $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables), both rewritten
+# after every benchmark.
 #   bash benchmarks/device_figures.sh
 set -u
 source benchmarks/device_site.sh
@@ -16,17 +17,21 @@ bench() {  # name limit_s module args...
   timeout "$limit" python3 -m benchmarks."$@" --out="$d/$name.json" 2>&1 | grep -v -i "warp" >"$d/$name.log"
   echo "rc=${PIPESTATUS[0]}" >>"$d/$name.log"
   grep -v -E '^flags:' "$d/$name.log" | tail -n 30 | tee -a "$d/figures.md"
+  save
+}
+save() {  # after every benchmark, so a call cut by its limit still brings back what finished
+  cp "$d/figures.md" "$OUT/"
+  tar czf "$OUT/figures.tgz" -C workdir figures
 }
 bench repro_det_1 80 repro --deterministic=true
 bench repro_det_2 80 repro --deterministic=true
 bench repro_default_1 80 repro --deterministic=false
 python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
+save
 # 4096 episodes with 100-step episodes (13 policy calls): env steps/s does not depend on the
 # horizon (fixed-length scan); PPGuide only, to stay inside the limit.
 bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
   --policy_variants=ppguide --repeats=2 --max_group_s=60
 bench rollout_policy_256 100 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
 bench sampler_conv 80 sampler --parts=conv --repeats=3
-cp "$d/figures.md" "$OUT/"
-tar czf "$OUT/figures.tgz" -C workdir figures
 ls -la "$OUT"
