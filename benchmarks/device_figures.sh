@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One device call for the issue-6 figures that need no trained policy: reproducibility and the
-# cost of deterministic kernels (benchmarks/repro.py: three processes), the policy in the loop at
-# 4096 and 256 parallel episodes (3b, 5) and conv_impl (1c), in that order of priority, each under
-# its own time limit (the sum stays under 570 s). Everything lands in one archive,
+# cost of deterministic kernels (benchmarks/repro.py, one process per kernel choice), the policy
+# in the loop at 256 parallel episodes (3b, 5) and conv_impl (1c), in that order of priority,
+# each under its own time limit (the sum stays under 510 s). Everything lands in one archive,
 # $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables), both rewritten
 # after every benchmark.
 #   bash benchmarks/device_figures.sh
@@ -23,15 +23,17 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
   cp "$d/figures.md" "$OUT/"
   tar czf "$OUT/figures.tgz" -C workdir figures
 }
-bench repro_det_1 80 repro --deterministic=true
-bench repro_det_2 80 repro --deterministic=true
-bench repro_default_1 80 repro --deterministic=false
+# Measured in session 3 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
+# digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
+# the default kernels (first call > 70 s: compile with autotuning) next to one more
+# deterministic process, the policy at 256 episodes (two compiles), conv_impl.
+bench repro_default_1 140 repro --deterministic=false
+bench repro_det_3 80 repro --deterministic=true
 python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
 save
-# 4096 episodes with 100-step episodes (13 policy calls): env steps/s does not depend on the
-# horizon (fixed-length scan); PPGuide only, to stay inside the limit.
-bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
-  --policy_variants=ppguide --repeats=2 --max_group_s=60
-bench rollout_policy_256 100 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
-bench sampler_conv 80 sampler --parts=conv --repeats=3
+bench rollout_policy_256 180 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
+bench sampler_conv 100 sampler --parts=conv --repeats=3
+# With time to spare (not run by default: 150 s): PPGuide at 4096 episodes, 100-step episodes.
+#   bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
+#     --policy_variants=ppguide --repeats=2 --max_group_s=60
 ls -la "$OUT"
