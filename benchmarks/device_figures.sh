@@ -25,8 +25,8 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
 }
 # Measured in session 3 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
 # digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
-# the default kernels (first call > 70 s: compile with autotuning) next to one more
-# deterministic process, the policy at 256 episodes (two compiles), conv_impl.
+# the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
+# deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
 bench repro_default_1 140 repro --deterministic=false
 bench repro_det_3 80 repro --deterministic=true
 python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"

@@ -120,8 +120,8 @@ def compare(paths) -> str:
   for name, r in runs:
     det = bool(r["flags"]["deterministic"])
     ds = [c["digest"] for c in r["calls"]]
-    by_kind[det].append((ds, r.get("median_s_after_first")))
     med = r.get("median_s_after_first")
+    by_kind[det].append((ds, med))
     rows.append(f"| {name} | {'deterministic' if det else 'XLA default'} | {r['env']['device_kind']} | {len(ds)} | "
                 f"{len(set(ds))} | {ds[0][:16]} | {'-' if med is None else f'{med:.2f}'} |")
   lines = rows + [""]
