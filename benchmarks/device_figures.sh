@@ -5,7 +5,7 @@
 # each under its own time limit (the sum stays under 510 s). Everything lands in one archive,
 # $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables), both rewritten
 # after every benchmark.
-#   bash benchmarks/device_figures.sh
+#   bash benchmarks/device_figures.sh [parts...]   parts: repro policy256 conv (default: all three)
 set -u
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
@@ -27,12 +27,15 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
 # digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
 # deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
-bench repro_default_1 140 repro --deterministic=false
-bench repro_det_3 80 repro --deterministic=true
-python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
-save
-bench rollout_policy_256 180 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
-bench sampler_conv 100 sampler --parts=conv --repeats=3
+parts=" ${*:-repro policy256 conv} "
+if [[ $parts == *" repro "* ]]; then
+  bench repro_default_1 140 repro --deterministic=false
+  bench repro_det_3 80 repro --deterministic=true
+  python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
+  save
+fi
+[[ $parts == *" policy256 "* ]] && bench rollout_policy_256 180 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
+[[ $parts == *" conv "* ]] && bench sampler_conv 100 sampler --parts=conv --repeats=3
 # With time to spare (not run by default: 150 s): PPGuide at 4096 episodes, 100-step episodes.
 #   bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
 #     --policy_variants=ppguide --repeats=2 --max_group_s=60
