@@ -75,6 +75,12 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.mil.attention_dim = 128
   c.mil.num_steps = 2000
   c.mil.learning_rate = 1e-3
+  c.mil.weight_decay = 1e-4  # coupled L2, as the reference's torch Adam(weight_decay=1e-4)
+  # Share of the bags held out of MIL training (a seeded random split) to measure how well its
+  # success prediction generalises: train accuracy 1.0 next to a held-out one near the majority
+  # share means the MIL memorised its bags and its attention is not to be trusted. Held-out bags
+  # still get attention and labels. 0 trains on every bag and measures nothing.
+  c.mil.val_fraction = 0.2
   # Mask the first calls of every bag out of the MIL, relabelling and classifier training
   # (0 = the paper's bags; see pipeline.load_bags for why 1 is worth trying).
   c.mil.skip_calls = 0
@@ -210,6 +216,10 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
       fail(field, f"must be >= 1, got {value}")
   if int(c.demos.batch_size) < 0:
     fail("demos.batch_size", f"must be >= 0 (0 = all episodes at once), got {c.demos.batch_size}")
+  if not 0.0 <= c.mil.val_fraction < 1.0:
+    fail("mil.val_fraction", f"must be in [0, 1), got {c.mil.val_fraction}")
+  if not c.mil.weight_decay >= 0:
+    fail("mil.weight_decay", f"must be >= 0, got {c.mil.weight_decay}")
   if int(c.mil.skip_calls) < 0:
     fail("mil.skip_calls", f"must be >= 0, got {c.mil.skip_calls}")
   if not 0.0 < c.demos.fraction <= 1.0:

@@ -38,7 +38,7 @@ from ppguide_jax.guidance.classifier import GuideTrainConfig, train_guide_classi
 from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import get_method
 from ppguide_jax.mil.relabel import class_counts, relabel
-from ppguide_jax.mil.train import MILConfig, mil_predict, train_mil
+from ppguide_jax.mil.train import MILConfig, bag_loss, mil_predict, train_mil
 from ppguide_jax.rollout import even_batches, make_episode, rollout
 
 STAGES = ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report")
@@ -282,6 +282,17 @@ def load_bags(rollouts_dir: str, skip_calls: int = 0) -> Bags:
               success=a["success"].astype(bool))
 
 
+def mil_split(num_bags: int, val_fraction: float, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+  """A seeded split of bag indices into (train, held-out), each sorted.
+
+  ``round(val_fraction * num_bags)`` bags are held out, but never all of them (at least one bag
+  trains) and none when ``val_fraction`` is 0.
+  """
+  n_val = min(int(round(val_fraction * num_bags)), num_bags - 1) if val_fraction > 0 else 0
+  perm = np.asarray(jax.random.permutation(key, num_bags))
+  return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
 def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   if bags.success.all() or not bags.success.any():
@@ -289,13 +300,28 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
         f"(success={bool(bags.success[0])}); the MIL has nothing to contrast")
   mc = mil_config(cfg)
   key = jax.random.fold_in(jax.random.key(cfg.seed), 3)
-  params, losses = train_mil(key, bags, mc, learning_rate=cfg.mil.learning_rate)
+  key_train, key_split = jax.random.split(key)
+  train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split)
+  train_bags = jax.tree.map(lambda a: a[train_idx], bags)
+  params, losses = train_mil(key_train, train_bags, mc, learning_rate=cfg.mil.learning_rate,
+                             weight_decay=cfg.mil.weight_decay)
   logits, attention = mil_predict(params, bags, mc)
-  acc = float(np.mean((np.asarray(logits) > 0) == np.asarray(bags.success)))
+  logits, success = np.asarray(logits), np.asarray(bags.success, bool)
+  correct = (logits > 0) == success
+  summary = {"final_loss": float(losses[-1]), "train_bag_accuracy": float(correct[train_idx].mean()),
+             "num_val_bags": int(val_idx.size)}
+  if val_idx.size:
+    val_loss = float(bag_loss(jnp.asarray(logits[val_idx]), jnp.asarray(success[val_idx]), jnp.asarray(bags.mask[val_idx])))
+    majority = float(max(success[val_idx].mean(), 1.0 - success[val_idx].mean()))
+    summary.update(val_bag_accuracy=float(correct[val_idx].mean()), val_loss=val_loss,
+                   val_majority_accuracy=majority)
+    if summary["val_bag_accuracy"] <= majority + 0.05 and summary["train_bag_accuracy"] >= 0.95:
+      log(f"[mil] warning: train bag accuracy {summary['train_bag_accuracy']:.2f} but held-out "
+          f"{summary['val_bag_accuracy']:.2f} (majority class {majority:.2f}): the MIL memorised its bags")
   checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
   checkpoint.save_arrays(os.path.join(out, "attention.npz"),
-                         {"attention": attention, "logits": logits, "loss": losses})
-  return {"final_loss": float(losses[-1]), "train_bag_accuracy": acc}
+                         {"attention": attention, "logits": logits, "loss": losses, "val_index": val_idx})
+  return summary
 
 
 def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:

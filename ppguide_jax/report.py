@@ -192,7 +192,16 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     lines.append(f"| {stage} | {timings.get(stage, float('nan')):.1f} | {summary} |")
   att, bags, labels = mil_outputs
   diag = mil_diagnostics(att, bags["mask"], bags["success"], labels, cfg.z_grid)
-  lines += ["", "## Where the MIL looks", "",
+  mil_summary = stage_summaries.get("mil", {})
+  if "val_bag_accuracy" in mil_summary:
+    generalisation = (f"MIL bag accuracy: train {mil_summary['train_bag_accuracy']:.3f}, held-out "
+                      f"{mil_summary['val_bag_accuracy']:.3f} over {mil_summary['num_val_bags']} bags "
+                      f"(majority class {mil_summary['val_majority_accuracy']:.3f}, held-out BCE "
+                      f"{mil_summary['val_loss']:.3f}); a held-out accuracy near the majority share means "
+                      "the MIL memorised its training bags.")
+  else:
+    generalisation = "MIL bag accuracy: no bags held out (`mil.val_fraction` = 0)."
+  lines += ["", "## Where the MIL looks", "", generalisation, "",
             "Mean attention on the first policy call (initial observation repeated T_o times) against the "
             "uniform share 1/length: "
             + "; ".join(f"{k} bags {diag[f'attention_call0_{k}']:.3f} (uniform {diag[f'uniform_share_{k}']:.3f})"

@@ -27,6 +27,9 @@ def test_square_presets_validate(preset):
 
 @pytest.mark.parametrize("field,value,match", [
     ("mil.skip_calls", -1, "mil.skip_calls"),
+    ("mil.val_fraction", 1.0, "mil.val_fraction"),
+    ("mil.val_fraction", -0.1, "mil.val_fraction"),
+    ("mil.weight_decay", -1e-4, "mil.weight_decay"),
     ("demos.batch_size", -5, "demos.batch_size"),
     ("eval.methods", ("DP", "PPGuide-XL"), "eval.methods"),
     ("eval.methods", (), "eval.methods"),

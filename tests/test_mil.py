@@ -136,3 +136,54 @@ def test_bad_inputs_raise():
                         obs_chunks=bags.obs_chunks.at[0, -1].set(jnp.nan))
   params, losses = train_mil(key, padded, cfg)
   assert losses.shape == (2,) and np.isfinite(np.asarray(losses)).all()
+
+
+def test_mil_split_is_seeded_disjoint_and_complete():
+  from ppguide_jax.pipeline import mil_split
+  key = jax.random.key(3)
+  train, val = mil_split(50, 0.2, key)
+  assert val.size == 10 and train.size == 40
+  np.testing.assert_array_equal(np.sort(np.concatenate([train, val])), np.arange(50))
+  again = mil_split(50, 0.2, key)
+  np.testing.assert_array_equal(again[0], train)
+  np.testing.assert_array_equal(again[1], val)
+  other = mil_split(50, 0.2, jax.random.key(4))
+  assert not np.array_equal(other[1], val)
+  # No hold-out at 0; never every bag held out.
+  assert mil_split(50, 0.0, key)[1].size == 0
+  tr, va = mil_split(2, 0.9, key)
+  assert tr.size == 1 and va.size == 1
+
+
+@pytest.mark.parametrize("signal", [False, True])
+def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
+  """Random labels: the MIL memorises its training bags but the held-out accuracy stays low;
+  labels carried by one instance's feature: the held-out accuracy is high too."""
+  from ppguide_jax import checkpoint
+  from ppguide_jax.config import base_config
+  from ppguide_jax.pipeline import stage_mil
+  rng = np.random.default_rng(0)
+  n, l = 160, 6
+  obs = rng.normal(size=(n, l, 2, 4)).astype(np.float32)
+  act = rng.normal(size=(n, l, 16, 2)).astype(np.float32)
+  success = rng.random(n) < 0.5
+  if signal:
+    obs[:, 2, :, 0] = np.where(success, 3.0, -3.0)[:, None]
+  mask = np.ones((n, l), bool)
+  rollouts = tmp_path / "rollouts"
+  rollouts.mkdir()
+  checkpoint.save_arrays(str(rollouts / "bags.npz"),
+                         {"obs_chunks": obs, "act_chunks": act, "mask": mask, "success": success})
+  cfg = base_config("square", "ci")
+  cfg.mil.num_steps, cfg.mil.val_fraction = 400, 0.25
+  out = tmp_path / "mil"
+  out.mkdir()
+  summary = stage_mil(cfg, str(rollouts), str(out))
+  assert summary["num_val_bags"] == 40
+  assert summary["train_bag_accuracy"] >= 0.95
+  if signal:
+    assert summary["val_bag_accuracy"] >= 0.85
+  else:
+    assert summary["val_bag_accuracy"] <= 0.7
+  saved = checkpoint.load_arrays(str(out / "attention.npz"))
+  assert saved["attention"].shape == (n, l) and saved["val_index"].shape == (40,)

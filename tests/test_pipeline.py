@@ -51,6 +51,7 @@ def test_pipeline_writes_report(uninterrupted):
   assert len(rows) == 1 + 2 * 5  # header + 2 eval checkpoints x 5 methods
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report"):
     assert f"[{stage}] done" in out
+  assert "MIL bag accuracy: train" in text and "held-out" in text
 
 
 def test_rerun_skips_everything(uninterrupted):
