@@ -7,6 +7,10 @@
 # after every benchmark.
 #   bash benchmarks/device_figures.sh [parts...]   parts: repro policy256 conv (default: all three)
 set -u
+parts=" ${*:-repro policy256 conv} "
+for part in $parts; do
+  case $part in repro|policy256|conv) ;; *) echo "unknown part '$part' (expected repro, policy256, conv)" >&2; exit 2;; esac
+done
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 d=workdir/figures
@@ -27,7 +31,6 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
 # digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
 # deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
-parts=" ${*:-repro policy256 conv} "
 if [[ $parts == *" repro "* ]]; then
   bench repro_default_1 140 repro --deterministic=false
   bench repro_det_3 80 repro --deterministic=true
