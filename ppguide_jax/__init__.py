@@ -6,7 +6,7 @@ Public API (pure functions and linen modules; see DESIGN.md):
   sample, make_guide_mask                                   -- diffusion/sampler.py
   DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer -- diffusion/policy.py
   TrainConfig, train_policy                                 -- diffusion/train.py
-  GatedAttentionMIL, train_mil, mil_attention, relabel      -- mil/
+  GatedAttentionMIL, train_mil, fit_mil, mil_attention, relabel -- mil/
   GuideClassifier, train_guide_classifiers, make_guidance   -- guidance/
   METHODS, get_method                                       -- methods.py
   make_env, list_envs, get_expert                           -- envs/
@@ -24,16 +24,16 @@ from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import METHODS, get_method
 from ppguide_jax.mil.model import GatedAttentionMIL
 from ppguide_jax.mil.relabel import FR, IR, SR, class_counts, relabel
-from ppguide_jax.mil.train import MILConfig, mil_attention, train_mil
+from ppguide_jax.mil.train import MILConfig, MILHistory, fit_mil, mil_attention, train_mil
 from ppguide_jax.rollout import RolloutResult, rollout
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Bags", "ConditionalUnet1D", "DiffusionPolicy", "FR", "GatedAttentionMIL", "GuideClassifier",
-    "GuideTrainConfig", "IR", "METHODS", "MILConfig", "Normalizer", "NoiseSchedule", "PolicyConfig",
+    "GuideTrainConfig", "IR", "METHODS", "MILConfig", "MILHistory", "Normalizer", "NoiseSchedule", "PolicyConfig",
     "PolicyParams", "RolloutResult", "SR", "TrainConfig", "class_counts", "ddim_step", "ddpm_step",
-    "fit_normalizer", "get_expert", "get_method", "list_envs", "make_env", "make_guidance",
+    "fit_mil", "fit_normalizer", "get_expert", "get_method", "list_envs", "make_env", "make_guidance",
     "make_guide_mask", "make_schedule", "mil_attention", "relabel", "rollout", "sample",
     "train_guide_classifiers", "train_mil", "train_policy",
 ]

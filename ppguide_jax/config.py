@@ -81,6 +81,10 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   # share means the MIL memorised its bags and its attention is not to be trusted. Held-out bags
   # still get attention and labels. 0 trains on every bag and measures nothing.
   c.mil.val_fraction = 0.2
+  # Which parameters label the instances: "last" (after num_steps updates, the paper's fixed
+  # schedule) or "best_val" (those of the step with the lowest held-out BCE: early stopping,
+  # needs val_fraction > 0). The stage summary gives the held-out curve's minimum either way.
+  c.mil.select = "last"
   # Mask the first calls of every bag out of the MIL, relabelling and classifier training
   # (0 = the paper's bags; see pipeline.load_bags for why 1 is worth trying).
   c.mil.skip_calls = 0
@@ -218,6 +222,10 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     fail("demos.batch_size", f"must be >= 0 (0 = all episodes at once), got {c.demos.batch_size}")
   if not 0.0 <= c.mil.val_fraction < 1.0:
     fail("mil.val_fraction", f"must be in [0, 1), got {c.mil.val_fraction}")
+  if c.mil.select not in ("last", "best_val"):
+    fail("mil.select", f"must be 'last' or 'best_val', got {c.mil.select!r}")
+  if c.mil.select == "best_val" and not c.mil.val_fraction > 0:
+    fail("mil.select", "'best_val' needs held-out bags: mil.val_fraction > 0")
   if not c.mil.weight_decay >= 0:
     fail("mil.weight_decay", f"must be >= 0, got {c.mil.weight_decay}")
   if int(c.mil.skip_calls) < 0:

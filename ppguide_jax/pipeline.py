@@ -38,7 +38,7 @@ from ppguide_jax.guidance.classifier import GuideTrainConfig, train_guide_classi
 from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import get_method
 from ppguide_jax.mil.relabel import class_counts, relabel
-from ppguide_jax.mil.train import MILConfig, bag_loss, mil_predict, train_mil
+from ppguide_jax.mil.train import MILConfig, bag_loss, fit_mil, mil_predict
 from ppguide_jax.rollout import even_batches, make_episode, rollout
 
 STAGES = ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report")
@@ -302,25 +302,34 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
   key = jax.random.fold_in(jax.random.key(cfg.seed), 3)
   key_train, key_split = jax.random.split(key)
   train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split)
+  select = str(cfg.mil.select)
   train_bags = jax.tree.map(lambda a: a[train_idx], bags)
-  params, losses = train_mil(key_train, train_bags, mc, learning_rate=cfg.mil.learning_rate,
-                             weight_decay=cfg.mil.weight_decay)
+  val_bags = jax.tree.map(lambda a: a[val_idx], bags) if val_idx.size else None
+  params, history = fit_mil(key_train, train_bags, mc, val_bags=val_bags, select=select,
+                            learning_rate=cfg.mil.learning_rate, weight_decay=cfg.mil.weight_decay)
+  losses, val_curve = np.asarray(history.train_loss), np.asarray(history.val_loss)
   logits, attention = mil_predict(params, bags, mc)
   logits, success = np.asarray(logits), np.asarray(bags.success, bool)
   correct = (logits > 0) == success
   summary = {"final_loss": float(losses[-1]), "train_bag_accuracy": float(correct[train_idx].mean()),
-             "num_val_bags": int(val_idx.size)}
+             "num_val_bags": int(val_idx.size), "select": select,
+             "selected_step": int(history.selected_step)}
   if val_idx.size:
     val_loss = float(bag_loss(jnp.asarray(logits[val_idx]), jnp.asarray(success[val_idx]), jnp.asarray(bags.mask[val_idx])))
     majority = float(max(success[val_idx].mean(), 1.0 - success[val_idx].mean()))
+    best = int(history.best_step)
+    # The held-out BCE curve's minimum: far below the selected parameters' loss (with select
+    # "last") means the MIL trained past the point where it generalised best.
     summary.update(val_bag_accuracy=float(correct[val_idx].mean()), val_loss=val_loss,
-                   val_majority_accuracy=majority)
+                   val_majority_accuracy=majority, val_loss_min=float(val_curve[best]),
+                   val_loss_min_step=best + 1)
     if summary["val_bag_accuracy"] <= majority + 0.05 and summary["train_bag_accuracy"] >= 0.95:
       log(f"[mil] warning: train bag accuracy {summary['train_bag_accuracy']:.2f} but held-out "
           f"{summary['val_bag_accuracy']:.2f} (majority class {majority:.2f}): the MIL memorised its bags")
   checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
   checkpoint.save_arrays(os.path.join(out, "attention.npz"),
-                         {"attention": attention, "logits": logits, "loss": losses, "val_index": val_idx})
+                         {"attention": attention, "logits": logits, "loss": losses, "val_loss": val_curve,
+                          "val_index": val_idx})
   return summary
 
 

@@ -199,6 +199,10 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
                       f"(majority class {mil_summary['val_majority_accuracy']:.3f}, held-out BCE "
                       f"{mil_summary['val_loss']:.3f}); a held-out accuracy near the majority share means "
                       "the MIL memorised its training bags.")
+    if "val_loss_min" in mil_summary:
+      generalisation += (f" The held-out BCE was lowest ({mil_summary['val_loss_min']:.3f}) after "
+                         f"{mil_summary['val_loss_min_step']} updates; the labels come from the parameters "
+                         f"after {mil_summary['selected_step']} (`mil.select` = {mil_summary['select']}).")
   else:
     generalisation = "MIL bag accuracy: no bags held out (`mil.val_fraction` = 0)."
   lines += ["", "## Where the MIL looks", "", generalisation, "",

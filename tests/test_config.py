@@ -30,6 +30,7 @@ def test_square_presets_validate(preset):
     ("mil.val_fraction", 1.0, "mil.val_fraction"),
     ("mil.val_fraction", -0.1, "mil.val_fraction"),
     ("mil.weight_decay", -1e-4, "mil.weight_decay"),
+    ("mil.select", "best", "mil.select"),
     ("demos.batch_size", -5, "demos.batch_size"),
     ("eval.methods", ("DP", "PPGuide-XL"), "eval.methods"),
     ("eval.methods", (), "eval.methods"),
@@ -48,6 +49,15 @@ def test_bad_config_fields_are_named(field, value, match):
   section, _, name = field.rpartition(".")
   (c[section] if section else c)[name] = value
   with pytest.raises(ValueError, match=match.replace(".", r"\.")):
+    validate_config(c)
+
+
+def test_best_val_needs_held_out_bags():
+  c = base_config("square", "full")
+  c.mil.select = "best_val"
+  validate_config(c)
+  c.mil.val_fraction = 0.0
+  with pytest.raises(ValueError, match=r"mil\.select.*val_fraction"):
     validate_config(c)
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from ppguide_jax.data.bags import Bags
 from ppguide_jax.mil.model import GatedAttentionMIL, masked_softmax
-from ppguide_jax.mil.train import MILConfig, mil_attention, mil_predict, train_mil
+from ppguide_jax.mil.train import MILConfig, bag_loss, fit_mil, mil_attention, mil_predict, train_mil
 
 T_O, OBS_DIM, T_P, ACT_DIM = 2, 3, 4, 2
 
@@ -138,6 +138,58 @@ def test_bad_inputs_raise():
   assert losses.shape == (2,) and np.isfinite(np.asarray(losses)).all()
 
 
+def _random_label_bags(key, n):
+  """Bags whose labels no feature predicts: held-out loss can only get worse with training."""
+  bags, _ = _planted_bags(key, n=n, l=6)
+  flip = np.asarray(jax.random.bernoulli(jax.random.fold_in(key, 1), 0.5, (n,)))
+  return bags.replace(success=jnp.asarray(flip))
+
+
+def test_fit_mil_tracks_held_out_loss_and_selects_its_best_step():
+  train = _random_label_bags(jax.random.key(20), 64)
+  val = _random_label_bags(jax.random.key(21), 32)
+  cfg = MILConfig(encoder_dims=(32,), attention_dim=16, steps=200)
+  key = jax.random.key(22)
+  last, hist = fit_mil(key, train, cfg, val_bags=val, learning_rate=3e-3)
+  base_params, base_losses = train_mil(key, train, cfg, learning_rate=3e-3)
+  # Held-out bags are never trained on: the last parameters and the training curve are those
+  # of training without them.
+  np.testing.assert_array_equal(np.asarray(hist.train_loss), np.asarray(base_losses))
+  for a, b in zip(jax.tree.leaves(last), jax.tree.leaves(base_params)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  val_curve = np.asarray(hist.val_loss)
+  assert val_curve.shape == (200,) and np.isfinite(val_curve).all()
+  assert int(hist.selected_step) == 200
+  # Random labels: the MIL memorises (training loss falls) while the held-out loss rises.
+  assert np.asarray(hist.train_loss)[-1] < 0.3
+  assert val_curve[-1] > val_curve.min() + 0.2
+  def val_loss_of(params):
+    logits, _ = mil_predict(params, val, cfg)
+    return float(bag_loss(logits, val.success, val.mask))
+  np.testing.assert_allclose(val_loss_of(last), val_curve[-1], rtol=1e-4)
+  best, hist_b = fit_mil(key, train, cfg, val_bags=val, select="best_val", learning_rate=3e-3)
+  np.testing.assert_array_equal(np.asarray(hist_b.val_loss), val_curve)
+  assert int(hist_b.best_step) == int(np.argmin(val_curve))
+  assert int(hist_b.selected_step) == int(hist_b.best_step) + 1 < 200
+  np.testing.assert_allclose(val_loss_of(best), val_curve.min(), rtol=1e-4)
+
+
+def test_fit_mil_bad_select_and_val_bags_raise():
+  bags, _ = _planted_bags(jax.random.key(10), n=4, l=6)
+  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, steps=2)
+  key = jax.random.key(0)
+  with pytest.raises(ValueError, match="select"):
+    fit_mil(key, bags, cfg, val_bags=bags, select="best")
+  with pytest.raises(ValueError, match="best_val.*val_bags"):
+    fit_mil(key, bags, cfg, select="best_val")
+  with pytest.raises(ValueError, match="val_bags.obs_chunks.*NaN"):
+    fit_mil(key, bags, cfg, val_bags=bags.replace(obs_chunks=bags.obs_chunks.at[0, 0, 0, 0].set(jnp.nan)))
+  with pytest.raises(ValueError, match="val_bags instances"):
+    fit_mil(key, bags, cfg, val_bags=bags.replace(obs_chunks=bags.obs_chunks[:, :, :1], ))
+  _, hist = fit_mil(key, bags, cfg)
+  assert np.isnan(np.asarray(hist.val_loss)).all() and int(hist.selected_step) == 2
+
+
 def test_mil_split_is_seeded_disjoint_and_complete():
   from ppguide_jax.pipeline import mil_split
   key = jax.random.key(3)
@@ -180,6 +232,8 @@ def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
   out.mkdir()
   summary = stage_mil(cfg, str(rollouts), str(out))
   assert summary["num_val_bags"] == 40
+  assert summary["select"] == "last" and summary["selected_step"] == 400
+  assert 1 <= summary["val_loss_min_step"] <= 400 and summary["val_loss_min"] <= summary["val_loss"] + 1e-5
   assert summary["train_bag_accuracy"] >= 0.95
   if signal:
     assert summary["val_bag_accuracy"] >= 0.85
@@ -187,3 +241,5 @@ def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
     assert summary["val_bag_accuracy"] <= 0.7
   saved = checkpoint.load_arrays(str(out / "attention.npz"))
   assert saved["attention"].shape == (n, l) and saved["val_index"].shape == (40,)
+  assert saved["val_loss"].shape == (400,)
+  np.testing.assert_allclose(saved["val_loss"][-1], summary["val_loss"], rtol=1e-4)

@@ -52,6 +52,7 @@ def test_pipeline_writes_report(uninterrupted):
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report"):
     assert f"[{stage}] done" in out
   assert "MIL bag accuracy: train" in text and "held-out" in text
+  assert "The held-out BCE was lowest" in text and "`mil.select` = last" in text
 
 
 def test_rerun_skips_everything(uninterrupted):

@@ -102,9 +102,30 @@ def bag_loss(logits: jax.Array, success: jax.Array, mask: jax.Array) -> jax.Arra
   return jnp.sum(weight * bce) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def _train_mil(key: jax.Array, bags: Bags, learning_rate: jax.Array, weight_decay: jax.Array,
-               cfg: MILConfig) -> tuple[Any, jax.Array]:
+@struct.dataclass
+class MILHistory:
+  """Loss curves of one MIL training run.
+
+  Attributes:
+    train_loss: (steps,) training-batch BCE at each step, before that step's update.
+    val_loss: (steps,) held-out BCE of the parameters after each step's update (NaN without
+      held-out bags).
+    best_step: () int32, index into ``val_loss`` of its minimum (0 without held-out bags); the
+      parameters after ``best_step + 1`` updates.
+    selected_step: () int32, number of updates behind the returned parameters.
+  """
+  train_loss: jax.Array
+  val_loss: jax.Array
+  best_step: jax.Array
+  selected_step: jax.Array
+
+
+SELECT_MODES = ("last", "best_val")
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "select"))
+def _train_mil(key: jax.Array, bags: Bags, val_bags: Optional[Bags], learning_rate: jax.Array,
+               weight_decay: jax.Array, cfg: MILConfig, select: str) -> tuple[Any, MILHistory]:
   model = cfg.model()
   key, key_init = jax.random.split(key)
   params = model.init(key_init, bags.obs_chunks[:1], bags.act_chunks[:1], bags.mask[:1])
@@ -119,7 +140,8 @@ def _train_mil(key: jax.Array, bags: Bags, learning_rate: jax.Array, weight_deca
     logits, _ = model.apply(params, batch.obs_chunks, batch.act_chunks, batch.mask)
     return bag_loss(logits, batch.success, batch.mask)
 
-  def step(state: MILTrainState, _):
+  def step(carry, _):
+    state, best = carry
     key, key_batch = jax.random.split(state.key)
     if cfg.batch_size is None or cfg.batch_size >= num_bags:
       batch = bags
@@ -129,10 +151,85 @@ def _train_mil(key: jax.Array, bags: Bags, learning_rate: jax.Array, weight_deca
     loss, grads = jax.value_and_grad(loss_fn)(state.params, batch)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    return MILTrainState(params=params, opt_state=opt_state, key=key, step=state.step + 1), loss
+    state = MILTrainState(params=params, opt_state=opt_state, key=key, step=state.step + 1)
+    if val_bags is None:
+      val_loss = jnp.full((), jnp.nan, loss.dtype)
+    else:
+      val_loss = loss_fn(params, val_bags)
+      if select == "best_val":
+        better = val_loss < best[0]
+        best = (jnp.where(better, val_loss, best[0]), jnp.where(better, state.step, best[1]),
+                jax.tree.map(lambda new, old: jnp.where(better, new, old), params, best[2]))
+    return (state, best), (loss, val_loss)
 
-  state, losses = jax.lax.scan(step, state, None, length=cfg.steps)
-  return state.params, losses
+  # The best-so-far carry holds parameters only when they are selected by held-out loss.
+  best = (jnp.full((), jnp.inf, jnp.float32), jnp.zeros((), jnp.int32),
+          params if select == "best_val" and val_bags is not None else None)
+  (state, best), (losses, val_losses) = jax.lax.scan(step, (state, best), None, length=cfg.steps)
+  best_step = jnp.where(jnp.all(jnp.isnan(val_losses)), 0, jnp.nanargmin(val_losses)).astype(jnp.int32)
+  if best[2] is None:
+    params, selected = state.params, state.step
+  else:
+    params, selected = best[2], best[1]
+  return params, MILHistory(train_loss=losses, val_loss=val_losses, best_step=best_step,
+                            selected_step=selected)
+
+
+def _check_training_bags(name: str, bags: Bags) -> Bags:
+  check_bags(bags)
+  if bags.num_bags < 1:
+    raise ValueError(f"{name} holds no bag (num_bags == 0)")
+  if _is_concrete(bags.obs_chunks) and _is_concrete(bags.mask):
+    _check_finite_valid(f"{name}.obs_chunks", bags.obs_chunks, bags.mask)
+  if _is_concrete(bags.act_chunks) and _is_concrete(bags.mask):
+    _check_finite_valid(f"{name}.act_chunks", bags.act_chunks, bags.mask)
+  return bags.replace(mask=jnp.asarray(bags.mask, bool), success=jnp.asarray(bags.success, bool))
+
+
+def fit_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
+            val_bags: Optional[Bags] = None, select: str = "last",
+            learning_rate: float | jax.Array = 5e-4,
+            weight_decay: float | jax.Array = 1e-4) -> tuple[Any, MILHistory]:
+  """Trains a GatedAttentionMIL on ``bags``, tracking the BCE of held-out ``val_bags``.
+
+  Args:
+    key: PRNG key (parameter init and minibatch draws).
+    bags: training Bags with obs_chunks (N, L, T_o, obs_dim), act_chunks (N, L, T_p, act_dim),
+      mask (N, L), success (N,).
+    cfg: static MILConfig (sizes, steps, batch size).
+    val_bags: optional held-out Bags (M, L, ...), same instance shapes; never trained on.
+    select: "last" returns the parameters after ``cfg.steps`` updates (the paper's fixed
+      schedule); "best_val" those of the step with the lowest held-out BCE (early stopping;
+      needs ``val_bags``).
+    learning_rate: Adam step size (Ilse et al. use 5e-4); may be traced.
+    weight_decay: L2 coefficient added to the gradient (reference 1e-4); may be traced.
+
+  Returns:
+    params: parameters of ``cfg.model()``.
+    history: MILHistory (training and held-out loss curves, best and selected step).
+
+  Raises:
+    ValueError: inconsistent bag shapes, NaN/inf in valid instances, a non-positive
+      step count or learning rate, a negative weight decay, an unknown ``select`` or
+      "best_val" without held-out bags.
+  """
+  cfg.validate()
+  if select not in SELECT_MODES:
+    raise ValueError(f"select must be one of {SELECT_MODES}, got {select!r}")
+  if select == "best_val" and val_bags is None:
+    raise ValueError('select="best_val" needs held-out val_bags')
+  bags = _check_training_bags("bags", bags)
+  if val_bags is not None:
+    val_bags = _check_training_bags("val_bags", val_bags)
+    if val_bags.obs_chunks.shape[1:] != bags.obs_chunks.shape[1:] or \
+        val_bags.act_chunks.shape[1:] != bags.act_chunks.shape[1:]:
+      raise ValueError(f"val_bags instances {val_bags.obs_chunks.shape[1:]}, {val_bags.act_chunks.shape[1:]} "
+                       f"differ from the training bags' {bags.obs_chunks.shape[1:]}, {bags.act_chunks.shape[1:]}")
+  _check_positive("learning_rate", learning_rate)
+  if _is_concrete(weight_decay) and not np.asarray(weight_decay) >= 0:
+    raise ValueError(f"weight_decay must be >= 0, got {weight_decay!r}")
+  return _train_mil(key, bags, val_bags, jnp.asarray(learning_rate, jnp.float32),
+                    jnp.asarray(weight_decay, jnp.float32), cfg=cfg, select=select)
 
 
 def train_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
@@ -156,20 +253,8 @@ def train_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
     ValueError: inconsistent bag shapes, NaN/inf in valid instances, a non-positive
       step count or learning rate, or a negative weight decay.
   """
-  cfg.validate()
-  check_bags(bags)
-  if bags.num_bags < 1:
-    raise ValueError("bags holds no bag (num_bags == 0)")
-  if _is_concrete(bags.obs_chunks) and _is_concrete(bags.mask):
-    _check_finite_valid("obs_chunks", bags.obs_chunks, bags.mask)
-  if _is_concrete(bags.act_chunks) and _is_concrete(bags.mask):
-    _check_finite_valid("act_chunks", bags.act_chunks, bags.mask)
-  _check_positive("learning_rate", learning_rate)
-  if _is_concrete(weight_decay) and not np.asarray(weight_decay) >= 0:
-    raise ValueError(f"weight_decay must be >= 0, got {weight_decay!r}")
-  bags = bags.replace(mask=jnp.asarray(bags.mask, bool), success=jnp.asarray(bags.success, bool))
-  return _train_mil(key, bags, jnp.asarray(learning_rate, jnp.float32),
-                    jnp.asarray(weight_decay, jnp.float32), cfg=cfg)
+  params, history = fit_mil(key, bags, cfg, learning_rate=learning_rate, weight_decay=weight_decay)
+  return params, history.train_loss
 
 
 def mil_attention(params: Any, bags: Bags, cfg: MILConfig = MILConfig()) -> jax.Array:
