@@ -249,13 +249,47 @@ def _stack_three_step(state: ExpertState, env_state: State, key: jax.Array, nois
   return _transition(state, nxt), _add_noise(action, key, noise_std)
 
 
+TRANSPORT_TRANSIT = 0.05  # grip height above the barrier's top when crossing it (m)
+
+
+def _rise(f, o: int, z: jax.Array):
+  """One phase at ``o``: straight up (gripper open) to height ``z``, then ``o + 1``."""
+  eef = f["eef_pos"]
+  a = _pose_action(f, jnp.stack([eef[0], eef[1], z]), f["eef_yaw"], OPEN)
+  return (a, _stay_or(eef[2] > z - 0.01, o, o + 1))
+
+
 def _transport_step(state: ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  # Phases: 0-6 lid, 7 rise, 8-14 trash, 15 rise, 16-22 rod, 23 idle. A failed grasp or placement
+  # retries that object's pick and place, not the rise before it.
   f = env_state.info["features"]
-  place = f["bin_floor"] + jnp.array([0.0, 0.0, 1.0]) * f["rod_half"]
-  carry_z = f["barrier_top"] + f["rod_half"] + 0.04
+  up = jnp.array([0.0, 0.0, 1.0])
+  transit_z = f["barrier_top"] + TRANSPORT_TRANSIT
+  # Lid: by its handle (as the kitchen's pot), to its put-down spot on the table, turned square
+  # (yaw 0 modulo a half turn) on the way; the plate's bottom clears the container's walls by 3 cm.
+  handle_dz = f["handle_pos"][2] - f["lid_pos"][2]
+  lid_place = f["lid_goal"] + (f["handle_pos"] - f["lid_pos"])
+  lid_carry = f["container_top"] + f["lid_goal"][2] + handle_dz + 0.03
+  branches = _pick_place(f, state, 0, "handle", lid_place, jnp.zeros(()), lid_carry, jnp.pi,
+                         grasp_dz=0.002, place_tol=0.005, placed_xy=0.03)
+  o = PICK_PLACE_PHASES
+  # Trash: over the barrier, out of the target bin into the trash bin (anywhere inside counts).
+  branches.append(_rise(f, o, transit_z))
+  o += 1
+  trash_place = f["trash_floor"] + up * f["trash_half"]
+  trash_carry = f["bin_top"] + 2 * f["trash_half"] + 0.03
+  branches += _pick_place(f, state, o, "trash", trash_place, None, trash_carry, jnp.pi / 2,
+                          place_tol=0.005, placed_xy=f["trash_bin_inner"] - f["trash_half"])
+  o += PICK_PLACE_PHASES
+  # Rod: back over the barrier, out of the container, over the barrier into the target bin.
+  branches.append(_rise(f, o, transit_z))
+  o += 1
+  rod_place = f["bin_floor"] + up * f["rod_half"]
+  rod_carry = f["barrier_top"] + f["rod_half"] + 0.04
   # The bin's long axis is world x; the rod is symmetric under half a turn.
-  branches = _pick_place(f, state, 0, "rod", place, jnp.zeros(()), carry_z, jnp.pi)
-  action, nxt = _select(state.phase, branches + [_idle(f, PICK_PLACE_PHASES)])
+  branches += _pick_place(f, state, o, "rod", rod_place, jnp.zeros(()), rod_carry, jnp.pi)
+  o += PICK_PLACE_PHASES
+  action, nxt = _select(state.phase, branches + [_idle(f, o)])
   return _transition(state, nxt), _add_noise(action, key, noise_std)
 
 
