@@ -1,9 +1,8 @@
 """kitchen_d1: the MJX re-creation of the paper's task of that name (see README's task table).
 
 get_config("full") (default), "hetero", "smoke" or "ci"; see ppguide_jax/config.py. Untuned:
-only square's presets have been run end to end. Unlike the other task configs, smoke and ci keep
-a 400-step horizon: square's 200 / 100 are shorter than this expert's ~250-380 steps, so every
-demonstration would fail. Smoke also generates 64 demonstrations instead of 100 (15% of them
+only square's presets have been run end to end. Smoke and ci use a 400-step horizon (the task's
+default is 500; the expert needs ~250-380 steps). Smoke also generates 64 demonstrations instead of 100 (15% of them
 train, ~10 as in square's smoke): on 2 CPU cores with jaxlib 0.10.2 a vmapped kitchen rollout of
 100 or more episodes deadlocks in the batched LAPACK Cholesky of MJX's Newton solver (64 runs).
 """

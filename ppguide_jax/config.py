@@ -17,6 +17,12 @@ from ppguide_jax.methods import METHODS
 PRESETS = ("full", "hetero", "smoke", "ci")
 
 
+# Episode horizons of the CPU presets: square's are cut to what its expert (at most 76 steps) and
+# a weak policy need; every other task keeps its default horizon, which its longer expert needs
+# (transport ~270 steps, kitchen ~265, coffee_prep ~225: a 200-step cut would leave no demos).
+_CPU_HORIZONS = {"square": {"smoke": 200, "ci": 100}}
+
+
 def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   """Returns a fresh config for ``task`` at ``preset`` (see the module docstring)."""
   if preset not in PRESETS:
@@ -125,8 +131,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     c.mil.encoder_dims, c.mil.attention_dim = (64,), 32
     c.classifier.hidden_dims = (64, 64)
     c.classifier.batch_size = 256
+    if task in _CPU_HORIZONS:
+      c.env.episode_length = _CPU_HORIZONS[task][preset]
     if preset == "smoke":
-      c.env.episode_length = 200
       c.eval.chunk = 32  # divides every item count below: one compiled shape, no padded work
       c.demos.num_episodes = 100
       # Measured on 2 CPU cores: batch 64 x 11 steps/epoch reaches 19-25% success by epoch 100-200
@@ -145,7 +152,6 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.eval.val_episodes = 16
       c.eval.test_episodes = 32
     else:
-      c.env.episode_length = 100  # the square expert needs at most 76 steps
       c.demos.num_episodes = 8
       c.demos.fraction = 0.5
       c.train.num_epochs = 6
