@@ -145,6 +145,19 @@ def pairs(geoms1: Sequence[str], geoms2: Sequence[str], friction: float = 0.5) -
   return "".join(f'<pair geom1="{a}" geom2="{b}" condim="3"{fr}/>' for a in geoms1 for b in geoms2)
 
 
+def walls_xml(names: Sequence[str], inner: Sequence[float], thickness: float, half_height: float,
+              z: float, centre: Sequence[float] = (0, 0), attrs: str = "") -> str:
+  """Four box walls of ``thickness`` around an interior of half sizes ``inner`` (x, y) centred at
+  ``centre``, their centres at height ``z``; ``names`` in the order +x, -x, +y, -y. The x walls
+  span the corners; ``attrs`` are extra geom attributes (rgba, density, ...)."""
+  (cx, cy), (ix, iy) = centre, inner
+  w = thickness / 2
+  walls = [(names[0], cx + ix + w, cy, w, iy + 2 * w), (names[1], cx - ix - w, cy, w, iy + 2 * w),
+           (names[2], cx, cy + iy + w, ix, w), (names[3], cx, cy - iy - w, ix, w)]
+  return "".join(f'<geom name="{n}" type="box" size="{sx} {sy} {half_height}" pos="{x} {y} {z}" {attrs}/>'
+                 for n, x, y, sx, sy in walls)
+
+
 def scene_xml(name: str, c: ml_collections.ConfigDict, objects: str, contacts: str,
               equality: str = "") -> str:
   """A full MJCF scene: table plane, robot, the task's ``objects`` and explicit ``contacts``."""

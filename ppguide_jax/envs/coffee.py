@@ -95,10 +95,7 @@ class Coffee(base.GripperEnv):
     a, t, hinge, plate = self._geometry()
     ph = c.pedestal_height
     dz = c.holder_depth / 2
-    walls = [("holder_px", a + t / 2, 0, t / 2, a + t), ("holder_nx", -a - t / 2, 0, t / 2, a + t),
-             ("holder_py", 0, a + t / 2, a, t / 2), ("holder_ny", 0, -a - t / 2, a, t / 2)]
-    walls_xml = "".join(f'<geom name="{n}" type="box" size="{sx} {sy} {dz}" pos="{x} {y} {ph + dz}" '
-                        f'rgba="0.25 0.25 0.25 1"/>' for n, x, y, sx, sy in walls)
+    walls_xml = base.walls_xml(HOLDER_WALLS, (a, a), t, dz, ph + dz, attrs='rgba="0.25 0.25 0.25 1"')
     post_h = hinge[2] / 2
     rx, rz = c.pod_half
     return f"""

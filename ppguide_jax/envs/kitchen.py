@@ -124,10 +124,8 @@ class Kitchen(base.GripperEnv):
     outer = a + t
     hz = (c.pot_height - 2 * fh) / 2
     wz = fh + hz
-    walls = [("pot_px", a + t / 2, 0, t / 2, outer), ("pot_nx", -a - t / 2, 0, t / 2, outer),
-             ("pot_py", 0, a + t / 2, a, t / 2), ("pot_ny", 0, -a - t / 2, a, t / 2)]
-    walls_xml = "".join(f'<geom name="{n}" type="box" size="{wx} {wy} {hz}" pos="{x} {y} {wz}" '
-                        f'density="{c.pot_density}" rgba="0.5 0.5 0.55 1"/>' for n, x, y, wx, wy in walls)
+    walls_xml = base.walls_xml(POT_WALLS, (a, a), t, hz, wz,
+                               attrs=f'density="{c.pot_density}" rgba="0.5 0.5 0.55 1"')
     hr, hl = c.handle_size
     br, bl = c.bread_size
     return f"""

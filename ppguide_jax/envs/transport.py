@@ -104,16 +104,6 @@ def default_config() -> ml_collections.ConfigDict:
   return c
 
 
-def _walls_xml(names, centre, inner, height, t, rgba) -> str:
-  """Four static wall boxes around an interior of half sizes ``inner`` centred at ``centre``."""
-  (cx, cy), (ix, iy) = centre, inner
-  w, h = t / 2, height / 2
-  walls = [(names[0], cx + ix + w, cy, w, iy + 2 * w), (names[1], cx - ix - w, cy, w, iy + 2 * w),
-           (names[2], cx, cy + iy + w, ix, w), (names[3], cx, cy - iy - w, ix, w)]
-  return "".join(f'<geom name="{n}" type="box" size="{sx} {sy} {h}" pos="{x} {y} {h}" rgba="{rgba}"/>'
-                 for n, x, y, sx, sy in walls)
-
-
 class Transport(base.GripperEnv):
   """Lid off the container, trash into the trash bin, rod over the barrier into the target bin."""
 
@@ -143,11 +133,13 @@ class Transport(base.GripperEnv):
     lx, ly, lz = c.lid_half
     hx, hy, hz = c.handle_half
     s = c.trash_half
-    container = _walls_xml(CONTAINER_WALLS, c.container_pos, c.container_inner,
-                           c.container_wall_height, c.wall, "0.45 0.35 0.25 1")
-    target = _walls_xml(BIN_WALLS, c.bin_pos, c.bin_inner, c.bin_wall_height, c.wall, "0.3 0.3 0.6 1")
-    trash_bin = _walls_xml(TRASH_BIN_WALLS, c.trash_bin_pos, c.trash_bin_inner,
-                           c.trash_bin_wall_height, c.wall, "0.3 0.5 0.3 1")
+    def walls(names, centre, inner, height, rgba):
+      return base.walls_xml(names, inner, c.wall, height / 2, height / 2, centre, f'rgba="{rgba}"')
+    container = walls(CONTAINER_WALLS, c.container_pos, c.container_inner, c.container_wall_height,
+                      "0.45 0.35 0.25 1")
+    target = walls(BIN_WALLS, c.bin_pos, c.bin_inner, c.bin_wall_height, "0.3 0.3 0.6 1")
+    trash_bin = walls(TRASH_BIN_WALLS, c.trash_bin_pos, c.trash_bin_inner, c.trash_bin_wall_height,
+                      "0.3 0.5 0.3 1")
     cx, cy = c.container_pos
     bx, by = c.bin_pos
     return f"""
