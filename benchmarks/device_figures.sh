@@ -5,11 +5,13 @@
 # each under its own time limit (the sum stays under 510 s). Everything lands in one archive,
 # $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables), both rewritten
 # after every benchmark.
-#   bash benchmarks/device_figures.sh [parts...]   parts: repro policy256 conv (default: all three)
+#   bash benchmarks/device_figures.sh [parts...]   parts: repro policy256 policy4096 conv
+#   (default: repro policy256 conv; policy4096 only when named: 270 s)
 set -u
 parts=" ${*:-repro policy256 conv} "
 for part in $parts; do
-  case $part in repro|policy256|conv) ;; *) echo "unknown part '$part' (expected repro, policy256, conv)" >&2; exit 2;; esac
+  case $part in repro|policy256|policy4096|conv) ;;
+    *) echo "unknown part '$part' (expected repro, policy256, policy4096, conv)" >&2; exit 2;; esac
 done
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
@@ -32,14 +34,16 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
 # deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
 if [[ $parts == *" repro "* ]]; then
-  bench repro_default_1 140 repro --deterministic=false
-  bench repro_det_3 80 repro --deterministic=true
+  bench repro_default_1 150 repro --deterministic=false
+  bench repro_det_3 90 repro --deterministic=true
   python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
   save
 fi
 [[ $parts == *" policy256 "* ]] && bench rollout_policy_256 180 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
-[[ $parts == *" conv "* ]] && bench sampler_conv 100 sampler --parts=conv --repeats=3
-# With time to spare (not run by default: 150 s): PPGuide at 4096 episodes, 100-step episodes.
-#   bench rollout_policy_4096 150 rollout --parts=policy --policy_batches=4096 --horizon=100 \
-#     --policy_variants=ppguide --repeats=2 --max_group_s=60
+# DP and PPGuide side by side at 4096 episodes of 100 steps (13 policy calls; session 3 measured
+# PPGuide alone: first call 60 s, 21 s per batch).
+[[ $parts == *" policy4096 "* ]] && bench rollout_policy_4096 270 rollout --parts=policy --policy_batches=4096 \
+  --horizon=100 --policy_variants=dp,ppguide --repeats=2 --max_group_s=100
+# Session 5's 100 s limit printed nothing (start-up, 4 compiles, 2 warm-ups each): 220 s.
+[[ $parts == *" conv "* ]] && bench sampler_conv 220 sampler --parts=conv --repeats=3
 ls -la "$OUT"
