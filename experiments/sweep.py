@@ -11,6 +11,8 @@ from ppguide_jax import runtime
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py:smoke.",
                                           lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for the stages' outputs (resumable).")
+_UNTIL = flags.DEFINE_enum("until", None, list(pipeline.STAGES),
+                           "Stop after this stage (e.g. classifiers, for experiments.probe_guidance).")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -21,7 +23,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   if _CONFIG.value.deterministic:
     runtime.request_deterministic_gpu()  # before the first JAX computation
-  pipeline.run(_CONFIG.value, _WORKDIR.value)
+  pipeline.run(_CONFIG.value, _WORKDIR.value, until=_UNTIL.value)
 
 
 if __name__ == "__main__":

@@ -496,8 +496,14 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   return {"test_success": summary, "wall_s_by_method": timing}
 
 
-def run(cfg: ml_collections.ConfigDict, workdir: str) -> dict:
-  """Runs (or resumes) the whole pipeline; returns the stage timings and the report path."""
+def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) -> dict:
+  """Runs (or resumes) the pipeline; returns the stage timings and the stage folders.
+
+  ``until`` names the last stage to run (e.g. "classifiers" for a probe of the guidance); None
+  runs all of STAGES and writes the report.
+  """
+  if until is not None and until not in STAGES:
+    raise ValueError(f"until must be one of {STAGES}, got {until!r}")
   config_lib.validate_config(cfg)
   _enable_compilation_cache(workdir)
   fps = fingerprints(cfg)
@@ -508,21 +514,28 @@ def run(cfg: ml_collections.ConfigDict, workdir: str) -> dict:
   policy = DiffusionPolicy(policy_config(cfg, env))
   timings: dict[str, float] = {}
   d = {}
-  d["demos"] = _run_stage(wd, "demos", lambda out: stage_demos(cfg, env, out), timings)
-  d["policy"] = _run_stage(wd, "policy", lambda out: stage_policy(cfg, policy, d["demos"], out), timings)
-  d["rollouts"] = _run_stage(wd, "rollouts", lambda out: stage_rollouts(cfg, env, policy, d["policy"], out), timings)
-  d["mil"] = _run_stage(wd, "mil", lambda out: stage_mil(cfg, d["rollouts"], out), timings)
-  d["relabel"] = _run_stage(wd, "relabel", lambda out: stage_relabel(cfg, d["rollouts"], d["mil"], out), timings)
-  d["classifiers"] = _run_stage(wd, "classifiers", lambda out: stage_classifiers(
-      cfg, policy, d["rollouts"], d["relabel"], out), timings)
-  d["evaluation"] = _run_stage(wd, "evaluation", lambda out: stage_evaluation(
-      cfg, env, policy, d["policy"], d["classifiers"], out), timings)
-  d["report"] = _run_stage(wd, "report", lambda out: report.write_report(cfg, wd.root, d, timings, out), timings)
-  log("summary:")
+  steps = {
+      "demos": lambda out: stage_demos(cfg, env, out),
+      "policy": lambda out: stage_policy(cfg, policy, d["demos"], out),
+      "rollouts": lambda out: stage_rollouts(cfg, env, policy, d["policy"], out),
+      "mil": lambda out: stage_mil(cfg, d["rollouts"], out),
+      "relabel": lambda out: stage_relabel(cfg, d["rollouts"], d["mil"], out),
+      "classifiers": lambda out: stage_classifiers(cfg, policy, d["rollouts"], d["relabel"], out),
+      "evaluation": lambda out: stage_evaluation(cfg, env, policy, d["policy"], d["classifiers"], out),
+      "report": lambda out: report.write_report(cfg, wd.root, d, timings, out),
+  }
   for stage in STAGES:
+    d[stage] = _run_stage(wd, stage, steps[stage], timings)
+    if stage == until:
+      break
+  log("summary:")
+  for stage in d:
     rec = wd.record(stage) or {}
     log(f"  {stage:<12} {timings[stage]:8.1f} s  {_short(rec.get('summary', {}))}")
-  log(f"report: {os.path.join(d['report'], 'report.md')}")
+  if "report" in d:
+    log(f"report: {os.path.join(d['report'], 'report.md')}")
+  else:
+    log(f"stopped after '{until}' (--until); rerun without it to finish")
   return {"timings": timings, "dirs": d}
 
 

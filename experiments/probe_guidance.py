@@ -1,0 +1,168 @@
+"""Does guidance move the actions? A probe of a finished (or classifiers-complete) work directory.
+
+  python -m experiments.probe_guidance --config=configs/square.py --workdir=workdir/square_full \
+      --w_fr=0.3,1,3,10,30 --success_episodes=200
+
+Samples --num_obs observation histories from the rollouts stage with the policy checkpoint of
+--epoch, unguided and with PPGuide's alternating guidance at each w_fr (w_sr = --w_sr_ratio x
+w_fr) from the same noise, and scores every chunk with the guide classifier of --z. With
+--success_episodes > 0 it also runs that many test-seed episodes (the sweep's test seeds) per
+weight, w = 0 first (DP). Writes <workdir>/probe/probe.json and probe.md (atomically) and prints
+the table. Needs the stages up to `classifiers`; it never reruns or changes them.
+"""
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from ppguide_jax import checkpoint, pipeline, runtime
+from ppguide_jax.data.bags import flatten_instances
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.guidance.probe import guidance_effect
+from ppguide_jax.methods import get_method
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py.",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "The sweep's work directory (stages up to classifiers done).")
+_EPOCH = flags.DEFINE_integer("epoch", None, "Policy checkpoint; default: the first of config.eval.epochs.")
+_Z = flags.DEFINE_float("z", None, "Guide classifier's z threshold; default: PPGuide's chosen z if the "
+                        "evaluation stage is done, else config.z_grid[0].")
+_W_FR = flags.DEFINE_list("w_fr", ["0.3", "1", "3", "10", "30"], "FR repulsion strengths to probe.")
+_W_SR_RATIO = flags.DEFINE_float("w_sr_ratio", 0.1, "w_sr = ratio x w_fr (the paper keeps w_sr << w_fr).")
+_METHOD = flags.DEFINE_string("method", "PPGuide", "Whose guide mask to use (PPGuide, PPGuide-CG).")
+_NUM_OBS = flags.DEFINE_integer("num_obs", 1024, "Observation histories sampled from the rollouts.")
+_EPISODES = flags.DEFINE_integer("success_episodes", 0, "Test-seed episodes per weight (0: no rollouts).")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def _atomic_text(path: str, text: str) -> None:
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)
+  cfg = _CONFIG.value
+  if cfg.deterministic:
+    runtime.request_deterministic_gpu()
+  root = os.path.abspath(_WORKDIR.value)
+  wd = pipeline.Workdir(root, pipeline.fingerprints(cfg))
+  for stage in ("policy", "rollouts", "classifiers"):
+    if wd.record(stage) is None:
+      raise FileNotFoundError(f"{root}: stage '{stage}' is not done for this config; run experiments.sweep first")
+  epoch = int(_EPOCH.value if _EPOCH.value is not None else cfg.eval.epochs[0])
+  saved = checkpoint.saved_steps(os.path.join(wd.done_dir("policy"), "series"))
+  if epoch not in saved:
+    raise ValueError(f"--epoch {epoch}: no such policy checkpoint; saved epochs are {saved}")
+  z_grid = [float(z) for z in cfg.z_grid]
+  z = _Z.value
+  if z is None:
+    ev = os.path.join(wd.done_dir("evaluation"), "PPGuide.npz")
+    z = float(checkpoint.load_arrays(ev)["z"]) if wd.record("evaluation") and os.path.exists(ev) else z_grid[0]
+  if not any(abs(z - g) < 1e-6 for g in z_grid):
+    raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
+  z_i = int(np.argmin([abs(z - g) for g in z_grid]))
+  w_fr = np.asarray([float(w) for w in _W_FR.value], np.float32)
+  if w_fr.size == 0 or np.any(w_fr < 0) or not np.all(np.isfinite(w_fr)):
+    raise ValueError(f"--w_fr must be finite non-negative strengths, got {_W_FR.value}")
+  w_sr = (_W_SR_RATIO.value * w_fr).astype(np.float32)
+  method = get_method(_METHOD.value)
+  if not method.guided or method.stochastic_steps(cfg.eval.ss_steps) != 1:
+    raise ValueError(f"--method {_METHOD.value}: expected a guided method without stochastic sampling")
+
+  env = pipeline.make_task_env(cfg)
+  policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
+  c = policy.config
+  stacked = pipeline.load_policy_series(policy, wd.done_dir("policy"), (epoch,))
+  params = jax.tree.map(lambda x: x[0], stacked)
+  all_guides = checkpoint.load_tree(os.path.join(wd.done_dir("classifiers"), "params.msgpack"),
+                                    pipeline.guide_params_like(cfg, policy))
+  guide = jax.tree.map(lambda x: x[z_i], all_guides)
+  apply = pipeline.guide_config(cfg).model().apply
+  mask = jnp.asarray(method.guide_mask(c.num_train_steps, c.num_inference_steps))
+
+  bags = pipeline.load_bags(wd.done_dir("rollouts"), cfg.mil.skip_calls)
+  obs, _, valid = flatten_instances(bags)
+  outcome = np.repeat(np.asarray(bags.success), bags.mask.shape[1])
+  idx = np.flatnonzero(np.asarray(valid))
+  key = jax.random.fold_in(jax.random.key(cfg.seed), 7)
+  key_pick, key_sample = jax.random.split(key)
+  pick = np.sort(np.asarray(jax.random.choice(key_pick, idx, (min(_NUM_OBS.value, idx.size),), replace=False)))
+  cond = jnp.asarray(np.asarray(obs)[pick].reshape(pick.size, c.cond_dim))
+  start = time.time()
+  effect = jax.jit(lambda cd, k, a, b: guidance_effect(
+      policy, params, apply, guide, cd, k, a, b, mask, scale_by_sigma=cfg.eval.scale_by_sigma))(
+          cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr))
+  effect = jax.device_get(effect)
+  probe_s = time.time() - start
+  from_success = outcome[pick]
+
+  rows = []
+  base = effect.base_probs
+  for i in range(w_fr.size):
+    p = effect.probs[i]
+    rows.append({"w_sr": float(w_sr[i]), "w_fr": float(w_fr[i]),
+                 "shift_rms": float(effect.shift_rms[i].mean()),
+                 "shift_rms_p90": float(np.quantile(effect.shift_rms[i], 0.9)),
+                 "exec_shift_rms": float(effect.exec_shift_rms[i].mean()),
+                 "p_sr": float(p[:, 0].mean()), "p_fr": float(p[:, 1].mean()),
+                 "p_fr_failed_bags": float(p[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
+                 "class_changed": float(np.mean(p.argmax(-1) != base.argmax(-1)))})
+  result = {"epoch": epoch, "z": z_grid[z_i], "method": method.name, "num_obs": int(pick.size),
+            "num_obs_from_failed_bags": int(np.sum(~from_success)), "scale_by_sigma": bool(cfg.eval.scale_by_sigma),
+            "base_p_sr": float(base[:, 0].mean()), "base_p_fr": float(base[:, 1].mean()),
+            "base_p_fr_failed_bags": float(base[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
+            "rows": rows, "probe_wall_s": probe_s, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+
+  if _EPISODES.value > 0:
+    n = _EPISODES.value
+    fn = pipeline.make_evaluator(cfg, env, policy, 1)
+    keys = pipeline._episode_keys(cfg, 1, n)  # the sweep's test seeds
+    ws = np.concatenate([[0.0], w_fr]).astype(np.float32)
+    items = lambda v: np.repeat(v, n)
+    start = time.time()
+    success = pipeline.run_items(fn, stacked, all_guides, mask, np.concatenate([keys] * ws.size),
+                                 np.full((ws.size * n,), z_i, np.int32), items(_W_SR_RATIO.value * ws).astype(np.float32),
+                                 items(ws), cfg.eval.chunk, "probe episodes")[0].reshape(ws.size, n)
+    result["success"] = {"w_fr": ws.tolist(), "rate": success.mean(axis=1).tolist(), "episodes": n,
+                         "wall_s": time.time() - start}
+
+  out = os.path.join(root, "probe")
+  os.makedirs(out, exist_ok=True)
+  _atomic_text(os.path.join(out, "probe.json"), json.dumps(result, indent=1))
+  md = report_md(result)
+  _atomic_text(os.path.join(out, "probe.md"), md)
+  print(md)
+
+
+def report_md(r: dict) -> str:
+  lines = [f"# Guidance probe: {r['method']}, epoch {r['epoch']}, z {r['z']} ({r['device']}, jax {r['jax']})", "",
+           f"{r['num_obs']} observation histories from the rollouts ({r['num_obs_from_failed_bags']} from failed "
+           f"bags), one sampler noise for every row; chunks in normalised units ([-1, 1]); classifier "
+           f"probabilities of the final chunk at k = 0. Unguided: P(SR) {r['base_p_sr']:.3f}, P(FR) "
+           f"{r['base_p_fr']:.3f} (failed bags: {r['base_p_fr_failed_bags']:.3f}).", "",
+           "| w_sr | w_fr | chunk shift RMS (mean, p90) | executed shift RMS | P(SR) | P(FR) | P(FR), failed bags | argmax changed |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for row in r["rows"]:
+    lines.append(f"| {row['w_sr']:g} | {row['w_fr']:g} | {row['shift_rms']:.4f}, {row['shift_rms_p90']:.4f} | "
+                 f"{row['exec_shift_rms']:.4f} | {row['p_sr']:.3f} | {row['p_fr']:.3f} | "
+                 f"{row['p_fr_failed_bags']:.3f} | {row['class_changed']:.3f} |")
+  if "success" in r:
+    s = r["success"]
+    lines += ["", f"Success on {s['episodes']} test-seed episodes per weight ({s['wall_s']:.1f} s incl. compile):", "",
+              "| w_fr | success |", "| --- | --- |"]
+    lines += [f"| {w:g}{' (DP)' if w == 0 else ''} | {rate:.3f} |" for w, rate in zip(s["w_fr"], s["rate"])]
+  return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+  app.run(main)
