@@ -55,6 +55,8 @@ def main(argv):
   if cfg.deterministic:
     runtime.request_deterministic_gpu()
   root = os.path.abspath(_WORKDIR.value)
+  if not os.path.isdir(root):
+    raise FileNotFoundError(f"--workdir {root}: no such work directory")
   wd = pipeline.Workdir(root, pipeline.fingerprints(cfg))
   for stage in ("policy", "rollouts", "classifiers"):
     if wd.record(stage) is None:
@@ -71,7 +73,8 @@ def main(argv):
   if not any(abs(z - g) < 1e-6 for g in z_grid):
     raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
   z_i = int(np.argmin([abs(z - g) for g in z_grid]))
-  w_fr = np.asarray([float(w) for w in _W_FR.value], np.float32)
+  w_fr_values = [float(w) for w in _W_FR.value]  # as given, for the report
+  w_fr = np.asarray(w_fr_values, np.float32)
   if w_fr.size == 0 or np.any(w_fr < 0) or not np.all(np.isfinite(w_fr)):
     raise ValueError(f"--w_fr must be finite non-negative strengths, got {_W_FR.value}")
   w_sr = (_W_SR_RATIO.value * w_fr).astype(np.float32)
@@ -110,7 +113,7 @@ def main(argv):
   base = effect.base_probs
   for i in range(w_fr.size):
     p = effect.probs[i]
-    rows.append({"w_sr": float(w_sr[i]), "w_fr": float(w_fr[i]),
+    rows.append({"w_sr": _W_SR_RATIO.value * w_fr_values[i], "w_fr": w_fr_values[i],
                  "shift_rms": float(effect.shift_rms[i].mean()),
                  "shift_rms_p90": float(np.quantile(effect.shift_rms[i], 0.9)),
                  "exec_shift_rms": float(effect.exec_shift_rms[i].mean()),
@@ -133,7 +136,7 @@ def main(argv):
     success = pipeline.run_items(fn, stacked, all_guides, mask, np.concatenate([keys] * ws.size),
                                  np.full((ws.size * n,), z_i, np.int32), items(_W_SR_RATIO.value * ws).astype(np.float32),
                                  items(ws), cfg.eval.chunk, "probe episodes")[0].reshape(ws.size, n)
-    result["success"] = {"w_fr": ws.tolist(), "rate": success.mean(axis=1).tolist(), "episodes": n,
+    result["success"] = {"w_fr": [0.0] + w_fr_values, "rate": success.mean(axis=1).tolist(), "episodes": n,
                          "wall_s": time.time() - start}
 
   out = os.path.join(root, "probe")

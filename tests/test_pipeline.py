@@ -4,6 +4,7 @@ The uninterrupted run goes first and fills a shared XLA compilation cache, so th
 its resumption mostly reuse compiled code. The final numbers of the resumed run must equal those
 of the uninterrupted one (same config, same seed).
 """
+import json
 import os
 import signal
 import subprocess
@@ -88,3 +89,19 @@ def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] done" in out and "[report] done" in out
+
+
+def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
+  root, _ = uninterrupted
+  cmd = [sys.executable, "-m", "experiments.probe_guidance", "--config=configs/square.py:ci",
+         f"--workdir={root / 'a'}", "--num_obs=8", "--w_fr=0.3,30"]
+  proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  r = json.loads((root / "a" / "probe" / "probe.json").read_text())
+  assert r["num_obs"] == 8 and [row["w_fr"] for row in r["rows"]] == [0.3, 30.0]
+  assert 0 < r["rows"][0]["shift_rms"] < r["rows"][1]["shift_rms"]
+  assert "| w_sr | w_fr |" in (root / "a" / "probe" / "probe.md").read_text()
+  # A work directory without the classifiers stage is refused by name.
+  cmd[4] = f"--workdir={tmp_path}"
+  proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+  assert proc.returncode != 0 and "stage 'policy' is not done" in proc.stderr
