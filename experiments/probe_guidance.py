@@ -126,6 +126,7 @@ def main(argv):
             "base_p_fr_failed_bags": float(base[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
             "rows": rows, "probe_wall_s": probe_s, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
 
+  write(root, result)  # before the episodes: a run cut short keeps the probe itself
   if _EPISODES.value > 0:
     n = _EPISODES.value
     fn = pipeline.make_evaluator(cfg, env, policy, 1)
@@ -139,12 +140,16 @@ def main(argv):
     result["success"] = {"w_fr": [0.0] + w_fr_values, "rate": success.mean(axis=1).tolist(), "episodes": n,
                          "wall_s": time.time() - start}
 
+  write(root, result)
+
+
+def write(root: str, result: dict) -> None:
   out = os.path.join(root, "probe")
   os.makedirs(out, exist_ok=True)
   _atomic_text(os.path.join(out, "probe.json"), json.dumps(result, indent=1))
   md = report_md(result)
   _atomic_text(os.path.join(out, "probe.md"), md)
-  print(md)
+  print(md, flush=True)
 
 
 def report_md(r: dict) -> str:
