@@ -102,9 +102,10 @@ def main(argv):
   pick = np.sort(np.asarray(jax.random.choice(key_pick, idx, (min(_NUM_OBS.value, idx.size),), replace=False)))
   cond = jnp.asarray(np.asarray(obs)[pick].reshape(pick.size, c.cond_dim))
   start = time.time()
-  effect = jax.jit(lambda cd, k, a, b: guidance_effect(
-      policy, params, apply, guide, cd, k, a, b, mask, scale_by_sigma=cfg.eval.scale_by_sigma))(
-          cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr))
+  # Parameters as arguments, not closed over: XLA would embed 65M weights as constants.
+  effect = jax.jit(lambda p, g, cd, k, a, b, m: guidance_effect(
+      policy, p, apply, g, cd, k, a, b, m, scale_by_sigma=cfg.eval.scale_by_sigma))(
+          params, guide, cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr), mask)
   effect = jax.device_get(effect)
   probe_s = time.time() - start
   from_success = outcome[pick]
