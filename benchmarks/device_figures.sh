@@ -34,8 +34,9 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
 # deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
 if [[ $parts == *" repro "* ]]; then
-  bench repro_default_1 150 repro --deterministic=false
-  bench repro_det_3 90 repro --deterministic=true
+  read -r lim_default lim_det <<<"${REPRO_LIMITS:-150 90}"  # e.g. REPRO_LIMITS="110 70" to fit what is left
+  bench repro_default_1 "$lim_default" repro --deterministic=false
+  bench repro_det_3 "$lim_det" repro --deterministic=true
   python3 -m benchmarks.repro --compare "$d"/repro_*.json 2>&1 | grep -v -i warp | tee -a "$d/figures.md"
   save
 fi

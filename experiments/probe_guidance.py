@@ -6,8 +6,8 @@
 Samples --num_obs observation histories from the rollouts stage with the policy checkpoint of
 --epoch, unguided and with PPGuide's alternating guidance at each w_fr (w_sr = --w_sr_ratio x
 w_fr) from the same noise, and scores every chunk with the guide classifier of --z. With
---success_episodes > 0 it also runs that many test-seed episodes (the sweep's test seeds) per
-weight, w = 0 first (DP). Writes <workdir>/probe/probe.json and probe.md (atomically) and prints
+--success_episodes > 0 it also runs that many of the sweep's test seeds per weight on every
+evaluation checkpoint, DP first, as the sweep runs them (so DP's row equals the sweep's). Writes <workdir>/probe/probe.json and probe.md (atomically) and prints
 the table. Needs the stages up to `classifiers`; it never reruns or changes them.
 """
 import json
@@ -129,16 +129,26 @@ def main(argv):
 
   write(root, result)  # before the episodes: a run cut short keeps the probe itself
   if _EPISODES.value > 0:
+    # As the sweep runs its test episodes: every evaluation checkpoint stacked in one call, DP with
+    # the "none" mask. Closed-loop episodes turn last-bit differences of another program (one
+    # checkpoint instead of two, a zero-weight guided step instead of none) into other episodes,
+    # so only this form gives the sweep's DP row back.
     n = _EPISODES.value
+    eval_epochs = [int(e) for e in cfg.eval.epochs]
+    eval_params = pipeline.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
     fn = pipeline.make_evaluator(cfg, env, policy, 1)
     keys = pipeline._episode_keys(cfg, 1, n)  # the sweep's test seeds
-    ws = np.concatenate([[0.0], w_fr]).astype(np.float32)
-    items = lambda v: np.repeat(v, n)
+    zeros = np.zeros((n,), np.float32)
+    dp_mask = jnp.asarray(get_method("DP").guide_mask(c.num_train_steps, c.num_inference_steps))
     start = time.time()
-    success = pipeline.run_items(fn, stacked, all_guides, mask, np.concatenate([keys] * ws.size),
-                                 np.full((ws.size * n,), z_i, np.int32), items(_W_SR_RATIO.value * ws).astype(np.float32),
-                                 items(ws), cfg.eval.chunk, "probe episodes")[0].reshape(ws.size, n)
-    result["success"] = {"w_fr": [0.0] + w_fr_values, "rate": success.mean(axis=1).tolist(), "episodes": n,
+    dp = pipeline.run_items(fn, eval_params, all_guides, dp_mask, keys, np.zeros((n,), np.int32), zeros, zeros,
+                            cfg.eval.chunk, "probe DP")
+    items = lambda v: np.repeat(v, n)
+    guided = pipeline.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w_fr.size),
+                                np.full((w_fr.size * n,), z_i, np.int32), items(w_sr), items(w_fr), cfg.eval.chunk,
+                                "probe guided").reshape(len(eval_epochs), w_fr.size, n)
+    rate = np.concatenate([dp.mean(axis=1)[:, None], guided.mean(axis=2)], axis=1)  # (C, 1 + W)
+    result["success"] = {"epochs": eval_epochs, "w_fr": [0.0] + w_fr_values, "rate": rate.tolist(), "episodes": n,
                          "wall_s": time.time() - start}
 
   write(root, result)
@@ -167,9 +177,12 @@ def report_md(r: dict) -> str:
                  f"{row['p_fr_failed_bags']:.3f} | {row['class_changed']:.3f} |")
   if "success" in r:
     s = r["success"]
-    lines += ["", f"Success on {s['episodes']} test-seed episodes per weight ({s['wall_s']:.1f} s incl. compile):", "",
-              "| w_fr | success |", "| --- | --- |"]
-    lines += [f"| {w:g}{' (DP)' if w == 0 else ''} | {rate:.3f} |" for w, rate in zip(s["w_fr"], s["rate"])]
+    lines += ["", f"Success on the sweep's first {s['episodes']} test seeds per weight and evaluation checkpoint "
+              f"({s['wall_s']:.1f} s incl. compile; w_fr 0 is DP, run as the sweep runs it):", "",
+              "| w_fr | " + " | ".join(f"epoch {e}" for e in s["epochs"]) + " |",
+              "| --- |" + " --- |" * len(s["epochs"])]
+    for j, w in enumerate(s["w_fr"]):
+      lines.append(f"| {w:g}{' (DP)' if w == 0 else ''} | " + " | ".join(f"{row[j]:.3f}" for row in s["rate"]) + " |")
   return "\n".join(lines) + "\n"
 
 
