@@ -85,7 +85,8 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   root, _ = uninterrupted
-  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)")
+  # Two methods (one guided, so the grid matters) keep the rerun short; both are eval fields.
+  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)", "--config.eval.methods=('DP','PPGuide')")
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] done" in out and "[report] done" in out
