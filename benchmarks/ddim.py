@@ -131,7 +131,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   base_sampler = (cfg.policy.sampler, cfg.policy.num_inference_steps)
   n = args.episodes or cfg.eval.test_episodes
   epochs = tuple(cfg.eval.epochs)
-  keys = pipeline._episode_keys(cfg, 1, n)  # the sweep's test seeds
+  keys = pipeline.episode_keys(cfg, 1, n)  # the sweep's test seeds
   env = pipeline.make_task_env(cfg)
   variants = [("ddpm", None)] + [("ddim", s) for s in args.ddim_steps]
   result = {"figure": "ddim_success", "env": env_info, "flags": vars(args), "task": cfg.task, "epochs": epochs,
@@ -147,10 +147,8 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
     guide = pipeline.guide_params_like(cfg, policy)  # zeros: DP never calls the classifier
     fn = pipeline.make_evaluator(cfg, env, policy, 1)
     mask = jnp.asarray(get_method("DP").guide_mask(cfg.policy.num_train_steps, steps))
-    zeros = np.zeros((n,), np.float32)
     start = time.perf_counter()
-    out = pipeline.run_items(fn, params, guide, mask, keys, zeros.astype(np.int32), zeros, zeros,
-                             cfg.eval.chunk, name)
+    out = pipeline.run_cell(fn, params, guide, mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, name)
     wall = time.perf_counter() - start
     success[name] = out
     result["rows"][name] = {"success_by_epoch": out.mean(axis=1).tolist(), "wall_s_incl_compile": wall,

@@ -22,10 +22,5 @@ timeout "$probe_limit" python3 -m experiments.probe_guidance --config=configs/sq
   --success_episodes=200 ${SWEEP_FLAGS:-} "$@" 2>&1 | tr '\r' '\n' | grep -v -E 'chunk/s\]|s/chunk\]|warp' | tee "$OUT/probe.log" | tail -n 40
 echo "probe rc=${PIPESTATUS[0]} after $(( $(date +%s) - start )) s"
 cp "$wd"/probe/probe.* "$OUT/" 2>/dev/null
-python3 - "$wd" "$OUT/stages.json" <<'PY'
-import glob, json, os, sys
-wd, out = sys.argv[1:]
-stages = {os.path.basename(os.path.dirname(p)): json.load(open(p)) for p in glob.glob(os.path.join(wd, "*", "stage.json"))}
-json.dump(stages, open(out, "w"), indent=1)
-PY
+python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
 ls -la "$OUT"

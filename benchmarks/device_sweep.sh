@@ -18,11 +18,6 @@ echo "sweep rc=$? after $(( $(date +%s) - start )) s"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60
 mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
-python3 - "$wd" "$OUT/stages.json" <<'PY'
-import glob, json, os, sys
-wd, out = sys.argv[1:]
-stages = {os.path.basename(os.path.dirname(p)): json.load(open(p)) for p in glob.glob(os.path.join(wd, "*", "stage.json"))}
-json.dump(stages, open(out, "w"), indent=1)
-PY
+python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
 [ -d "$wd/report" ] && cp "$wd/report/"*.md "$wd/report/"*.csv "$wd/report/"*.png "$OUT/" 2>/dev/null
 ls -la "$OUT"

@@ -40,13 +40,6 @@ _EPISODES = flags.DEFINE_integer("success_episodes", 0, "Test-seed episodes per 
 flags.mark_flags_as_required(["config", "workdir"])
 
 
-def _atomic_text(path: str, text: str) -> None:
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
-
-
 def main(argv):
   del argv
   if not flags.FLAGS["verbosity"].present:
@@ -70,9 +63,9 @@ def main(argv):
   if z is None:
     ev = os.path.join(wd.done_dir("evaluation"), "PPGuide.npz")
     z = float(checkpoint.load_arrays(ev)["z"]) if wd.record("evaluation") and os.path.exists(ev) else z_grid[0]
-  if not any(abs(z - g) < 1e-6 for g in z_grid):
-    raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
   z_i = int(np.argmin([abs(z - g) for g in z_grid]))
+  if abs(z - z_grid[z_i]) > 1e-6:
+    raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
   w_fr_values = [float(w) for w in _W_FR.value]  # as given, for the report
   w_fr = np.asarray(w_fr_values, np.float32)
   if w_fr.size == 0 or np.any(w_fr < 0) or not np.all(np.isfinite(w_fr)):
@@ -137,12 +130,10 @@ def main(argv):
     eval_epochs = [int(e) for e in cfg.eval.epochs]
     eval_params = pipeline.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
     fn = pipeline.make_evaluator(cfg, env, policy, 1)
-    keys = pipeline._episode_keys(cfg, 1, n)  # the sweep's test seeds
-    zeros = np.zeros((n,), np.float32)
+    keys = pipeline.episode_keys(cfg, 1, n)  # the sweep's test seeds
     dp_mask = jnp.asarray(get_method("DP").guide_mask(c.num_train_steps, c.num_inference_steps))
     start = time.time()
-    dp = pipeline.run_items(fn, eval_params, all_guides, dp_mask, keys, np.zeros((n,), np.int32), zeros, zeros,
-                            cfg.eval.chunk, "probe DP")
+    dp = pipeline.run_cell(fn, eval_params, all_guides, dp_mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, "probe DP")
     items = lambda v: np.repeat(v, n)
     guided = pipeline.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w_fr.size),
                                 np.full((w_fr.size * n,), z_i, np.int32), items(w_sr), items(w_fr), cfg.eval.chunk,
@@ -156,10 +147,9 @@ def main(argv):
 
 def write(root: str, result: dict) -> None:
   out = os.path.join(root, "probe")
-  os.makedirs(out, exist_ok=True)
-  _atomic_text(os.path.join(out, "probe.json"), json.dumps(result, indent=1))
+  checkpoint.save_text(os.path.join(out, "probe.json"), json.dumps(result, indent=1))
   md = report_md(result)
-  _atomic_text(os.path.join(out, "probe.md"), md)
+  checkpoint.save_text(os.path.join(out, "probe.md"), md)
   print(md, flush=True)
 
 

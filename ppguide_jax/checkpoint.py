@@ -93,6 +93,12 @@ def save_arrays(path: str, arrays: Mapping[str, Any]) -> None:
   _atomic_write(path, lambda f: np.savez(f, **host))
 
 
+def save_text(path: str, text: str) -> None:
+  """Writes a text file (UTF-8) atomically."""
+  data = text.encode("utf-8")
+  _atomic_write(path, lambda f: f.write(data))
+
+
 def load_arrays(path: str) -> dict[str, np.ndarray]:
   """Reads an .npz written by ``save_arrays``; CheckpointError naming the file if missing or corrupt."""
   if not os.path.exists(path):

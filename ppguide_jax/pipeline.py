@@ -429,7 +429,19 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   return np.concatenate(outs, axis=1)[:, :n]
 
 
-def _episode_keys(cfg, split: int, n: int) -> np.ndarray:
+def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, chunk: int,
+             desc: str) -> np.ndarray:
+  """One grid cell (z index, w_sr, w_fr) on every episode key, as the test split runs it.
+
+  keys: (n, 2) uint32 raw episode keys. Returns (C, n) bool success.
+  """
+  n = keys.shape[0]
+  full = lambda v, dt: np.full((n,), v, dt)
+  return run_items(fn, params, guide_params, mask, keys, full(z_i, np.int32), full(w_sr, np.float32),
+                   full(w_fr, np.float32), chunk, desc)
+
+
+def episode_keys(cfg, split: int, n: int) -> np.ndarray:
   """(n, 2) uint32 raw keys; episode i of a split gets the same key in every method and cell."""
   base = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), 5), split)
   return np.asarray(jax.random.key_data(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))))
@@ -448,7 +460,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   zi, si, fi = np.meshgrid(np.arange(len(z_grid)), np.arange(len(w_sr_grid)), np.arange(len(w_fr_grid)), indexing="ij")
   cells = np.stack([zi.ravel(), si.ravel(), fi.ravel()], 1)  # (G, 3) indices
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
-  val_keys, test_keys = _episode_keys(cfg, 0, n_val), _episode_keys(cfg, 1, n_test)
+  val_keys, test_keys = episode_keys(cfg, 0, n_val), episode_keys(cfg, 1, n_test)
   evaluators = {}
   summary, timing = {}, {}
   for name in cfg.eval.methods:
@@ -478,9 +490,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
       cell = np.zeros(3, np.int64)
     z_i = int(cell[0])
     w_sr, w_fr = (float(w_sr_grid[cell[1]]), float(w_fr_grid[cell[2]])) if method.guided else (0.0, 0.0)
-    full = lambda v, dt: np.full((n_test,), v, dt)
-    test = run_items(fn, params, guide_params, mask, test_keys, full(z_i, np.int32), full(w_sr, np.float32),
-                     full(w_fr, np.float32), cfg.eval.chunk, f"{name} test")
+    test = run_cell(fn, params, guide_params, mask, test_keys, z_i, w_sr, w_fr, cfg.eval.chunk, f"{name} test")
     n_items = test.size + (result["val"].size if "val" in result else 0)
     wall = time.time() - start
     result.update(test=test, z=np.float32(z_grid[z_i]) if method.guided else np.float32(np.nan),
