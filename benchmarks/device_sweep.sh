@@ -19,5 +19,6 @@ tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chun
 mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
 python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
+python3 -m benchmarks.sweep --workdir="$wd" --out="$OUT/sweep_figure.json" 2>&1 | grep -v -i warp  # figure 4's table
 [ -d "$wd/report" ] && cp "$wd/report/"*.md "$wd/report/"*.csv "$wd/report/"*.png "$OUT/" 2>/dev/null
 ls -la "$OUT"

@@ -40,3 +40,60 @@ def test_compare_counts_distinct_digests_across_processes(tmp_path):
   assert "deterministic kernels: 2 distinct digest(s) over 4 calls in 2 process(es)" in text
   assert "XLA default kernels: 1 distinct digest(s) over 2 calls in 1 process(es)" in text
   assert "2.000x" in text
+
+
+def _ci_config():
+  import importlib.util
+  import os
+  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "square.py")
+  spec = importlib.util.spec_from_file_location("square_cfg", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config("ci")
+
+
+def test_sweep_figure_counts_current_stages_and_resumed_evaluation(tmp_path):
+  """benchmarks/sweep.py: stale stages are left out, a resumed evaluation counts its methods' times."""
+  from benchmarks import sweep
+  from ppguide_jax import checkpoint
+  from ppguide_jax import pipeline
+
+  cfg = _ci_config()
+  with open(tmp_path / "config.json", "w") as f:
+    json.dump(pipeline._canonical(cfg), f, default=str)
+  wd = pipeline.Workdir(str(tmp_path), pipeline.fingerprints(cfg))
+  walls = {"demos": 10.0, "policy": 100.0, "rollouts": 50.0, "mil": 5.0, "relabel": 1.0, "classifiers": 4.0,
+           "evaluation": 30.0}
+  method_walls = {name: 20.0 + i for i, name in enumerate(cfg.eval.methods)}
+  for stage, wall in walls.items():
+    part = wd.begin(stage)
+    if stage == "evaluation":  # as if a second process resumed it: 30 s recorded, the methods took more
+      for name, mw in method_walls.items():
+        checkpoint.save_arrays(f"{part}/{name}.npz", {"test": np.ones((2, 4), bool), "wall_s": np.float32(mw),
+                                                      "episodes": np.int64(8)})
+    wd.commit(stage, wall, {})
+  with open(tmp_path / "mil" / "stage.json") as f:  # mil from another config: not counted
+    rec = json.load(f)
+  rec["fingerprint"] = "stale"
+  with open(tmp_path / "mil" / "stage.json", "w") as f:
+    json.dump(rec, f)
+
+  data = sweep.collect(str(tmp_path))
+  assert data["missing"] == ["mil", "report"]
+  assert set(data["methods"]) == set(cfg.eval.methods)
+  total_methods = sum(method_walls.values())
+  assert sweep.evaluation_wall(data) == pytest.approx(total_methods)
+  text = sweep.report(data, target_min=15.0)
+  after = walls["rollouts"] + walls["relabel"] + walls["classifiers"] + total_methods
+  assert f"{after:.1f} s" in text and "target 15 min: ok" in text and "partial" in text
+  assert "target 1 min: MISS" in sweep.report(data, target_min=1.0)
+  n = 8 * len(method_walls)
+  assert f"{n} episodes in {total_methods:.1f} s" in text
+
+
+def test_sweep_figure_rejects_a_folder_that_is_not_a_workdir(tmp_path):
+  from benchmarks import sweep
+  with pytest.raises(SystemExit, match="no config.json"):
+    sweep.collect(str(tmp_path))
+  with pytest.raises(SystemExit):
+    sweep.parse_args(["--workdir", str(tmp_path), "--run"])  # --run without the sweep's --config
