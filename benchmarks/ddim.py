@@ -16,7 +16,6 @@ intervals and the exact McNemar p-value against DDPM on the paired episodes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import Any
 
@@ -116,16 +115,13 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
   from ppguide_jax import report as report_lib
-  from ppguide_jax.config import config_from_dict
   from ppguide_jax.methods import get_method
 
   env_info = common.setup(args, "DDIM vs DDPM success on trained checkpoints (benchmarks/ddim.py)")
-  path = os.path.join(args.workdir, "config.json")
-  if not os.path.exists(path):
-    raise SystemExit(f"--workdir={args.workdir}: no config.json (not a sweep work directory)")
-  with open(path) as f:
-    cfg = config_from_dict(json.load(f))
-  wd = pipeline.Workdir(args.workdir, pipeline.fingerprints(cfg))
+  try:
+    cfg, wd = pipeline.open_workdir(args.workdir)
+  except checkpoint.CheckpointError as e:
+    raise SystemExit(f"--workdir: {e}") from e
   if wd.record("policy") is None:
     raise SystemExit(f"--workdir={args.workdir}: the policy stage is not finished for its config.json")
   base_sampler = (cfg.policy.sampler, cfg.policy.num_inference_steps)

@@ -14,7 +14,6 @@ Everything after ``--`` goes to ``python -m experiments.sweep`` (``--workdir`` i
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -68,17 +67,11 @@ def collect(workdir: str) -> dict[str, Any]:
   """
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
-  from ppguide_jax.config import config_from_dict
 
-  path = os.path.join(workdir, "config.json")
-  if not os.path.exists(path):
-    raise SystemExit(f"--workdir={workdir}: no config.json (not a sweep work directory, or the sweep never started)")
   try:
-    with open(path) as f:
-      cfg = config_from_dict(json.load(f))
-  except (OSError, ValueError, KeyError, TypeError) as e:
-    raise SystemExit(f"--workdir={workdir}: cannot read config.json: {e}") from e
-  wd = pipeline.Workdir(workdir, pipeline.fingerprints(cfg))
+    cfg, wd = pipeline.open_workdir(workdir)
+  except checkpoint.CheckpointError as e:
+    raise SystemExit(f"--workdir: {e}") from e
   stages, missing = {}, []
   for stage in pipeline.STAGES:
     rec = wd.record(stage)
@@ -88,9 +81,8 @@ def collect(workdir: str) -> dict[str, Any]:
       stages[stage] = {"wall_s": float(rec["wall_s"]), "summary": rec.get("summary", {})}
   methods = {}
   eval_dir = wd.done_dir("evaluation") if "evaluation" in stages else wd.partial_dir("evaluation")
-  marker = os.path.join(eval_dir, "fingerprint")  # an unfinished stage counts only for the same config
-  current = "evaluation" in stages or (
-      os.path.exists(marker) and open(marker).read().strip() == wd.fps["evaluation"])
+  # an unfinished stage counts only if begun with the same config
+  current = "evaluation" in stages or wd.partial_is_current("evaluation")
   for name in cfg.eval.methods:
     npz = os.path.join(eval_dir, f"{name}.npz")
     if current and os.path.exists(npz):

@@ -154,16 +154,21 @@ class Workdir:
       return None
     return rec if rec.get("fingerprint") == self.fps[stage] else None
 
+  def partial_is_current(self, stage: str) -> bool:
+    """Whether the stage's partial folder (an interrupted run) was begun with the current fingerprint."""
+    marker = os.path.join(self.partial_dir(stage), "fingerprint")
+    if not os.path.exists(marker):
+      return False
+    with open(marker) as f:
+      return f.read().strip() == self.fps[stage]
+
   def begin(self, stage: str) -> str:
     """The partial folder to work in; kept from an interrupted run of the same fingerprint."""
     part = self.partial_dir(stage)
-    marker = os.path.join(part, "fingerprint")
-    if os.path.isdir(part):
-      same = os.path.exists(marker) and open(marker).read().strip() == self.fps[stage]
-      if not same:
-        shutil.rmtree(part)
+    if os.path.isdir(part) and not self.partial_is_current(stage):
+      shutil.rmtree(part)
     os.makedirs(part, exist_ok=True)
-    with open(marker, "w") as f:
+    with open(os.path.join(part, "fingerprint"), "w") as f:
       f.write(self.fps[stage])
     return part
 
@@ -175,6 +180,27 @@ class Workdir:
     if os.path.isdir(done):
       shutil.rmtree(done)
     os.replace(part, done)
+
+
+def save_config(root: str, cfg: ml_collections.ConfigDict) -> None:
+  """Writes ``<root>/config.json``, the config a sweep ran with (read back by ``open_workdir``)."""
+  checkpoint.save_text(os.path.join(root, "config.json"), json.dumps(_canonical(cfg), indent=1, default=str))
+
+
+def open_workdir(root: str) -> tuple[ml_collections.ConfigDict, Workdir]:
+  """The config a sweep wrote to ``root`` and its Workdir (fingerprints of that config).
+
+  Raises checkpoint.CheckpointError naming the problem if config.json is missing or unreadable.
+  """
+  path = os.path.join(root, "config.json")
+  if not os.path.exists(path):
+    raise checkpoint.CheckpointError(f"{root}: no config.json (not a sweep work directory, or the sweep never started)")
+  try:
+    with open(path) as f:
+      cfg = config_lib.config_from_dict(json.load(f))
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise checkpoint.CheckpointError(f"{root}: cannot read config.json: {e}") from e
+  return cfg, Workdir(root, fingerprints(cfg))
 
 
 def _run_stage(wd: Workdir, stage: str, fn: Callable[[str], dict], timings: dict) -> str:
@@ -518,8 +544,7 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) 
   _enable_compilation_cache(workdir)
   fps = fingerprints(cfg)
   wd = Workdir(workdir, fps)
-  with open(os.path.join(wd.root, "config.json"), "w") as f:
-    json.dump(_canonical(cfg), f, indent=1, default=str)
+  save_config(wd.root, cfg)
   env = make_task_env(cfg)
   policy = DiffusionPolicy(policy_config(cfg, env))
   timings: dict[str, float] = {}

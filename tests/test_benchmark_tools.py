@@ -7,6 +7,7 @@ import pytest
 
 from benchmarks import common
 from benchmarks import repro
+from test_config import load_task_config  # tests/ is on sys.path under pytest
 
 
 def test_bool_flag():
@@ -42,25 +43,14 @@ def test_compare_counts_distinct_digests_across_processes(tmp_path):
   assert "2.000x" in text
 
 
-def _ci_config():
-  import importlib.util
-  import os
-  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "square.py")
-  spec = importlib.util.spec_from_file_location("square_cfg", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config("ci")
-
-
 def test_sweep_figure_counts_current_stages_and_resumed_evaluation(tmp_path):
   """benchmarks/sweep.py: stale stages are left out, a resumed evaluation counts its methods' times."""
   from benchmarks import sweep
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
 
-  cfg = _ci_config()
-  with open(tmp_path / "config.json", "w") as f:
-    json.dump(pipeline._canonical(cfg), f, default=str)
+  cfg = load_task_config("square", "ci")
+  pipeline.save_config(str(tmp_path), cfg)
   wd = pipeline.Workdir(str(tmp_path), pipeline.fingerprints(cfg))
   walls = {"demos": 10.0, "policy": 100.0, "rollouts": 50.0, "mil": 5.0, "relabel": 1.0, "classifiers": 4.0,
            "evaluation": 30.0}
