@@ -1,4 +1,6 @@
-"""The five evaluated methods, selectable by name.
+"""The evaluated methods, selectable by name.
+
+The paper's five:
 
 | name        | guidance | schedule                      | stochastic sampling |
 | ----------- | -------- | ----------------------------- | ------------------- |
@@ -8,8 +10,20 @@
 | PPGuide-CG  | yes      | every step ("constant")       | no                  |
 | PPGuide     | yes      | even timesteps ("alternating")| no                  |
 
-The guidance schedule is a traced per-step mask and M is static, so DP, PPGuide-CG and PPGuide
-run through one compiled rollout, and DP-SS and PPGuide-SS through another.
+Variants (``ppguide_jax.guidance.steer`` / ``rerank``), all on the MIL-labelled guide classifier
+unless named "Value-" (the action-value guide trained on branch outcomes, ``branches`` stage):
+
+| name           | family   | objective                      | strength                 |
+| -------------- | -------- | ------------------------------ | ------------------------ |
+| PPGuide-notFR  | gradient | log P(SR), log(1 - P(FR))      | raw weights (w_sr, w_fr) |
+| PPGuide-shift  | gradient | log P(SR), log(1 - P(FR))      | shift (RMS of x0_hat)    |
+| PPGuide-x0     | x0       | log P(SR), log(1 - P(FR))      | shift                    |
+| Rerank         | rerank   | log P(SR) - log P(FR) of N     | -                        |
+| Value-shift    | gradient | log P(success)                 | shift                    |
+| Value-rerank   | rerank   | log P(success) - log P(fail)   | -                        |
+
+Gradient methods with the same (stochastic steps, attraction) share one compiled rollout: the
+schedule mask, the weights, the repulsion and the strength form are traced per item.
 """
 from __future__ import annotations
 
@@ -19,13 +33,33 @@ import numpy as np
 
 from ppguide_jax.diffusion.sampler import make_guide_mask
 
+FAMILIES = ("none", "gradient", "x0", "rerank")
+
 
 @dataclasses.dataclass(frozen=True)
 class Method:
+  """One evaluated method.
+
+  Attributes:
+    name: the table's name.
+    guided: whether a guide (and a grid cell chosen on validation seeds) is involved.
+    schedule: "none", "constant" or "alternating": on which denoising steps guidance applies.
+    stochastic: ITPS stochastic sampling (M = eval.ss_steps inner steps).
+    family: "none", "gradient" (classifier gradient at x_k), "x0" (through the predicted x0) or
+      "rerank" (best of eval.rerank_candidates samples, no gradient).
+    guide: "mil" (the z-threshold classifiers) or "value" (the action-value guide).
+    repulsion: "log_p" (the paper's -log P(FR)) or "log_not_p" (log(1 - P(FR))).
+    strength: "weights" (raw w_sr, w_fr: eval.w_sr_grid x eval.w_fr_grid) or "shift" (the RMS
+      change of x0_hat per guided step: eval.shift_grid, direction w_sr : w_fr = eval.sr_fr_ratio : 1).
+  """
   name: str
   guided: bool
-  schedule: str  # "none", "constant" or "alternating"
+  schedule: str
   stochastic: bool
+  family: str = "gradient"
+  guide: str = "mil"
+  repulsion: str = "log_p"
+  strength: str = "weights"
 
   def stochastic_steps(self, ss_steps: int) -> int:
     return ss_steps if self.stochastic else 1
@@ -37,13 +71,21 @@ class Method:
 
 METHODS = {
     m.name: m for m in (
-        Method("DP", False, "none", False),
-        Method("DP-SS", False, "none", True),
+        Method("DP", False, "none", False, family="none"),
+        Method("DP-SS", False, "none", True, family="none"),
         Method("PPGuide-SS", True, "constant", True),
         Method("PPGuide-CG", True, "constant", False),
         Method("PPGuide", True, "alternating", False),
+        Method("PPGuide-notFR", True, "alternating", False, repulsion="log_not_p"),
+        Method("PPGuide-shift", True, "alternating", False, repulsion="log_not_p", strength="shift"),
+        Method("PPGuide-x0", True, "alternating", False, family="x0", repulsion="log_not_p", strength="shift"),
+        Method("Rerank", True, "none", False, family="rerank"),
+        Method("Value-shift", True, "alternating", False, guide="value", repulsion="log_not_p", strength="shift"),
+        Method("Value-rerank", True, "none", False, family="rerank", guide="value"),
     )
 }
+# The paper's methods, the default evaluation set (existing work directories keep their fingerprints).
+PAPER_METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide")
 
 
 def get_method(name: str) -> Method:

@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 
 from ppguide_jax.report import mcnemar_exact, mil_diagnostics, wilson_interval
@@ -27,3 +28,26 @@ def test_mil_diagnostics_locates_attention_and_labels():
   assert d["uniform_share_successful"] == 0.25 and d["uniform_share_failed"] == 0.5
   assert d["z2_SR"] == {"count": 2, "share_at_call0": 0.5, "mean_position": 0.5}
   assert d["z2_FR"] == {"count": 1, "share_at_call0": 0.0, "mean_position": 1.0}
+
+
+def test_paired_difference_and_holm():
+  from ppguide_jax import stats
+  base = np.array([1, 0, 1, 0, 1, 0, 1, 0] * 25, bool)
+  other = base.copy()
+  other[:20] = True  # 10 base failures turned into successes
+  r = stats.paired_difference(base, other)
+  assert r["n"] == 200 and r["n_better"] == 10 and r["n_worse"] == 0
+  assert abs(r["diff"] - 0.05) < 1e-12
+  d = other.astype(float) - base.astype(float)
+  se = d.std(ddof=1) / np.sqrt(200)
+  assert abs(r["ci_low"] - (0.05 - 1.959964 * se)) < 1e-12 and r["ci_low"] > 0
+  assert abs(r["mde"] - (1.959964 + 0.841621) * max(d.std(ddof=1), np.sqrt(0.05)) / np.sqrt(200)) < 1e-12
+  same = stats.paired_difference(base, base)
+  assert same["diff"] == 0 and same["ci_low"] == 0 == same["ci_high"]
+  assert same["mde"] > 0  # floored: a run without discordance still states a size
+  # Holm: sorted p 0.01, 0.02, 0.04 times 3, 2, 1 -> 0.03, 0.04, 0.04 (monotone), NaN kept.
+  adj = stats.holm([0.04, 0.01, float("nan"), 0.02])
+  assert np.isnan(adj[2])
+  np.testing.assert_allclose([adj[1], adj[3], adj[0]], [0.03, 0.04, 0.04])
+  with pytest.raises(ValueError, match="paired"):
+    stats.paired_difference(base, other[:10])

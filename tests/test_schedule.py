@@ -68,3 +68,13 @@ def test_bad_schedule_inputs():
     S.make_schedule("linear", 0)
   with pytest.raises(ValueError, match="num_inference_steps"):
     S.inference_timesteps(10, 11)
+
+
+def test_ddim_clipped_case_keeps_model_eps_by_default(lin3):
+  # x0 = 3 / sqrt(0.504) = 4.23 clips to 1. Diffusers' default (use_clipped_model_output=False,
+  # Diffusion Policy's DDIM): x_prev = sqrt(0.9) * 1 + sqrt(0.1) * eps with the network's eps = 0.
+  x, eps = jnp.array([3.0]), jnp.array([0.0])
+  np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([0.0])), [0.9486832981], rtol=1e-6)
+  # With eps re-derived from the clipped x0: eps' = (3 - sqrt(0.504)) / sqrt(0.496) = 3.2517.
+  np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([0.0]), use_clipped_model_output=True),
+                             [1.9769552744], rtol=1e-6)

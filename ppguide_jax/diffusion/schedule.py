@@ -156,19 +156,20 @@ def ddpm_step(schedule: NoiseSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Ar
 
 def ddim_step(schedule: NoiseSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Array,
               t_prev: jax.Array, noise: jax.Array, eta: float | jax.Array = 0.0,
-              clip_sample: bool = True) -> jax.Array:
+              clip_sample: bool = True, use_clipped_model_output: bool = False) -> jax.Array:
   """One DDIM step x_t -> x_{t_prev} (deterministic for eta = 0).
 
   sigma = eta sqrt((1 - abar_prev) / (1 - abar_t) (1 - abar_t / abar_prev));
-  x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - sigma^2) eps' + sigma noise, where eps' is
-  re-derived from the clipped x0 as Diffusers does.
+  x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - sigma^2) eps' + sigma noise. eps' is the
+  network's eps (Diffusers' default ``use_clipped_model_output=False``, which Diffusion Policy's
+  DDIM uses), or with ``use_clipped_model_output=True`` eps re-derived from the clipped x0.
 
   Shapes as in ``ddpm_step``; eta is a scalar (may be traced).
   """
   abar_t = _alpha_bar(schedule, t)
   abar_prev = _alpha_bar(schedule, t_prev)
   x0 = predict_x0(schedule, x_t, eps, t, clip_sample)
-  if clip_sample:
+  if clip_sample and use_clipped_model_output:
     eps = (x_t - jnp.sqrt(abar_t) * x0) / jnp.sqrt(1.0 - abar_t)
   var = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)
   sigma = eta * jnp.sqrt(var)

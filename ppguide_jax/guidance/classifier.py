@@ -16,6 +16,16 @@ guidance on noisy chunks x_k, so each training chunk is replaced by
 ``x_k = sqrt(abar_k) a + sqrt(1 - abar_k) eps`` with k ~ U{0, ..., K-1}, eps ~ N(0, I) drawn
 afresh at every step, and k is fed to the network (sinusoidal embedding).
 
+Classifier modes (``classifier_mode_config``): "paper" is PPGuide's classifier, a plain MLP on
+the clean (observation, action chunk) pair with standard cross-entropy (no step input, no noise
+augmentation, no class weights); "noise_aware" is this library's earlier default, trained on noised
+chunks at random k with k as an input and inverse-frequency class weights.
+
+Action-value guide (``train_value_guide``): the same network trained on counterfactual branch
+outcomes (``ppguide_jax.branch``): for a state's candidate chunk, the soft target is (success
+rate, 1 - success rate, 0) over (SR, FR, IR), so log P(SR) is the log success probability and
+every guidance form of ``steer`` and ``rerank`` applies unchanged.
+
 References:
   Dhariwal & Nichol, Diffusion Models Beat GANs on Image Synthesis, 2021 (noise-aware
   classifiers for guidance).
@@ -36,6 +46,7 @@ import optax
 from ppguide_jax.mil.relabel import NUM_CLASSES
 
 IMBALANCE_MODES = ("weighted", "balanced", "none")
+CLASSIFIER_MODES = ("paper", "noise_aware")
 
 
 def sinusoidal_embedding(k: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:
@@ -133,6 +144,23 @@ class GuideTrainConfig:
     if self.step_embed_dim and not self.noise_actions:
       raise ValueError("GuideTrainConfig.step_embed_dim must be 0 when noise_actions is False "
                        "(the step input would only ever see k = 0)")
+
+
+def classifier_mode_config(mode: str, *, hidden_dims=(256, 256), steps: int = 2000, batch_size: int = 256,
+                           imbalance: str = "weighted", noise_actions: bool = True) -> GuideTrainConfig:
+  """The GuideTrainConfig of a classifier mode.
+
+  "paper": clean chunks, no step input, plain cross-entropy (``imbalance`` and ``noise_actions``
+  are ignored). "noise_aware": ``noise_actions`` and ``imbalance`` as given, a 32-wide step
+  embedding when ``noise_actions``.
+  """
+  if mode not in CLASSIFIER_MODES:
+    raise ValueError(f"classifier mode must be one of {CLASSIFIER_MODES}, got {mode!r}")
+  if mode == "paper":
+    return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=0, steps=steps, batch_size=batch_size,
+                            imbalance="none", noise_actions=False)
+  return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=32 if noise_actions else 0, steps=steps,
+                          batch_size=batch_size, imbalance=imbalance, noise_actions=noise_actions)
 
 
 def class_weights(labels: jax.Array) -> jax.Array:
@@ -292,3 +320,75 @@ def train_guide_classifiers(key: jax.Array, obs: jax.Array, act: jax.Array, labe
   return _train_all(key, obs, act, labels.astype(jnp.int32), alphas_cumprod,
                     jnp.asarray(learning_rate, jnp.float32), jnp.asarray(weight_decay, jnp.float32),
                     cfg=cfg)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _train_value(key, obs, act, success_rate, alphas_cumprod, learning_rate, weight_decay, cfg):
+  model = cfg.model()
+  key_init, key = jax.random.split(key)
+  params = model.init(key_init, obs[:1], act[:1], jnp.zeros((1,), jnp.int32))
+  targets = jnp.stack([success_rate, 1.0 - success_rate, jnp.zeros_like(success_rate)], axis=-1)
+  tx = optax.adamw(learning_rate, weight_decay=weight_decay)
+  batch = min(cfg.batch_size, obs.shape[0])
+
+  def step(carry, _):
+    params, opt_state, key = carry
+    key, key_idx, key_k, key_eps = jax.random.split(key, 4)
+    idx = jax.random.randint(key_idx, (batch,), 0, obs.shape[0])
+    o, a, y = obs[idx], act[idx], targets[idx]
+    if cfg.noise_actions:
+      k = jax.random.randint(key_k, (batch,), 0, alphas_cumprod.shape[0])
+      abar = alphas_cumprod[k][:, None, None]
+      a = jnp.sqrt(abar) * a + jnp.sqrt(1.0 - abar) * jax.random.normal(key_eps, a.shape)
+    else:
+      k = jnp.zeros((batch,), jnp.int32)
+    loss, grads = jax.value_and_grad(
+        lambda p: jnp.mean(optax.softmax_cross_entropy(model.apply(p, o, a, k), y)))(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state, key), loss
+
+  (params, _, _), losses = jax.lax.scan(step, (params, tx.init(params), key), None, length=cfg.steps)
+  return params, losses
+
+
+def train_value_guide(key: jax.Array, obs: jax.Array, act: jax.Array, success_rate: jax.Array,
+                      cfg: GuideTrainConfig = GuideTrainConfig(), *, alphas_cumprod: Optional[jax.Array] = None,
+                      learning_rate: float = 1e-3, weight_decay: float = 1e-4) -> tuple[Any, jax.Array]:
+  """Trains an action-value guide on branch outcomes: P(success | obs, action chunk).
+
+  Args:
+    key: PRNG key.
+    obs: (M, T_o, obs_dim) normalised observation chunks of the branch states (one row per
+      (state, candidate)).
+    act: (M, T_p, act_dim) the candidate chunks (normalised, clean).
+    success_rate: (M,) float in [0, 1], each candidate's success over its continuations.
+    cfg: the GuideTrainConfig (architecture, steps, batch, noise augmentation); ``imbalance``
+      is not used.
+    alphas_cumprod: (K,), required when ``cfg.noise_actions``.
+    learning_rate, weight_decay: AdamW.
+
+  Returns:
+    params: one classifier's parameters (no leading axis); log_softmax of its logits gives
+      log P(success) in the SR slot and log P(failure) in the FR slot.
+    losses: (cfg.steps,) soft cross-entropy per step.
+  """
+  cfg.validate()
+  obs, act, success_rate = jnp.asarray(obs), jnp.asarray(act), jnp.asarray(success_rate, jnp.float32)
+  m = obs.shape[0]
+  if obs.ndim != 3 or act.ndim != 3 or act.shape[0] != m or success_rate.shape != (m,):
+    raise ValueError(f"obs (M, T_o, obs_dim), act (M, T_p, act_dim) and success_rate (M,) must share M, got "
+                     f"{obs.shape}, {act.shape}, {success_rate.shape}")
+  if m == 0:
+    raise ValueError("train_value_guide: no training rows")
+  if not (bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.all(jnp.isfinite(act)))):
+    raise ValueError("train_value_guide: obs or act has NaN or inf values")
+  if not bool(jnp.all((success_rate >= 0) & (success_rate <= 1))):
+    raise ValueError("train_value_guide: success_rate must lie in [0, 1]")
+  if cfg.noise_actions:
+    if alphas_cumprod is None:
+      raise ValueError("alphas_cumprod is required when GuideTrainConfig.noise_actions is True")
+    alphas_cumprod = jnp.asarray(alphas_cumprod, jnp.float32)
+  else:
+    alphas_cumprod = jnp.ones((1,), jnp.float32)
+  return _train_value(key, obs, act, success_rate, alphas_cumprod, jnp.asarray(learning_rate, jnp.float32),
+                      jnp.asarray(weight_decay, jnp.float32), cfg=cfg)

@@ -1,0 +1,59 @@
+"""Paired comparisons of success rates on the same seeds: intervals, p-values, power.
+
+Every method of an evaluation runs on the same test seeds as DP (same initial states, same
+sampler noise where the method does not change it), so a method's difference to DP is a paired
+difference: its uncertainty comes from the discordant episodes only.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+Z95 = 1.959964
+Z80 = 0.841621  # one-sided z of 80% power
+
+
+def paired_difference(base: np.ndarray, other: np.ndarray, z: float = Z95) -> dict:
+  """Mean paired difference other - base of binary outcomes on the same seeds, with its interval.
+
+  Args:
+    base, other: (n,) bool outcomes of the same n episodes.
+    z: normal quantile of the interval (default 95%).
+
+  Returns:
+    dict: diff (other - base success rate), ci_low, ci_high (Wald interval of the mean of the
+    paired differences d_i = other_i - base_i, se = sd(d) / sqrt(n), sd with ddof = 1),
+    n, n_better (other succeeds, base fails), n_worse, and mde, the minimum detectable
+    difference at this n (two-sided 5%, 80% power): (1.96 + 0.84) sd(d) / sqrt(n), with sd(d)
+    floored at that of one discordant pair in 20 so that a run without discordance still says
+    something.
+  """
+  base, other = np.asarray(base, bool), np.asarray(other, bool)
+  if base.shape != other.shape or base.ndim != 1:
+    raise ValueError(f"paired outcomes must be two (n,) arrays, got {base.shape} and {other.shape}")
+  n = base.size
+  if n < 2:
+    raise ValueError(f"need at least 2 paired episodes, got {n}")
+  d = other.astype(np.float64) - base.astype(np.float64)
+  mean, sd = float(d.mean()), float(d.std(ddof=1))
+  se = sd / math.sqrt(n)
+  sd_floor = math.sqrt(0.05)  # 1 discordant episode in 20
+  mde = (Z95 + Z80) * max(sd, sd_floor) / math.sqrt(n)
+  return {"diff": mean, "ci_low": mean - z * se, "ci_high": mean + z * se, "n": int(n),
+          "n_better": int(np.sum(other & ~base)), "n_worse": int(np.sum(~other & base)), "mde": mde}
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+  """Holm-Bonferroni adjusted p-values (same order as given; NaN entries are left out and kept NaN)."""
+  p = np.asarray(p_values, np.float64)
+  idx = [i for i in range(p.size) if np.isfinite(p[i])]
+  order = sorted(idx, key=lambda i: p[i])
+  m = len(order)
+  out = np.full(p.size, np.nan)
+  running = 0.0
+  for rank, i in enumerate(order):
+    running = max(running, min(1.0, (m - rank) * p[i]))
+    out[i] = running
+  return out.tolist()
