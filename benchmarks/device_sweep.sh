@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One device call of the full square sweep (issue 5/6): installs the carried wheels once into
+# One device call of the full square sweep: installs the carried wheels once into
 # workdir_site/ (git-ignored, kept while the machine stays warm), runs or resumes the sweep under
 # a time limit, and copies the small results to $OUT. A call cut by the limit is resumed by the
 # next call on the same warm machine (the pipeline resumes from its finished stages).
@@ -20,5 +20,23 @@ mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
 python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
 python3 -m benchmarks.sweep --workdir="$wd" --out="$OUT/sweep_figure.json" 2>&1 | grep -v -i warp  # figure 4's table
-[ -d "$wd/report" ] && cp "$wd/report/"*.md "$wd/report/"*.csv "$wd/report/"*.png "$OUT/" 2>/dev/null
+# The small results in one archive (the device returns at most 8 files): the report, every stage's
+# stage.json, the evaluation's per-method files (a later machine resumes from them) and the
+# branches stage's outcomes and diagnostics.
+pack=$(mktemp -d)/sweep
+mkdir -p "$pack"
+[ -d "$wd/report" ] && cp -r "$wd/report" "$pack/"
+for d in "$wd"/*/ "$wd"/*.partial/; do
+  [ -d "$d" ] || continue
+  n=$(basename "$d")
+  case "$n" in policy*|demos*|rollouts*|.jax_cache) continue ;; esac
+  mkdir -p "$pack/$n"
+  find "$d" -maxdepth 1 -type f \( -name '*.json' -o -name '*.npz' -o -name '*.msgpack' -o -name 'fingerprint' \) \
+    -size -8M -exec cp {} "$pack/$n/" \;
+done
+for n in demos policy rollouts; do
+  [ -f "$wd/$n/stage.json" ] && mkdir -p "$pack/$n" && cp "$wd/$n/stage.json" "$pack/$n/"
+done
+cp "$wd/config.json" "$pack/" 2>/dev/null
+tar czf "$OUT/sweep.tgz" -C "$(dirname "$pack")" sweep
 ls -la "$OUT"

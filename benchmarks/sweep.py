@@ -22,6 +22,7 @@ from typing import Any
 
 # The stages that train the base policy; the target counts everything after them.
 BASE_STAGES = ("demos", "policy")
+GPU_TARGET_MIN = 15.0  # one GPU, the full preset (issue 6)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -34,10 +35,12 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--workdir", required=True, help="the sweep's work directory")
   p.add_argument("--run", action="store_true",
                  help="run or resume `python -m experiments.sweep --workdir=<workdir> <args after -->` first")
-  p.add_argument("--target_min", type=float, default=15.0, help="target for the stages after base-policy training")
+  p.add_argument("--target_min", type=float, default=None,
+                 help=f"target for the stages after base-policy training (default: {GPU_TARGET_MIN:g} min where "
+                      f"the stages ran on a GPU; none on a CPU)")
   p.add_argument("--out", default=os.path.join("benchmarks", "results", "sweep.json"), help="JSON output path")
   args = p.parse_args(argv)
-  if args.target_min <= 0:
+  if args.target_min is not None and args.target_min <= 0:
     p.error(f"--target_min must be > 0, got {args.target_min}")
   if args.run and not any(a.startswith("--config") for a in sweep_argv):
     p.error("--run needs the sweep's flags after --, at least --config=configs/<task>.py")
@@ -61,8 +64,11 @@ def run_sweep(workdir: str, sweep_argv: list[str]) -> dict[str, Any]:
 def collect(workdir: str) -> dict[str, Any]:
   """Per-stage wall times of the finished stages whose fingerprint matches the workdir's config.
 
-  Returns {"task", "stages": {stage: {"wall_s", "summary"}}, "methods": {name: {"wall_s",
-  "episodes"}}, "missing": [stages not finished]}. Raises SystemExit naming what is wrong with the
+  A stage's wall time is the sum over the processes that worked on it (a resumed stage counts
+  every run); ``runs`` and ``backends`` say how many and on what (unknown in a stage.json written
+  before the runs were recorded). Returns {"task", "stages": {stage: {"wall_s", "summary", "runs",
+  "backends"}}, "methods": {name: {"wall_s", "episodes"}}, "missing": [stages not finished],
+  "backends": [every backend a stage ran on]}. Raises SystemExit naming what is wrong with the
   work directory.
   """
   from ppguide_jax import checkpoint
@@ -74,11 +80,15 @@ def collect(workdir: str) -> dict[str, Any]:
     raise SystemExit(f"--workdir: {e}") from e
   stages, missing = {}, []
   for stage in pipeline.STAGES:
+    if stage not in wd.fps:  # an optional stage this config leaves off
+      continue
     rec = wd.record(stage)
     if rec is None:
       missing.append(stage)
     else:
-      stages[stage] = {"wall_s": float(rec["wall_s"]), "summary": rec.get("summary", {})}
+      runs = rec.get("runs", [])
+      stages[stage] = {"wall_s": float(rec["wall_s"]), "summary": rec.get("summary", {}), "runs": len(runs) or 1,
+                       "backends": sorted({r.get("backend", "?") for r in runs})}
   methods = {}
   eval_dir = wd.done_dir("evaluation") if "evaluation" in stages else wd.partial_dir("evaluation")
   # an unfinished stage counts only if begun with the same config
@@ -89,30 +99,37 @@ def collect(workdir: str) -> dict[str, Any]:
       r = checkpoint.load_arrays(npz)
       methods[name] = {"wall_s": float(r["wall_s"]), "episodes": int(r["episodes"]),
                        "test_success": float(r["test"].mean())}
+  backends = sorted({b for rec in stages.values() for b in rec["backends"]})
   return {"task": cfg.task, "methods_configured": list(cfg.eval.methods), "stages": stages, "methods": methods,
-          "missing": missing}
+          "missing": missing, "backends": backends}
 
 
 def evaluation_wall(data: dict[str, Any]) -> float | None:
   """The evaluation's wall time: the stage's own, or the sum of its methods' if larger.
 
-  A stage resumed by a second process records only that process's time; each method's .npz keeps
-  the time the method took when it ran, so their sum is the honest figure then.
+  The stage's own sums every process that worked on it; a stage.json written before stage times
+  were summed over resumes records only the last process's, and then the methods' sum (each
+  method's .npz keeps the time it took when it ran) is the honest figure.
   """
   if "evaluation" not in data["stages"]:
     return None
   return max(data["stages"]["evaluation"]["wall_s"], sum(m["wall_s"] for m in data["methods"].values()))
 
 
-def report(data: dict[str, Any], target_min: float, run_wall: float | None = None) -> str:
+def report(data: dict[str, Any], target_min: float | None, run_wall: float | None = None) -> str:
   from benchmarks.common import markdown_table
 
-  lines = [f"## Sweep of {data['task']}: wall time per stage (incl. compiles)", ""]
+  lines = [f"## Sweep of {data['task']}: wall time per stage (incl. compiles, summed over resumed runs)", ""]
   rows, walls = [], {}
   for stage, rec in data["stages"].items():
     wall = evaluation_wall(data) if stage == "evaluation" else rec["wall_s"]
     walls[stage] = wall
-    rows.append([stage, f"{wall:.1f} s", "base-policy training" if stage in BASE_STAGES else "after training"])
+    note = "base-policy training" if stage in BASE_STAGES else "after training"
+    if rec.get("runs", 1) > 1:
+      note += f"; {rec['runs']} runs"
+    if rec.get("backends"):
+      note += f"; on {'/'.join(rec['backends'])}"
+    rows.append([stage, f"{wall:.1f} s", note])
   for name, m in data["methods"].items():
     rows.append([f"evaluation: {name}", f"{m['wall_s']:.1f} s",
                  f"{m['episodes']} episodes, {m['episodes'] / m['wall_s']:.1f} episodes/s, test success "
@@ -123,10 +140,18 @@ def report(data: dict[str, Any], target_min: float, run_wall: float | None = Non
   if data["missing"]:
     lines.append(f"Not finished (not counted): {', '.join(data['missing'])}.")
   total_after = sum(walls[s] for s in after)
-  status = "ok" if total_after <= 60 * target_min else "MISS"
+  backends = data.get("backends", [])
+  on_gpu_only = not backends or all(b in ("gpu", "cuda", "rocm") for b in backends)  # unknown: as before
   partial = " (partial: not every stage is finished)" if data["missing"] else ""
-  lines.append(f"After base-policy training ({', '.join(after)}): {total_after:.1f} s = {total_after / 60:.1f} min"
-               f"{partial}; target {target_min:g} min: {status}.")
+  head = f"After base-policy training ({', '.join(after)}): {total_after:.1f} s = {total_after / 60:.1f} min{partial}"
+  if target_min is None and not on_gpu_only:
+    # The default target is a one-GPU figure: a run on another backend is reported, not judged.
+    lines.append(f"{head}; the {GPU_TARGET_MIN:g}-minute target is for one GPU and the stages ran on "
+                 f"{'/'.join(backends)}: not compared (give --target_min to compare).")
+  else:
+    target_min = GPU_TARGET_MIN if target_min is None else target_min
+    status = "ok" if total_after <= 60 * target_min else "MISS"
+    lines.append(f"{head}; target {target_min:g} min: {status}.")
   lines.append(f"Every finished stage: {sum(walls.values()):.1f} s = {sum(walls.values()) / 60:.1f} min.")
   if run_wall is not None:
     lines.append(f"The sweep process of this run (JAX start-up and cached stages included): {run_wall:.1f} s.")

@@ -34,6 +34,10 @@ _Z = flags.DEFINE_float("z", None, "Guide classifier's z threshold; default: PPG
                         "evaluation stage is done, else config.z_grid[0].")
 _W_FR = flags.DEFINE_list("w_fr", ["0.3", "1", "3", "10", "30"], "FR repulsion strengths to probe.")
 _W_SR_RATIO = flags.DEFINE_float("w_sr_ratio", 0.1, "w_sr = ratio x w_fr (the paper keeps w_sr << w_fr).")
+_REPULSION = flags.DEFINE_enum("repulsion", "log_p", ["log_p", "log_not_p"],
+                               "Repulsion objective: the paper's -log P(FR) or log(1 - P(FR)).")
+_SHIFT = flags.DEFINE_list("shift", [], "Strengths in units of the x0 shift (make_guidance's shift) to probe "
+                           "instead of raw weights; each row then has w_fr 1, w_sr = w_sr_ratio.")
 _METHOD = flags.DEFINE_string("method", "PPGuide", "Whose guide mask to use (PPGuide, PPGuide-CG).")
 _NUM_OBS = flags.DEFINE_integer("num_obs", 1024, "Observation histories sampled from the rollouts.")
 _EPISODES = flags.DEFINE_integer("success_episodes", 0, "Test-seed episodes per weight (0: no rollouts).")
@@ -66,8 +70,12 @@ def main(argv):
   z_i = int(np.argmin([abs(z - g) for g in z_grid]))
   if abs(z - z_grid[z_i]) > 1e-6:
     raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
-  w_fr_values = [float(w) for w in _W_FR.value]  # as given, for the report
+  shift_values = [float(v) for v in _SHIFT.value]
+  if shift_values and (any(v <= 0 for v in shift_values) or not np.all(np.isfinite(shift_values))):
+    raise ValueError(f"--shift must be finite positive strengths, got {_SHIFT.value}")
+  w_fr_values = [1.0] * len(shift_values) if shift_values else [float(w) for w in _W_FR.value]  # as given
   w_fr = np.asarray(w_fr_values, np.float32)
+  shifts = np.asarray(shift_values, np.float32) if shift_values else None
   if w_fr.size == 0 or np.any(w_fr < 0) or not np.all(np.isfinite(w_fr)):
     raise ValueError(f"--w_fr must be finite non-negative strengths, got {_W_FR.value}")
   w_sr = (_W_SR_RATIO.value * w_fr).astype(np.float32)
@@ -96,9 +104,10 @@ def main(argv):
   cond = jnp.asarray(np.asarray(obs)[pick].reshape(pick.size, c.cond_dim))
   start = time.time()
   # Parameters as arguments, not closed over: XLA would embed 65M weights as constants.
-  effect = jax.jit(lambda p, g, cd, k, a, b, m: guidance_effect(
-      policy, p, apply, g, cd, k, a, b, m, scale_by_sigma=cfg.eval.scale_by_sigma))(
-          params, guide, cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr), mask)
+  effect = jax.jit(lambda p, g, cd, k, a, b, m, sh: guidance_effect(
+      policy, p, apply, g, cd, k, a, b, m, scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=_REPULSION.value,
+      shift=sh))(params, guide, cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr), mask,
+                 None if shifts is None else jnp.asarray(shifts))
   effect = jax.device_get(effect)
   probe_s = time.time() - start
   from_success = outcome[pick]
@@ -108,13 +117,16 @@ def main(argv):
   for i in range(w_fr.size):
     p = effect.probs[i]
     rows.append({"w_sr": _W_SR_RATIO.value * w_fr_values[i], "w_fr": w_fr_values[i],
+                 "x0_shift": shift_values[i] if shift_values else float("nan"),
                  "shift_rms": float(effect.shift_rms[i].mean()),
+                 "shift_over_spread": float(effect.shift_rms[i].mean() / effect.spread_rms.mean()),
                  "shift_rms_p90": float(np.quantile(effect.shift_rms[i], 0.9)),
                  "exec_shift_rms": float(effect.exec_shift_rms[i].mean()),
                  "p_sr": float(p[:, 0].mean()), "p_fr": float(p[:, 1].mean()),
                  "p_fr_failed_bags": float(p[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
                  "class_changed": float(np.mean(p.argmax(-1) != base.argmax(-1)))})
   result = {"epoch": epoch, "z": z_grid[z_i], "method": method.name, "num_obs": int(pick.size),
+            "repulsion": _REPULSION.value, "spread_rms": float(effect.spread_rms.mean()),
             "num_obs_from_failed_bags": int(np.sum(~from_success)), "scale_by_sigma": bool(cfg.eval.scale_by_sigma),
             "base_p_sr": float(base[:, 0].mean()), "base_p_fr": float(base[:, 1].mean()),
             "base_p_fr_failed_bags": float(base[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
@@ -137,7 +149,10 @@ def main(argv):
     items = lambda v: np.repeat(v, n)
     guided = pipeline.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w_fr.size),
                                 np.full((w_fr.size * n,), z_i, np.int32), items(w_sr), items(w_fr), cfg.eval.chunk,
-                                "probe guided").reshape(len(eval_epochs), w_fr.size, n)
+                                "probe guided",
+                                extra=(items(np.zeros_like(w_fr) if shifts is None else shifts),
+                                       np.full((w_fr.size * n,), _REPULSION.value == "log_not_p", bool))
+                                ).reshape(len(eval_epochs), w_fr.size, n)
     rate = np.concatenate([dp.mean(axis=1)[:, None], guided.mean(axis=2)], axis=1)  # (C, 1 + W)
     result["success"] = {"epochs": eval_epochs, "w_fr": [0.0] + w_fr_values, "rate": rate.tolist(), "episodes": n,
                          "wall_s": time.time() - start}
@@ -158,11 +173,15 @@ def report_md(r: dict) -> str:
            f"{r['num_obs']} observation histories from the rollouts ({r['num_obs_from_failed_bags']} from failed "
            f"bags), one sampler noise for every row; chunks in normalised units ([-1, 1]); classifier "
            f"probabilities of the final chunk at k = 0. Unguided: P(SR) {r['base_p_sr']:.3f}, P(FR) "
-           f"{r['base_p_fr']:.3f} (failed bags: {r['base_p_fr_failed_bags']:.3f}).", "",
-           "| w_sr | w_fr | chunk shift RMS (mean, p90) | executed shift RMS | P(SR) | P(FR) | P(FR), failed bags | argmax changed |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+           f"{r['base_p_fr']:.3f} (failed bags: {r['base_p_fr_failed_bags']:.3f}). Repulsion "
+           f"{r.get('repulsion', 'log_p')}; the policy's own seed-to-seed spread (RMS between two unguided "
+           f"chunks of one condition) is {r.get('spread_rms', float('nan')):.4f}.", "",
+           "| w_sr | w_fr | x0 shift | chunk shift RMS (mean, p90) | shift / spread | executed shift RMS | P(SR) | P(FR) | P(FR), failed bags | argmax changed |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for row in r["rows"]:
-    lines.append(f"| {row['w_sr']:g} | {row['w_fr']:g} | {row['shift_rms']:.4f}, {row['shift_rms_p90']:.4f} | "
+    x0 = f"{row['x0_shift']:g}" if np.isfinite(row.get("x0_shift", float("nan"))) else ""
+    lines.append(f"| {row['w_sr']:g} | {row['w_fr']:g} | {x0} | {row['shift_rms']:.4f}, {row['shift_rms_p90']:.4f} | "
+                 f"{row.get('shift_over_spread', float('nan')):.3f} | "
                  f"{row['exec_shift_rms']:.4f} | {row['p_sr']:.3f} | {row['p_fr']:.3f} | "
                  f"{row['p_fr_failed_bags']:.3f} | {row['class_changed']:.3f} |")
   if "success" in r:

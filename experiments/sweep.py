@@ -1,6 +1,9 @@
 """The main job: the PPGuide pipeline for one task, resumable, into a work directory.
 
   python -m experiments.sweep --config=configs/square.py:smoke --workdir=workdir/square_smoke
+
+An error prints one line naming the problem and the fix (the traceback with --traceback or
+--verbosity=1); Ctrl-C exits with status 130, and rerunning the same command resumes.
 """
 from absl import app, flags, logging
 from ml_collections import config_flags
@@ -13,6 +16,7 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for the stages' outputs (resumable).")
 _UNTIL = flags.DEFINE_enum("until", None, list(pipeline.STAGES),
                            "Stop after this stage (e.g. classifiers, for experiments.probe_guidance).")
+flags.DEFINE_bool("traceback", False, "On an error, print the traceback too (as --verbosity=1 does).")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -27,4 +31,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  pipeline.guard(lambda: app.run(main))  # one line per error, flag parsing included

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from ppguide_jax.methods import METHODS
+from ppguide_jax.methods import METHODS, PAPER_METHODS
 
 PRESETS = ("full", "hetero", "smoke", "ci")
 
@@ -60,6 +60,10 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.policy.sampler = "ddpm"
   c.policy.num_inference_steps = ml_collections.config_dict.placeholder(int)
   c.policy.conv_impl = "im2col"
+  # Computation dtype of the U-Net when sampling (rollouts, evaluation): "float32" or "bfloat16"
+  # (bf16 matmuls and activations; GroupNorm statistics, sampler update and eps in float32).
+  # Training is float32 either way, so this field does not re-train the policy.
+  c.policy.inference_dtype = "float32"
 
   c.train = ml_collections.ConfigDict()
   c.train.num_epochs = 550
@@ -104,19 +108,63 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.classifier.learning_rate = 1e-3
   c.classifier.imbalance = "weighted"
   c.classifier.noise_actions = True  # train on noised chunks x_k at random diffusion steps
+  # "paper": PPGuide's classifier (clean chunks, no step input, plain cross-entropy: imbalance and
+  # noise_actions are then ignored); "noise_aware": noised chunks with k as input, `imbalance` as
+  # set (this library's earlier default; a config without the field means it).
+  c.classifier.mode = "paper"
+
+  # Counterfactual branch rollouts (ppguide_jax/branch.py, the `branches` stage after
+  # `classifiers`): from `num_states` states along the rollouts of checkpoint `epoch`, at relative
+  # positions `positions` of the episodes, `num_candidates` policy chunks each, executed and
+  # continued with the unguided policy under `num_continuations` seeds. Gives the ground truth
+  # of whether the action matters and whether the guide ranks actions, and trains the
+  # action-value guide of the Value-* methods.
+  c.branches = ml_collections.ConfigDict()
+  c.branches.enabled = True
+  c.branches.epoch = 450
+  c.branches.num_states = 200
+  c.branches.num_candidates = 8
+  c.branches.num_continuations = 4
+  c.branches.positions = (0.1, 0.3, 0.5, 0.7, 0.9)
+  c.branches.chunk = 64  # states per compiled call (each state runs num_candidates x num_continuations lanes)
+  c.branches.value_steps = 2000  # Adam steps of the action-value guide
+  c.branches.value_hidden_dims = (256, 256)
 
   # Evaluation grid: methods x checkpoints x z x w_sr x w_fr x episodes.
   c.eval = ml_collections.ConfigDict()
   c.eval.epochs = (500, 550)
-  c.eval.methods = tuple(METHODS)
+  c.eval.methods = PAPER_METHODS
   c.eval.w_sr_grid = (0.0, 0.03)
   c.eval.w_fr_grid = (0.25, 0.3, 0.35)
-  c.eval.scale_by_sigma = False  # eq. 6's magnitudes (see guidance/steer.py)
+  c.eval.scale_by_sigma = False  # eq. 5's magnitudes (see guidance/steer.py)
   c.eval.ss_steps = 4
   c.eval.val_episodes = 50  # per grid cell and checkpoint, to choose the cell
   c.eval.test_episodes = 200  # fresh seeds, to report the chosen cell
   c.eval.chunk = 1024  # at most this many rollout items (cell x episode) per compiled call and checkpoint, split evenly
+  # The guided methods' grid uses these z of z_grid (empty: all of them).
+  c.eval.z_choices = ()
+  # "shift" methods (methods.py): the RMS change of the predicted clean chunk per guided step,
+  # with the direction's mix w_sr : w_fr = sr_fr_ratio : 1.
+  c.eval.shift_grid = (0.03, 0.1)
+  c.eval.sr_fr_ratio = 0.1
+  c.eval.rerank_candidates = 4  # N of the Rerank methods (each call samples N chunks: N times DP's cost)
+  # DP and DP-SS also run on the validation seeds, so validation curves compare like with like.
+  c.eval.baselines_on_val = True
 
+  if preset in ("full", "hetero"):
+    # The powered protocol: a small grid at 250 validation episodes per cell and checkpoint, and
+    # 1000 paired test episodes per method and checkpoint (minimum detectable paired difference
+    # about 5-6 points at 80% power; the report prints it).
+    c.eval.methods = ("DP", "PPGuide", "Rerank", "Value-rerank", "PPGuide-shift", "Value-shift", "PPGuide-CG",
+                      "PPGuide-x0", "DP-SS", "PPGuide-SS")
+    c.eval.z_choices = (2.0,)
+    c.eval.w_sr_grid = (0.03,)
+    c.eval.w_fr_grid = (0.25, 0.35)
+    c.eval.val_episodes = 250
+    c.eval.test_episodes = 1000
+    # 500 items x 2 checkpoints per compiled call: the validation grids (1 or 2 cells x 250) and the
+    # test split (2 x 500) then need no padding, and one shape serves a method's whole evaluation.
+    c.eval.chunk = 500
   if preset == "hetero":
     c.train.num_epochs = 1600
     c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 1300, 1400, 1500, 1600)
@@ -145,6 +193,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.rollouts.episodes_per_checkpoint = 16
       c.mil.num_steps = 500
       c.classifier.num_steps = 500
+      c.branches.enabled = False  # the CPU smoke run stays short; the ci preset covers the stage
       c.z_grid = (1.5, 2.0)
       c.eval.epochs = (175, 200)
       c.eval.w_sr_grid = (0.03,)
@@ -161,6 +210,14 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.rollouts.episodes_per_checkpoint = 4
       c.mil.num_steps = 50
       c.classifier.num_steps = 50
+      c.branches.epoch = 4
+      c.branches.num_states = 4
+      c.branches.num_candidates = 2
+      c.branches.num_continuations = 2
+      c.branches.positions = (0.2, 0.6)
+      c.branches.chunk = 4
+      c.branches.value_steps = 20
+      c.branches.value_hidden_dims = (32, 32)
       c.z_grid = (1.0, 1.5)
       c.eval.epochs = (4, 6)
       c.eval.w_sr_grid = (0.03,)
@@ -196,6 +253,29 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     fail("task", f"unknown task {c.task!r}; registered: {list_envs()}")
   if not c.eval.methods:
     fail("eval.methods", "empty")
+  if c.classifier.get("mode", "noise_aware") not in ("paper", "noise_aware"):
+    fail("classifier.mode", f"must be 'paper' or 'noise_aware', got {c.classifier.mode!r}")
+  for z in c.eval.get("z_choices", ()):
+    if not any(abs(z - g) < 1e-9 for g in c.z_grid):
+      fail("eval.z_choices", f"{z} is not in z_grid {tuple(c.z_grid)}")
+  if any(not s > 0 for s in c.eval.get("shift_grid", (0.03,))):
+    fail("eval.shift_grid", f"shifts must be > 0, got {tuple(c.eval.shift_grid)}")
+  if not c.eval.get("sr_fr_ratio", 0.1) >= 0:
+    fail("eval.sr_fr_ratio", f"must be >= 0, got {c.eval.sr_fr_ratio}")
+  if int(c.eval.get("rerank_candidates", 1)) < 1:
+    fail("eval.rerank_candidates", f"must be >= 1, got {c.eval.rerank_candidates}")
+  uses_value = any(METHODS[m].guide == "value" for m in c.eval.methods if m in METHODS)
+  b = c.get("branches")
+  if uses_value and not (b is not None and b.enabled):
+    fail("branches.enabled", "the Value-* methods need the branches stage (its action-value guide)")
+  if b is not None and b.enabled:
+    for name in ("num_states", "num_candidates", "num_continuations", "chunk", "value_steps"):
+      if int(b[name]) < 1:
+        fail(f"branches.{name}", f"must be >= 1, got {b[name]}")
+    if b.epoch not in tuple(c.rollouts.epochs):
+      fail("branches.epoch", f"{b.epoch} is not a rollout checkpoint (rollouts.epochs {tuple(c.rollouts.epochs)})")
+    if not b.positions or any(not 0.0 <= q < 1.0 for q in b.positions):
+      fail("branches.positions", f"relative call positions must lie in [0, 1), got {tuple(b.positions)}")
   for m in c.eval.methods:
     if m not in METHODS:
       fail("eval.methods", f"unknown method {m!r}; expected some of {list(METHODS)}")
@@ -208,6 +288,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
       fail(field, f"guidance weights must be >= 0, got {tuple(grid)}")
   if any(not 0.0 < z < 5.0 for z in c.z_grid):
     fail("z_grid", f"z thresholds must lie in (0, 5), got {tuple(c.z_grid)}")
+  if c.policy.get("inference_dtype", "float32") not in ("float32", "bfloat16"):
+    fail("policy.inference_dtype", f"must be 'float32' or 'bfloat16', got {c.policy.inference_dtype!r}")
   if c.policy.action_horizon > c.policy.pred_horizon:
     fail("policy.action_horizon", f"T_a={c.policy.action_horizon} > T_p={c.policy.pred_horizon}")
   saved = set(c.train.checkpoint_epochs)

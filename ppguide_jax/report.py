@@ -36,26 +36,54 @@ def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _load_methods(cfg, eval_dir):
-  return {m: checkpoint.load_arrays(os.path.join(eval_dir, f"{m}.npz")) for m in cfg.eval.methods}
+  return {m: checkpoint.load_arrays(os.path.join(eval_dir, f"{m}.npz")) for m in cfg.eval.methods
+          if os.path.exists(os.path.join(eval_dir, f"{m}.npz"))}
+
+
+def _num(r, key) -> float:
+  # float32 grid values, printed as the config wrote them (0.03, not 0.0299999993).
+  return float(f"{float(r[key]):.6g}") if key in r else float("nan")
 
 
 def table_rows(cfg, results) -> list[dict]:
+  """Table I rows: per evaluation checkpoint and pooled over them ("all"), per method.
+
+  Each row: success with its 95% Wilson interval; against DP on the same test seeds the paired
+  difference with its 95% interval (``stats.paired_difference``), the exact McNemar p and its Holm
+  adjustment over the methods compared at that checkpoint, and the minimum detectable difference
+  (80% power) at this number of episodes; the chosen cell.
+  """
+  from ppguide_jax import stats
   rows = []
   base = results.get("DP")
-  for ci, epoch in enumerate(cfg.eval.epochs):
+  epochs = [int(e) for e in cfg.eval.epochs]
+  groups = [(str(e), lambda a, ci=ci: np.asarray(a[ci], bool)) for ci, e in enumerate(epochs)]
+  if len(epochs) > 1:
+    groups.append(("all", lambda a: np.asarray(a, bool).reshape(-1)))
+  for label, pick in groups:
+    group = []
     for name, r in results.items():
-      test = np.asarray(r["test"][ci], bool)
+      test = pick(r["test"])
       lo, hi = wilson_interval(int(test.sum()), test.size)
-      row = {"task": cfg.task, "epoch": int(epoch), "method": name, "success": float(test.mean()),
+      row = {"task": cfg.task, "epoch": label, "method": name, "success": float(test.mean()),
              "ci_low": lo, "ci_high": hi, "episodes": int(test.size),
-             # float32 grid values, printed as the config wrote them (0.03, not 0.0299999993).
-             "z": float(f"{float(r['z']):.6g}"), "w_sr": float(f"{float(r['w_sr']):.6g}"),
-             "w_fr": float(f"{float(r['w_fr']):.6g}")}
-      if base is not None:
-        b = np.asarray(base["test"][ci], bool)
-        row["diff_vs_dp"] = float(test.mean() - b.mean())
-        row["p_vs_dp"] = mcnemar_exact(b, test) if name != "DP" else float("nan")
-      rows.append(row)
+             "z": _num(r, "z"), "w_sr": _num(r, "w_sr"), "w_fr": _num(r, "w_fr"), "shift": _num(r, "shift")}
+      if "val" in r:
+        row["val_success"] = float(np.asarray(r["val"]).mean(axis=(0, 2)).max() if np.asarray(r["val"]).ndim == 3
+                                   else np.asarray(r["val"]).mean())
+      if base is not None and name != "DP":
+        b = pick(base["test"])
+        if b.shape == test.shape and test.size >= 2:
+          pd = stats.paired_difference(b, test)
+          row.update(diff_vs_dp=pd["diff"], diff_low=pd["ci_low"], diff_high=pd["ci_high"], mde=pd["mde"],
+                     p_vs_dp=mcnemar_exact(b, test))
+      elif name == "DP":
+        row["diff_vs_dp"] = 0.0
+      group.append(row)
+    compared = [r for r in group if "p_vs_dp" in r]
+    for r, adj in zip(compared, stats.holm([r["p_vs_dp"] for r in compared])):
+      r["p_holm"] = adj
+    rows += group
   return rows
 
 
@@ -99,36 +127,47 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
   written = []
-  guided = {m: r for m, r in results.items() if "val" in r}
+  guided = {m: r for m, r in results.items() if "val" in r and "cell_values" in r and m not in ("DP", "DP-SS")}
   dp = results.get("DP")
-  z_grid, w_sr_grid, w_fr_grid = np.asarray(cfg.z_grid), np.asarray(cfg.eval.w_sr_grid), np.asarray(cfg.eval.w_fr_grid)
-  def sensitivity_plot(x, curves, xlabel, ylabel, title, name):
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for label, y in curves:
+  z_grid = np.asarray(cfg.z_grid)
+  dp_val = float(np.asarray(dp["val"]).mean()) if dp is not None and "val" in dp else None
+
+  def sensitivity_plot(curves, xlabel, title, name):
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for label, x, y in curves:
       ax.plot(x, y, "o-", label=label)
-    if dp is not None:
-      ax.axhline(np.asarray(dp["test"]).mean(), color="k", ls="--", label="DP (test seeds)")
+    if dp_val is not None:
+      ax.axhline(dp_val, color="k", ls="--", label="DP (same validation seeds)")
+    ax.set_xscale("symlog", linthresh=0.01)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    ax.set_ylabel("success rate (validation)")
     ax.set_title(f"{cfg.task}: {title}")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(os.path.join(out, name), dpi=120)
     plt.close(fig)
     written.append(name)
 
-  if guided:
-    shape = (len(z_grid), len(w_sr_grid), len(w_fr_grid))
-    val = {m: np.asarray(r["val"]).mean(axis=(0, 2)).reshape(shape) for m, r in guided.items()}
-    # Figure 4: validation success vs w_fr (mean over checkpoints) at each method's best z and w_sr.
-    best = {m: np.unravel_index(int(r["best"]), shape) for m, r in guided.items()}
-    sensitivity_plot(w_fr_grid, [(f"{m} (z={z_grid[best[m][0]]}, w_sr={w_sr_grid[best[m][1]]})",
-                                  val[m][best[m][0], best[m][1]]) for m in guided],
-                     "w_fr (guidance strength)", "success rate (validation)", "success vs guidance strength",
-                     "success_vs_strength.png")
-    # Figure 5: validation success vs z threshold (mean over checkpoints and the weight grid).
-    sensitivity_plot(z_grid, [(m, val[m].reshape(len(z_grid), -1).mean(1)) for m in guided],
-                     "z-score threshold", "success rate (validation, mean over weights)", "success vs z threshold",
+  # Per cell: (z, w_sr, w_fr, shift); a method's strength is its shift or, for raw weights, w_fr.
+  def strength(values):
+    return np.where(values[:, 3] > 0, values[:, 3], values[:, 2])
+
+  curves, zcurves = [], []
+  for m, r in guided.items():
+    values, val = np.asarray(r["cell_values"], np.float64), np.asarray(r["val"]).mean(axis=(0, 2))
+    best = int(r["best"])
+    same = ((values[:, 0] == values[best, 0]) & (values[:, 1] == values[best, 1])
+            & ((values[:, 3] > 0) == (values[best, 3] > 0)))
+    x = strength(values)[same]
+    order = np.argsort(x)
+    unit = "shift" if values[best, 3] > 0 else "w_fr"
+    curves.append((f"{m} ({unit}; z={values[best, 0]:g})", x[order], val[same][order]))
+    zs = np.unique(values[:, 0])
+    zcurves.append((m, zs, np.array([val[values[:, 0] == z].mean() for z in zs])))
+  if curves:
+    sensitivity_plot(curves, "guidance strength (w_fr, or the x0 shift for shift methods)",
+                     "success vs guidance strength", "success_vs_strength.png")
+    sensitivity_plot(zcurves, "z-score threshold", "success vs z threshold (mean over strengths)",
                      "success_vs_z.png")
   # MIL attention along a few successful and failed trajectories, SR / FR instances marked.
   att, bags, labels = mil_outputs
@@ -157,8 +196,8 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   """Writes report.md, results.csv and PNG plots into ``out``."""
   results = _load_methods(cfg, dirs["evaluation"])
   rows = table_rows(cfg, results)
-  fields = ["task", "epoch", "method", "success", "ci_low", "ci_high", "diff_vs_dp", "p_vs_dp", "episodes",
-            "z", "w_sr", "w_fr"]
+  fields = ["task", "epoch", "method", "success", "ci_low", "ci_high", "diff_vs_dp", "diff_low", "diff_high",
+            "p_vs_dp", "p_holm", "mde", "episodes", "val_success", "z", "w_sr", "w_fr", "shift"]
   with open(os.path.join(out, "results.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
@@ -171,19 +210,31 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     if os.path.exists(path):
       with open(path) as f:
         stage_summaries[stage] = json.load(f)["summary"]
+  cells = {m: int(np.asarray(r["val"]).shape[1]) for m, r in results.items() if "val" in r and m not in ("DP", "DP-SS")}
   lines = [f"# PPGuide on `{cfg.task}` (preset `{cfg.preset}`, seed {cfg.seed})", "",
-           "Success rate on fresh test seeds; guided methods use the grid cell (z, w_sr, w_fr) with the best "
-           "validation success (separate seeds) averaged over the evaluation checkpoints. 95% Wilson intervals; "
-           "p: exact McNemar test against DP on the same seeds (paired episodes).", ""]
-  lines.append("| epoch | method | success | 95% CI | vs DP | p vs DP | episodes | z | w_sr | w_fr |")
+           "Success rate on fresh test seeds; each guided method uses its grid cell with the best validation "
+           "success (separate seeds, averaged over the evaluation checkpoints): "
+           + (", ".join(f"{m} {g} cells" for m, g in cells.items()) or "no guided method") + ", "
+           f"{int(cfg.eval.val_episodes)} validation episodes per cell and checkpoint. 95% Wilson intervals; "
+           "vs DP: the paired difference on the same test seeds with its 95% interval; p: exact McNemar test "
+           "against DP, Holm-adjusted over the methods of the checkpoint; MDE: the paired difference this "
+           "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
+           "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints.", ""]
+  missing = [m for m in cfg.eval.methods if m not in results]
+  if missing:
+    lines += [f"Not evaluated yet (the evaluation stage was cut short; rerun to resume): {', '.join(missing)}.", ""]
+  lines.append("| epoch | method | success | 95% CI | vs DP [95% CI] | p (Holm) | MDE | episodes | val | cell |")
   lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
   for r in rows:
-    diff = f"{100 * r['diff_vs_dp']:+.1f}" if "diff_vs_dp" in r else ""
-    p = f"{r['p_vs_dp']:.3f}" if "p_vs_dp" in r and not math.isnan(r["p_vs_dp"]) else ""
-    guided = not math.isnan(r["z"])
-    cell = f"{r['z']:g} | {r['w_sr']:g} | {r['w_fr']:g}" if guided else " |  | "
+    diff = ""
+    if "diff_low" in r:
+      diff = f"{100 * r['diff_vs_dp']:+.1f} [{100 * r['diff_low']:+.1f}, {100 * r['diff_high']:+.1f}]"
+    p = f"{r['p_vs_dp']:.3f} ({r['p_holm']:.3f})" if "p_holm" in r else ""
+    mde = f"{100 * r['mde']:.1f}" if "mde" in r else ""
+    val = f"{100 * r['val_success']:.1f}%" if "val_success" in r else ""
+    cell = ", ".join(f"{k}={r[k]:g}" for k in ("z", "w_sr", "w_fr", "shift") if not math.isnan(r[k]))
     lines.append(f"| {r['epoch']} | {r['method']} | {100 * r['success']:.1f}% | [{100 * r['ci_low']:.1f}, "
-                 f"{100 * r['ci_high']:.1f}] | {diff} | {p} | {r['episodes']} | {cell} |")
+                 f"{100 * r['ci_high']:.1f}] | {diff} | {p} | {mde} | {r['episodes']} | {val} | {cell} |")
   lines += ["", "## Stages", "", "| stage | wall time (s) | summary |", "| --- | --- | --- |"]
   for stage in dirs:
     if stage == "report":
@@ -216,6 +267,8 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     for cname in ("SR", "FR"):
       d = diag[f"z{float(z):g}_{cname}"]
       lines.append(f"| {float(z):g} | {cname} | {d['count']} | {d['share_at_call0']:.2f} | {d['mean_position']:.2f} |")
+  if "branches" in dirs:
+    lines += branches_section(dirs["branches"], out, plots)
   ev = stage_summaries.get("evaluation", {}).get("wall_s_by_method", {})
   total_eps = sum(int(r["episodes"]) for r in results.values())
   total_s = sum(float(r["wall_s"]) for r in results.values())
@@ -227,3 +280,70 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   with open(os.path.join(out, "report.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
   return {"rows": len(rows), "plots": plots}
+
+
+def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
+  """The report's "Does the guide rank actions?" section (and its plot) from the branches stage."""
+  with open(os.path.join(branches_dir, "diagnostics.json")) as f:
+    d = json.load(f)
+  arrays = checkpoint.load_arrays(os.path.join(branches_dir, "branches.npz"))
+  rel = d["relevance"]
+  lines = ["", "## Does the guide rank actions?", "",
+           f"Counterfactual branch rollouts (`branches` stage): {d['num_states']} states along the rollouts of "
+           f"epoch {d['epoch']}, {d['num_candidates']} policy chunks each, every chunk executed and the episode "
+           f"continued with the unguided policy under {d['num_continuations']} seeds (common to the candidates); "
+           f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
+           f"{100 * d['base_success']:.1f}%. States are rebuilt by replaying each episode's prefix from its key "
+           f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).", "",
+           f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
+           "beyond the continuation noise (within-state permutation test at 5%; about 5% under no effect of the "
+           f"action); mean spread (best - worst candidate) {rel['spread_mean']:.2f}.", "",
+           "| states | share relevant | mean spread |", "| --- | --- | --- |"]
+  for group in ("by_bag", "by_position"):
+    for g, v in rel[group].items():
+      label = f"{g} bags" if group == "by_bag" else f"position {g}"
+      lines.append(f"| {label} ({v['states']}) | {100 * v['share']:.1f}% | {v['spread']:.2f} |")
+  lines += ["", "**Within-state AUC** of each scorer against the candidates' branch success (pooled over the "
+            "pairs of candidates of one state whose success differs; 0.5 = no ranking; bootstrap 95% interval "
+            "over states; the classifiers score log P(SR) - log P(FR) of the clean chunk):", "",
+            "| scorer | AUC | 95% CI | states | pairs |", "| --- | --- | --- | --- | --- |"]
+  for name, v in d["auc"].items():
+    lines.append(f"| {name} | {v['auc']:.3f} | [{v['lo']:.3f}, {v['hi']:.3f}] | {v['states']} | {v['pairs']} |")
+  lines += ["", "**Gradient anatomy** (RMS per element of the gradient of log P(SR) / log P(FR) w.r.t. the action "
+            "chunk and the observation chunk, on the classifiers' training instances, at k = 0):", "",
+            "| z | class | instances | mean P(FR) | grad log P(SR) act / obs | grad log P(FR) act / obs |",
+            "| --- | --- | --- | --- | --- | --- |"]
+  for z, per in d["gradient_anatomy"].items():
+    for cname in ("SR", "FR", "IR"):
+      v = per[cname]
+      lines.append(f"| {z} | {cname} | {v['count']} | {v['p_fr']:.3f} | {v['grad_log_p_sr']['act']:.3g} / "
+                   f"{v['grad_log_p_sr']['obs']:.3g} | {v['grad_log_p_fr']['act']:.3g} / {v['grad_log_p_fr']['obs']:.3g} |")
+  lines += ["", "Training recall SR / FR / IR of the classifier against one trained on the same labels with the "
+            "actions zeroed (observation only):", "", "| z | full | observation only |", "| --- | --- | --- |"]
+  for z in d["recall_SR_FR_IR"]["full"]:
+    fmt = lambda v: " / ".join(f"{x:.2f}" for x in v)
+    lines.append(f"| {z} | {fmt(d['recall_SR_FR_IR']['full'][z])} | {fmt(d['recall_SR_FR_IR']['observation only'][z])} |")
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  rate = np.asarray(arrays["success"], np.float64).mean(-1)  # (S, N)
+  order = np.argsort(rate.mean(1))
+  fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+  srt = np.sort(rate, axis=1)[order]
+  axes[0].imshow(srt.T, aspect="auto", cmap="viridis", vmin=0, vmax=1, interpolation="nearest")
+  axes[0].set_xlabel("state (sorted by mean success)")
+  axes[0].set_ylabel("candidate (sorted)")
+  axes[0].set_title("branch success by candidate")
+  names = list(d["auc"])
+  vals = np.array([d["auc"][k]["auc"] for k in names])
+  err = np.array([[d["auc"][k]["auc"] - d["auc"][k]["lo"] for k in names], [d["auc"][k]["hi"] - d["auc"][k]["auc"] for k in names]])
+  axes[1].errorbar(vals, np.arange(len(names)), xerr=np.nan_to_num(err), fmt="o", capsize=3)
+  axes[1].axvline(0.5, color="k", ls="--")
+  axes[1].set_yticks(np.arange(len(names)), names, fontsize=7)
+  axes[1].set_xlabel("within-state AUC (95% CI)")
+  axes[1].set_title("does the scorer rank actions?")
+  fig.tight_layout()
+  fig.savefig(os.path.join(out, "branches.png"), dpi=120)
+  plt.close(fig)
+  plots.append("branches.png")
+  return lines

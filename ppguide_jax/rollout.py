@@ -59,57 +59,131 @@ def even_batches(n: int, max_size: int, multiple: int = 1) -> tuple[int, int]:
   return size, -(-n // size) * size
 
 
-def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
-                 guidance_builder: Optional[GuidanceBuilder] = None) -> Callable:
-  """Builds the pure single-episode function.
+@struct.dataclass
+class StepCarry:
+  """The state of one episode between env steps (the carry of ``make_episode``'s scans).
 
-  Returns:
-    ``episode(params, key, guide_mask, guide_args) -> RolloutResult`` with unbatched outputs
-    (success (), success_step (), bags with leading axis max_calls dropped into (L, ...)).
-    ``guide_mask`` is the sampler's (S,) per-step mask; ``guide_args`` goes to
-    ``guidance_builder`` (e.g. classifier params and the weights w_sr, w_fr).
+  Attributes:
+    state: the brax env State.
+    history: (T_o, obs_dim) raw observations, oldest first.
+    done: () bool, the episode has succeeded or reached the horizon.
+    t: () int32, env steps executed since the reset.
+    success_step: () int32, the step of success (horizon + 1 while not yet).
   """
+  state: Any
+  history: jax.Array
+  done: jax.Array
+  t: jax.Array
+  success_step: jax.Array
+
+
+def initial_carry(env: Env, key_reset: jax.Array, *, obs_horizon: int, horizon: int) -> StepCarry:
+  """The carry after ``env.reset(key_reset)``: the first observation repeated T_o times."""
+  state = env.reset(key_reset)
+  history = jnp.repeat(state.obs[None], obs_horizon, axis=0)
+  return StepCarry(state=state, history=history, done=jnp.zeros((), bool), t=jnp.zeros((), jnp.int32),
+                   success_step=jnp.full((), horizon + 1, jnp.int32))
+
+
+def make_env_step(env: Env, *, horizon: int) -> Callable[[StepCarry, jax.Array], tuple[StepCarry, None]]:
+  """``env_step(carry, action (act_dim,) raw) -> (carry, None)``, a scan body with success masking.
+
+  Steps after success or past the horizon still run (static shapes) but change neither ``done``
+  nor ``success_step``.
+  """
+  def env_step(carry: StepCarry, action: jax.Array) -> tuple[StepCarry, None]:
+    state = env.step(carry.state, action)
+    t = carry.t + 1
+    history = jnp.concatenate([carry.history[1:], state.obs[None]], axis=0)
+    newly = (state.metrics["success"] > 0) & ~carry.done & (t <= horizon)
+    success_step = jnp.where(newly, t, carry.success_step)
+    done = carry.done | newly | (t >= horizon)
+    return StepCarry(state=state, history=history, done=done, t=t, success_step=success_step), None
+
+  return env_step
+
+
+def execute_actions(env_step: Callable, carry: StepCarry, actions: jax.Array) -> StepCarry:
+  """Runs ``actions`` (T, act_dim) raw through ``env_step`` (one ``lax.scan``)."""
+  carry, _ = jax.lax.scan(env_step, carry, actions)
+  return carry
+
+
+def make_policy_call(policy: DiffusionPolicy, env_step: Callable, params: PolicyParams, *,
+                     guidance: Optional[Callable] = None, guide_mask: Optional[jax.Array] = None,
+                     stochastic_steps: int = 1, score_fn: Optional[Callable] = None,
+                     num_candidates: int = 1) -> Callable:
+  """``policy_call(carry, key_call) -> (carry, (obs_chunk, chunk, valid))``, one policy call.
+
+  Samples a chunk from the carry's observation history and executes its T_a actions. With
+  ``score_fn`` (``score(cond (N, cond_dim), chunks (N, T_p, act_dim)) -> (N,)``) the call samples
+  ``num_candidates`` chunks and executes the best-scored (``guidance.rerank``; N = 1 is the plain
+  call exactly).
+  obs_chunk: (T_o, obs_dim) normalised condition; chunk: (T_p, act_dim) normalised; valid: ()
+  bool, the episode was not done before the call.
+  """
+  c = policy.config
+
+  def sample(cond, key_call):
+    return policy.sample_chunk(params, cond, key_call, guidance=guidance, guide_mask=guide_mask,
+                               stochastic_steps=stochastic_steps)
+
+  def policy_call(carry: StepCarry, key_call: jax.Array):
+    valid = ~carry.done
+    cond = policy.cond_from_obs(params, carry.history[None])
+    if score_fn is None:
+      chunk = sample(cond, key_call)
+    else:
+      from ppguide_jax.guidance.rerank import rerank_chunk
+      chunk = rerank_chunk(sample, score_fn, cond, key_call, num_candidates)
+    carry = execute_actions(env_step, carry, policy.executed(params, chunk)[0])
+    obs_chunk = cond.reshape(c.obs_horizon, c.obs_dim)
+    return carry, (obs_chunk, chunk[0], valid)
+
+  return policy_call
+
+
+def check_env_policy(env: Env, policy: DiffusionPolicy, horizon: int) -> None:
+  """Raises ValueError when the horizon is < 1 or the policy's sizes do not match the env's."""
   c = policy.config
   if horizon < 1:
     raise ValueError(f"horizon must be >= 1, got {horizon}")
   if env.observation_size != c.obs_dim or env.action_size != c.act_dim:
     raise ValueError(f"policy is for obs_dim={c.obs_dim}, act_dim={c.act_dim} but the env has "
                      f"observation_size={env.observation_size}, action_size={env.action_size}")
+
+
+def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
+                 guidance_builder: Optional[GuidanceBuilder] = None,
+                 score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1) -> Callable:
+  """Builds the pure single-episode function.
+
+  Returns:
+    ``episode(params, key, guide_mask, guide_args) -> RolloutResult`` with unbatched outputs
+    (success (), success_step (), bags with leading axis max_calls dropped into (L, ...)).
+    ``guide_mask`` is the sampler's (S,) per-step mask; ``guide_args`` goes to
+    ``guidance_builder`` (e.g. classifier params and the weights w_sr, w_fr) and to
+    ``score_builder`` (re-ranking: ``score_builder(guide_args) -> score_fn`` and ``num_candidates``
+    static; see ``make_policy_call``).
+    The episode is a function of its key: ``key_reset, key_policy = split(key)``, call c uses
+    ``split(key_policy, L)[c]`` (``branch.py`` replays a prefix from these keys).
+  """
+  c = policy.config
+  check_env_policy(env, policy, horizon)
   calls = num_calls(horizon, c.action_horizon)
+  env_step = make_env_step(env, horizon=horizon)
 
   def episode(params: PolicyParams, key: jax.Array, guide_mask: jax.Array, guide_args: Any) -> RolloutResult:
     key_reset, key_policy = jax.random.split(key)
-    state = env.reset(key_reset)
-    history = jnp.repeat(state.obs[None], c.obs_horizon, axis=0)  # (T_o, obs_dim)
+    init = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=horizon)
     guidance = guidance_builder(guide_args) if guidance_builder is not None else None
-
-    def env_step(carry, action):
-      state, history, done, t, success_step = carry
-      state = env.step(state, action)
-      t = t + 1
-      history = jnp.concatenate([history[1:], state.obs[None]], axis=0)
-      newly = (state.metrics["success"] > 0) & ~done & (t <= horizon)
-      success_step = jnp.where(newly, t, success_step)
-      done = done | newly | (t >= horizon)
-      return (state, history, done, t, success_step), None
-
-    def policy_call(carry, key_call):
-      state, history, done, t, success_step = carry
-      valid = ~done
-      cond = policy.cond_from_obs(params, history[None])
-      chunk = policy.sample_chunk(params, cond, key_call, guidance=guidance, guide_mask=guide_mask,
-                                  stochastic_steps=stochastic_steps)
-      actions = policy.executed(params, chunk)[0]
-      carry, _ = jax.lax.scan(env_step, (state, history, done, t, success_step), actions)
-      obs_chunk = cond.reshape(c.obs_horizon, c.obs_dim)
-      return carry, (obs_chunk, chunk[0], valid)
-
-    init = (state, history, jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-            jnp.full((), horizon + 1, jnp.int32))
-    (_, _, _, _, success_step), (obs_chunks, act_chunks, mask) = jax.lax.scan(
-        policy_call, init, jax.random.split(key_policy, calls))
-    success = success_step <= horizon
-    return RolloutResult(success=success, success_step=success_step,
+    score_fn = score_builder(guide_args) if score_builder is not None else None
+    policy_call = make_policy_call(policy, env_step, params, guidance=guidance, guide_mask=guide_mask,
+                                   stochastic_steps=stochastic_steps, score_fn=score_fn,
+                                   num_candidates=num_candidates)
+    final, (obs_chunks, act_chunks, mask) = jax.lax.scan(policy_call, init, jax.random.split(key_policy, calls))
+    success = final.success_step <= horizon
+    return RolloutResult(success=success, success_step=final.success_step,
                          bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success))
 
   return episode

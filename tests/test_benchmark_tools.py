@@ -69,7 +69,8 @@ def test_sweep_figure_counts_current_stages_and_resumed_evaluation(tmp_path):
     json.dump(rec, f)
 
   data = sweep.collect(str(tmp_path))
-  assert data["missing"] == ["mil", "report"]
+  # mil is stale; the report (and the branches, where the preset enables them) never ran.
+  assert data["missing"] == [s for s in pipeline.STAGES if s in wd.fps and (s == "mil" or s not in walls)]
   assert set(data["methods"]) == set(cfg.eval.methods)
   total_methods = sum(method_walls.values())
   assert sweep.evaluation_wall(data) == pytest.approx(total_methods)

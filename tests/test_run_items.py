@@ -35,3 +35,19 @@ def test_load_bags_skip_calls_masks_first_calls_but_keeps_one(tmp_path):
   np.testing.assert_array_equal(skipped, [[0, 1, 1, 0], [1, 0, 0, 0], [0, 1, 1, 1]])
   skipped = pipeline.load_bags(str(tmp_path), skip_calls=3).mask
   np.testing.assert_array_equal(skipped, [[0, 0, 1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+
+
+def test_run_items_fixed_batch_pads_to_one_shape():
+  seen = []
+
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, shift, mask):
+    seen.append(keys.shape[0])
+    return np.stack([np.asarray(keys)[:, 0] % 2 == 0, np.asarray(shift) > 0])
+
+  for n in (3, 8, 9):
+    keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
+    w = np.zeros(n, np.float32)
+    out = pipeline.run_items(fn, None, None, None, keys, w.astype(np.int32), w, w, 1024, "test",
+                             extra=(np.arange(n) % 3 == 1,), batch=4)
+    np.testing.assert_array_equal(out, np.stack([np.arange(n) % 2 == 0, np.arange(n) % 3 == 1]))
+  assert set(seen) == {4}

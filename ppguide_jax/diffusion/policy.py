@@ -16,7 +16,7 @@ from flax import struct
 
 from ppguide_jax.diffusion import sampler as sampler_lib
 from ppguide_jax.diffusion import schedule as sched_lib
-from ppguide_jax.diffusion.unet import CONV_IMPLS, ConditionalUnet1D
+from ppguide_jax.diffusion.unet import COMPUTE_DTYPES, CONV_IMPLS, ConditionalUnet1D
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +34,9 @@ class PolicyConfig:
     sampler: "ddpm" or "ddim".
     num_inference_steps: denoising steps at inference (None = N; DDIM typically 10-16).
     conv_impl: "im2col" or "xla".
+    inference_dtype: computation dtype of the U-Net when sampling, "float32" or "bfloat16"
+      (matmuls and activations in bf16; GroupNorm statistics, the sampler's update and the
+      returned eps in float32). Training always computes in float32.
   """
   obs_dim: int
   act_dim: int
@@ -50,6 +53,7 @@ class PolicyConfig:
   sampler: str = "ddpm"
   num_inference_steps: Optional[int] = None
   conv_impl: str = "im2col"
+  inference_dtype: str = "float32"
 
   def __post_init__(self):
     object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
@@ -73,6 +77,9 @@ class PolicyConfig:
                        f"{sampler_lib.SAMPLER_METHODS}")
     if self.conv_impl not in CONV_IMPLS:
       raise ValueError(f"PolicyConfig.conv_impl {self.conv_impl!r} unknown; expected one of {CONV_IMPLS}")
+    if self.inference_dtype not in COMPUTE_DTYPES:
+      raise ValueError(f"PolicyConfig.inference_dtype {self.inference_dtype!r} unknown; expected one of "
+                       f"{tuple(COMPUTE_DTYPES)}")
     if not self.down_dims or any(d % self.n_groups for d in self.down_dims):
       raise ValueError(f"PolicyConfig.down_dims {self.down_dims} must be non-empty and divisible "
                        f"by n_groups={self.n_groups}")
@@ -142,6 +149,18 @@ def fit_normalizer(obs: np.ndarray, actions: np.ndarray) -> Normalizer:
                     jnp.asarray(act_offset))
 
 
+def cast_net_params(net_params, dtype):
+  """Casts the U-Net's floating parameters to ``dtype``, except GroupNorm's (kept float32)."""
+  if jnp.dtype(dtype) == jnp.float32:
+    return net_params
+
+  def cast(path, x):
+    in_norm = any("GroupNorm" in str(getattr(k, "key", k)) for k in path)
+    return x if in_norm or not jnp.issubdtype(x.dtype, jnp.floating) else x.astype(dtype)
+
+  return jax.tree_util.tree_map_with_path(cast, net_params)
+
+
 @struct.dataclass
 class PolicyParams:
   """Everything a trained policy needs at inference: network weights and the normaliser."""
@@ -156,11 +175,26 @@ class DiffusionPolicy:
 
   @property
   def network(self) -> ConditionalUnet1D:
+    """The float32 network: initialisation, training and ``eps``."""
+    return self._network(jnp.float32)
+
+  @property
+  def inference_network(self) -> ConditionalUnet1D:
+    """The network as the sampler runs it: computation in ``config.inference_dtype``."""
+    return self._network(COMPUTE_DTYPES[self.config.inference_dtype])
+
+  def _network(self, dtype) -> ConditionalUnet1D:
     c = self.config
     return ConditionalUnet1D(input_dim=c.act_dim, down_dims=c.down_dims,
                              diffusion_step_embed_dim=c.diffusion_step_embed_dim,
                              kernel_size=c.kernel_size, n_groups=c.n_groups,
-                             cond_predict_scale=c.cond_predict_scale, conv_impl=c.conv_impl)
+                             cond_predict_scale=c.cond_predict_scale, conv_impl=c.conv_impl, dtype=dtype)
+
+  def inference_params(self, net_params):
+    """``net_params`` as the sampler reads them: float32, or for bfloat16 every dense and conv
+    kernel and bias cast once per call (not once per denoising step); GroupNorm's scale and
+    bias stay float32."""
+    return cast_net_params(net_params, COMPUTE_DTYPES[self.config.inference_dtype])
 
   @property
   def schedule(self) -> sched_lib.NoiseSchedule:
@@ -190,7 +224,7 @@ class DiffusionPolicy:
     """Normalised action chunks (B, T_p, act_dim) for normalised conditions (B, cond_dim)."""
     c = self.config
     return sampler_lib.sample(
-        self.network.apply, params.net, cond, key, self.schedule,
+        self.inference_network.apply, self.inference_params(params.net), cond, key, self.schedule,
         action_shape=(c.pred_horizon, c.act_dim), method=c.sampler,
         num_inference_steps=c.num_inference_steps, eta=eta, stochastic_steps=stochastic_steps,
         guidance=guidance, guide_mask=guide_mask)

@@ -8,19 +8,31 @@ over (k, C_in)): XLA's CPU convolution is ~170x slower than this for the 1024-ch
 (DESIGN.md, measured), and on the GPU the einsum is a plain batched matmul. ``conv_impl="xla"``
 selects ``lax.conv_general_dilated`` instead (same parameters), for comparison in benchmarks.
 
+Mixed precision (``dtype``, the computation dtype; parameters are always stored in float32):
+with ``dtype=jnp.bfloat16`` every dense and convolution layer casts its input, kernel and bias to
+bf16 (matmuls and activations in bf16), GroupNorm computes its statistics and the normalisation
+in float32 and returns bf16, and the predicted epsilon is returned in float32. ``float32`` (the
+default, and what training uses) computes exactly as before the option existed.
+
 Reference: Chi et al., Diffusion Policy: Visuomotor Policy Learning via Action Diffusion, 2023
 (real-stanford/diffusion_policy, ``model/diffusion/conditional_unet1d.py``).
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 CONV_IMPLS = ("im2col", "xla")
+# Computation dtypes of the U-Net at inference, by config name.
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def _cast(dtype, *xs):
+  return tuple(jnp.asarray(x, dtype) for x in xs)
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -36,12 +48,14 @@ def _torch_uniform(fan_in: int):
 class Dense(nn.Module):
   """nn.Linear with PyTorch's default initialisation."""
   features: int
+  dtype: Any = jnp.float32  # computation dtype (parameters stay float32)
 
   @nn.compact
   def __call__(self, x):
     fan_in = x.shape[-1]
     kernel = self.param("kernel", _torch_uniform(fan_in), (fan_in, self.features))
     bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
+    x, kernel, bias = _cast(self.dtype, x, kernel, bias)
     return x @ kernel + bias
 
 
@@ -64,6 +78,7 @@ class Conv1D(nn.Module):
   stride: int = 1
   padding: int | None = None  # None: kernel_size // 2
   impl: str = "im2col"
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
@@ -71,6 +86,7 @@ class Conv1D(nn.Module):
     fan_in = c_in * self.kernel_size
     kernel = self.param("kernel", _torch_uniform(fan_in), (self.kernel_size, c_in, self.features))
     bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
+    x, kernel, bias = _cast(self.dtype, x, kernel, bias)
     pad = self.kernel_size // 2 if self.padding is None else self.padding
     if self.impl == "xla":
       y = jax.lax.conv_general_dilated(x, kernel, (self.stride,), [(pad, pad)],
@@ -90,6 +106,7 @@ class Upsample1d(nn.Module):
   """
   features: int
   impl: str = "im2col"
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
@@ -98,6 +115,7 @@ class Upsample1d(nn.Module):
     fan_in = self.features * 4
     kernel = self.param("kernel", _torch_uniform(fan_in), (4, c_in, self.features))
     bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
+    x, kernel, bias = _cast(self.dtype, x, kernel, bias)
     if self.impl == "xla":
       # Transposed conv = dilate the input by 2 and correlate with the flipped kernel, pad k-1-p.
       y = jax.lax.conv_general_dilated(x, kernel[::-1], (1,), [(2, 2)], lhs_dilation=(2,),
@@ -117,11 +135,14 @@ class Conv1dBlock(nn.Module):
   kernel_size: int
   n_groups: int = 8
   impl: str = "im2col"
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x):
-    x = Conv1D(self.features, self.kernel_size, impl=self.impl)(x)
-    x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5)(x)
+    x = Conv1D(self.features, self.kernel_size, impl=self.impl, dtype=self.dtype)(x)
+    # flax computes the statistics and the normalisation in (at least) float32 and casts the
+    # result to ``dtype``: bf16 activations never enter a mean or a variance.
+    x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
     return mish(x)
 
 
@@ -132,20 +153,21 @@ class ConditionalResidualBlock1D(nn.Module):
   n_groups: int = 8
   cond_predict_scale: bool = True
   impl: str = "im2col"
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x, cond):
-    out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.impl)(x)
+    out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.impl, self.dtype)(x)
     n_cond = 2 * self.features if self.cond_predict_scale else self.features
-    embed = Dense(n_cond)(mish(cond))[:, None, :]  # (B, 1, n_cond)
+    embed = Dense(n_cond, dtype=self.dtype)(mish(cond))[:, None, :]  # (B, 1, n_cond)
     if self.cond_predict_scale:
       scale, bias = embed[..., :self.features], embed[..., self.features:]
       out = scale * out + bias
     else:
       out = out + embed
-    out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.impl)(out)
+    out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.impl, self.dtype)(out)
     if x.shape[-1] != self.features:
-      x = Conv1D(self.features, 1, impl=self.impl)(x)
+      x = Conv1D(self.features, 1, impl=self.impl, dtype=self.dtype)(x)
     return out + x
 
 
@@ -168,6 +190,8 @@ class ConditionalUnet1D(nn.Module):
     n_groups: GroupNorm groups.
     cond_predict_scale: FiLM with scale and bias (True in the reference configs).
     conv_impl: "im2col" (fast on CPU and GPU) or "xla" (lax.conv).
+    dtype: computation dtype, float32 (training and default inference) or bfloat16 (inference:
+      see the module docstring); parameters are float32 either way and eps is returned in float32.
   """
   input_dim: int
   down_dims: Sequence[int] = (256, 512, 1024)
@@ -176,6 +200,7 @@ class ConditionalUnet1D(nn.Module):
   n_groups: int = 8
   cond_predict_scale: bool = True
   conv_impl: str = "im2col"
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x: jax.Array, timesteps: jax.Array, global_cond: jax.Array) -> jax.Array:
@@ -199,12 +224,12 @@ class ConditionalUnet1D(nn.Module):
     timesteps = jnp.broadcast_to(jnp.asarray(timesteps), (x.shape[0],))
     dsed = self.diffusion_step_embed_dim
     g = sinusoidal_embedding(timesteps, dsed)
-    g = Dense(dsed * 4)(g)
-    g = Dense(dsed)(mish(g))
-    cond = jnp.concatenate([g, global_cond], axis=-1)
+    g = Dense(dsed * 4, dtype=self.dtype)(g)
+    g = Dense(dsed, dtype=self.dtype)(mish(g))
+    cond = jnp.concatenate([g, jnp.asarray(global_cond, self.dtype)], axis=-1)
 
     block = lambda f: ConditionalResidualBlock1D(f, self.kernel_size, self.n_groups,
-                                                 self.cond_predict_scale, self.conv_impl)
+                                                 self.cond_predict_scale, self.conv_impl, self.dtype)
     skips = []
     levels = len(self.down_dims)
     for i, dim in enumerate(self.down_dims):
@@ -212,7 +237,7 @@ class ConditionalUnet1D(nn.Module):
       x = block(dim)(x, cond)
       skips.append(x)
       if i < levels - 1:
-        x = Conv1D(dim, 3, stride=2, padding=1, impl=self.conv_impl)(x)
+        x = Conv1D(dim, 3, stride=2, padding=1, impl=self.conv_impl, dtype=self.dtype)(x)
     for _ in range(2):
       x = block(self.down_dims[-1])(x, cond)
     # As in the reference, the up path has len(down_dims) - 1 levels, each upsampling; the skip of
@@ -221,6 +246,7 @@ class ConditionalUnet1D(nn.Module):
       x = jnp.concatenate([x, skips.pop()], axis=-1)
       x = block(dim)(x, cond)
       x = block(dim)(x, cond)
-      x = Upsample1d(dim, impl=self.conv_impl)(x)
-    x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.conv_impl)(x)
-    return Conv1D(self.input_dim, 1, impl=self.conv_impl)(x)
+      x = Upsample1d(dim, impl=self.conv_impl, dtype=self.dtype)(x)
+    x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.conv_impl, self.dtype)(x)
+    eps = Conv1D(self.input_dim, 1, impl=self.conv_impl, dtype=self.dtype)(x)
+    return eps.astype(jnp.float32)  # the sampler's update stays in float32

@@ -26,16 +26,20 @@ class GuidanceEffect:
   exec_shift_rms: (W, B) the same over the T_a executed steps only.
   base_probs: (B, 3) classifier P(SR, FR, IR) of the unguided chunks at k = 0.
   probs: (W, B, 3) the same for the guided chunks.
+  spread_rms: (B,) RMS of the difference between two unguided chunks of the same condition from
+    two sampler noises: the policy's own seed-to-seed spread, the unit a shift is worth comparing to.
   """
   shift_rms: jax.Array
   exec_shift_rms: jax.Array
   base_probs: jax.Array
   probs: jax.Array
+  spread_rms: jax.Array
 
 
 def guidance_effect(policy: DiffusionPolicy, params: PolicyParams, classifier_apply: ClassifierApply,
                     classifier_params: Any, cond: jax.Array, key: jax.Array, w_sr: jax.Array,
-                    w_fr: jax.Array, guide_mask: jax.Array, *, scale_by_sigma: bool = False) -> GuidanceEffect:
+                    w_fr: jax.Array, guide_mask: jax.Array, *, scale_by_sigma: bool = False,
+                    repulsion: str = "log_p", shift: jax.Array | None = None) -> GuidanceEffect:
   """Samples ``cond`` unguided and with each weight pair from the same noise.
 
   Args:
@@ -46,7 +50,9 @@ def guidance_effect(policy: DiffusionPolicy, params: PolicyParams, classifier_ap
     key: sampler key, shared by every variant so only the guidance differs.
     w_sr, w_fr: (W,) weight pairs.
     guide_mask: (S,) bool, the method's per-step mask (e.g. alternating for PPGuide).
-    scale_by_sigma: as in ``make_guidance``.
+    scale_by_sigma, repulsion: as in ``make_guidance``.
+    shift: None (raw weights) or (W,) strengths in units of the x0 shift (``make_guidance``), the
+      weights then giving only the direction.
 
   Returns:
     A GuidanceEffect (shapes in its docstring).
@@ -55,6 +61,9 @@ def guidance_effect(policy: DiffusionPolicy, params: PolicyParams, classifier_ap
   w_sr, w_fr = jnp.asarray(w_sr, jnp.float32), jnp.asarray(w_fr, jnp.float32)
   if w_sr.ndim != 1 or w_sr.shape != w_fr.shape:
     raise ValueError(f"w_sr and w_fr must be (W,) of one length, got {w_sr.shape} and {w_fr.shape}")
+  shifts = jnp.zeros_like(w_fr) if shift is None else jnp.asarray(shift, jnp.float32)
+  if shifts.shape != w_fr.shape:
+    raise ValueError(f"shift must be (W,) like w_fr, got {shifts.shape}")
   if cond.ndim != 2 or cond.shape[1] != c.cond_dim:
     raise ValueError(f"cond must be (B, {c.cond_dim}), got {cond.shape}")
   batch = cond.shape[0]
@@ -66,16 +75,20 @@ def guidance_effect(policy: DiffusionPolicy, params: PolicyParams, classifier_ap
     return jax.nn.softmax(classifier_apply(classifier_params, obs, chunk, k0), axis=-1)
 
   base = policy.sample_chunk(params, cond, key)
+  other = policy.sample_chunk(params, cond, jax.random.fold_in(key, 1))
+  spread = jnp.sqrt(jnp.mean((other - base) ** 2, axis=(1, 2)))
 
   def one(w):
     guidance = make_guidance(classifier_apply, classifier_params, w[0], w[1],
                              alphas_cumprod=policy.schedule.alphas_cumprod,
-                             obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=scale_by_sigma)
+                             obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=scale_by_sigma,
+                             repulsion=repulsion, shift=None if shift is None else w[2])
     chunk = policy.sample_chunk(params, cond, key, guidance=guidance, guide_mask=guide_mask)
     diff = chunk - base
     rms = jnp.sqrt(jnp.mean(diff ** 2, axis=(1, 2)))
     exec_rms = jnp.sqrt(jnp.mean(diff[:, start:start + c.action_horizon] ** 2, axis=(1, 2)))
     return rms, exec_rms, probs_of(chunk)
 
-  shift, exec_shift, probs = jax.lax.map(one, jnp.stack([w_sr, w_fr], axis=1))
-  return GuidanceEffect(shift_rms=shift, exec_shift_rms=exec_shift, base_probs=probs_of(base), probs=probs)
+  moved, exec_moved, probs = jax.lax.map(one, jnp.stack([w_sr, w_fr, shifts], axis=1))
+  return GuidanceEffect(shift_rms=moved, exec_shift_rms=exec_moved, base_probs=probs_of(base), probs=probs,
+                        spread_rms=spread)

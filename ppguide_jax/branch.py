@@ -1,0 +1,464 @@
+"""Counterfactual branch rollouts: the same episode, another chunk at one call.
+
+A *state* is (checkpoint, episode key, call index c) of a closed-loop rollout
+(``rollout.make_episode``). Rollouts are deterministic in their keys, so the state is rebuilt
+by replaying the episode's prefix (calls 0..c-1 with the episode's own keys) instead of storing
+MJX data: on CPU the replayed observation history equals the rollout's bag ``obs_chunks[c]``
+bit for bit (tests/test_branch.py). At the state, N candidate chunks are drawn from the policy
+(same observation history, sampler keys ``fold_in(key_cand, n)``), each candidate's T_a actions
+are executed, and the episode goes on to its horizon with a continuation controller (the
+unguided policy by default) under R continuation seeds. The continuation's keys depend on r
+and the call index only, never on n: candidates are compared under common random numbers.
+Success counts within the episode's horizon measured from the episode start.
+
+    fn = make_branch_fn(env, policy, horizon=300, num_candidates=8, num_continuations=4)
+    res = fn(params, episode_key, 5, key)             # one state, unbatched: success (8, 4)
+    res = run_branches(fn, params_stacked, episode_keys, calls, key, ckpt_index=ckpt)  # (S, 8, 4)
+
+All loops have static shapes, so one compiled program serves every call index: the prefix is a
+``lax.scan`` over L - 1 calls frozen after call c; the candidate call and the continuation are
+one ``lax.while_loop`` over calls that stops when every lane of the batch is done (under
+``vmap`` finished lanes are frozen), with the candidate's actions substituted at call c.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env
+from flax import struct
+
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
+from ppguide_jax.rollout import (StepCarry, check_env_policy, even_batches, initial_carry,
+                                 make_env_step, make_policy_call, num_calls)
+
+
+@struct.dataclass
+class BranchResult:
+  """Outcomes of the branches of one state (leading axis S added by ``run_branches``).
+
+  Attributes:
+    success: (N, R) bool, candidate n then continuation r succeeded within the horizon.
+    success_step: (N, R) int32, env steps from the episode start to success (horizon + 1 if never).
+    cand_chunks: (N, T_p, act_dim) normalised candidate chunks.
+    obs: (T_o, obs_dim) normalised observation history at the state (the policy's condition;
+      equals the rollout bag's ``obs_chunks[c]``).
+    valid: () bool, the episode was still running at the call (a bag's valid call).
+    final_obs: (N, R, obs_dim) raw last observation of each branch (equal outcomes under common
+      random numbers show here first).
+  """
+  success: jax.Array
+  success_step: jax.Array
+  cand_chunks: jax.Array
+  obs: jax.Array
+  valid: jax.Array
+  final_obs: jax.Array
+
+
+class Continuation(NamedTuple):
+  """How a branch goes on after its candidate chunk, one policy call (T_a env steps) at a time.
+
+  Attributes:
+    init: ``init(params, env_state) -> ctrl_state``, called with the env state at the branch.
+    begin: ``begin(params, ctrl_state, carry, key) -> (ctrl_state, plan)`` at the start of every
+      call (the policy samples its chunk here; ``carry`` is a ``rollout.StepCarry``).
+    act: ``act(params, ctrl_state, plan, carry, i, key) -> (ctrl_state, action (act_dim,) raw)``
+      at step i of the call (the policy reads its plan, an expert acts closed loop).
+  The candidate's call runs through the same loop with the candidate's actions substituted and
+  the controller state left as it was at the branch, so the env step is compiled once.
+  """
+  init: Callable[[Any, Any], Any]
+  begin: Callable[[Any, Any, StepCarry, jax.Array], tuple[Any, Any]]
+  act: Callable[[Any, Any, Any, StepCarry, jax.Array, jax.Array], tuple[Any, jax.Array]]
+
+
+def policy_continuation(policy: DiffusionPolicy, *, stochastic_steps: int = 1) -> Continuation:
+  """The unguided diffusion policy, calling it as ``make_episode`` does (no controller state)."""
+  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+
+  def begin(params, ctrl_state, carry, key):
+    cond = policy.cond_from_obs(params, carry.history[None])
+    chunk = policy.sample_chunk(params, cond, key, guide_mask=mask, stochastic_steps=stochastic_steps)
+    return ctrl_state, policy.executed(params, chunk)[0]
+
+  def act(params, ctrl_state, plan, carry, i, key):
+    return ctrl_state, plan[i]
+
+  return Continuation(init=lambda params, env_state: (), begin=begin, act=act)
+
+
+def expert_continuation(expert, *, noise_std: float = 0.0,
+                        init: Optional[Callable[[Any], Any]] = None) -> Continuation:
+  """A scripted expert (``envs.experts``) as the continuation, closed loop at every env step.
+
+  Args:
+    expert: an ``Expert`` (``get_expert(name)``).
+    noise_std: the expert's action-noise std (its noise keys come from the call's key).
+    init: ``init(env_state) -> ExpertState`` at the branch; default ``expert.init`` (phase 0).
+  """
+  noise = jnp.float32(noise_std)
+  init_fn = expert.init if init is None else init
+
+  def act(params, ctrl_state, plan, carry, i, key):
+    return expert.step(ctrl_state, carry.state, key, noise)
+
+  return Continuation(init=lambda params, env_state: init_fn(env_state),
+                      begin=lambda params, ctrl_state, carry, key: (ctrl_state, ()), act=act)
+
+
+class BranchFn(NamedTuple):
+  """The pure branch functions of ``make_branch_fn``; calling it is ``branch``.
+
+  Attributes:
+    branch: ``branch(params, episode_key, call, key) -> BranchResult`` for one state:
+      ``key_cand, key_cont = split(key)``; candidates use ``fold_in(key_cand, n)``.
+    from_chunks: ``from_chunks(params, episode_key, call, cand_chunks (N, T_p, act_dim), key)``
+      executes given normalised candidates; ``from_chunks(p, e, c, branch(p, e, c, k).cand_chunks, k)``
+      equals ``branch(p, e, c, k)``.
+    from_state: ``from_state(params, carry, call, cand_chunks, key_cont) -> BranchResult`` from a
+      given ``StepCarry`` (e.g. one a scripted expert reached); ``call`` is the call index the
+      carry is at (the continuation's keys and call budget count from it).
+    replay: ``replay(params, episode_key, call) -> StepCarry``, the episode's state before call c.
+    num_calls: L = ceil(horizon / T_a); valid call indices are 0..L-1.
+    horizon, num_candidates, num_continuations: N and R, static.
+  """
+  branch: Callable[..., BranchResult]
+  from_chunks: Callable[..., BranchResult]
+  from_state: Callable[..., BranchResult]
+  replay: Callable[..., StepCarry]
+  num_calls: int
+  horizon: int
+  num_candidates: int
+  num_continuations: int
+
+  def __call__(self, params, episode_key, call, key) -> BranchResult:
+    return self.branch(params, episode_key, call, key)
+
+
+def _check_positive(**values) -> None:
+  for name, v in values.items():
+    if not isinstance(v, (int, np.integer)) or v < 1:
+      raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+def _check_concrete_call(call, num_calls_: int, name: str = "call") -> None:
+  """Range-checks a call index given as a Python or NumPy integer (traced ones pass through)."""
+  if isinstance(call, (int, np.integer)) and not 0 <= int(call) < num_calls_:
+    raise ValueError(f"{name}={int(call)} is beyond the episode: valid call indices are 0..{num_calls_ - 1} "
+                     f"(L = ceil(horizon / T_a) = {num_calls_})")
+
+
+def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candidates: int,
+                   num_continuations: int, continuation: Optional[Continuation] = None,
+                   stochastic_steps: int = 1) -> BranchFn:
+  """Builds the pure branch functions for one env, policy and horizon.
+
+  Args:
+    env: the brax Env the rollouts ran in (same config, e.g. ``make_env("square")``).
+    policy: the DiffusionPolicy.
+    horizon: env steps per episode, as in the rollouts (``env.episode_length`` there).
+    num_candidates: N candidate chunks per state.
+    num_continuations: R continuation seeds per candidate.
+    continuation: after the candidate chunk; default ``policy_continuation(policy)``.
+    stochastic_steps: the sampler's M for the prefix replay, the candidates and the default
+      continuation; the prefix replays the rollouts exactly only with the rollouts' value (1).
+
+  Returns:
+    A ``BranchFn`` (see there). Every function is unbatched and pure; vmap or ``run_branches``
+    batch it over states.
+  """
+  _check_positive(horizon=horizon, num_candidates=num_candidates, num_continuations=num_continuations)
+  check_env_policy(env, policy, horizon)
+  c = policy.config
+  L = num_calls(horizon, c.action_horizon)
+  N, R = num_candidates, num_continuations
+  env_step = make_env_step(env, horizon=horizon)
+  cont = policy_continuation(policy, stochastic_steps=stochastic_steps) if continuation is None else continuation
+  no_guide = jnp.zeros((c.num_sampling_steps,), bool)
+
+  def replay(params: PolicyParams, episode_key: jax.Array, call) -> StepCarry:
+    _check_concrete_call(call, L)
+    key_reset, key_policy = jax.random.split(episode_key)
+    carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=horizon)
+    keys = jax.random.split(key_policy, L)
+    policy_call = make_policy_call(policy, env_step, params, guide_mask=no_guide,
+                                   stochastic_steps=stochastic_steps)
+
+    def body(cr, xs):
+      j, k = xs
+      new, _ = policy_call(cr, k)
+      return jax.tree.map(lambda a, b: jnp.where(j < call, a, b), new, cr), None
+
+    # A scan of static length L - 1, frozen after call c, not a while loop: the scan replays the
+    # rollout bit for bit on CPU (MJX's step compiled inside a while loop differed in the last
+    # bits), and one policy call per state and call is small next to the N x R branch lanes.
+    # Calls go on after success as in make_episode (the env keeps stepping), so no done test.
+    carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys[:L - 1]))
+    return carry
+
+  def check_chunks(cand_chunks):
+    if cand_chunks.shape != (N, c.pred_horizon, c.act_dim):
+      raise ValueError(f"cand_chunks must be (num_candidates={N}, T_p={c.pred_horizon}, "
+                       f"act_dim={c.act_dim}), got {cand_chunks.shape}")
+
+  def from_state(params: PolicyParams, carry: StepCarry, call, cand_chunks: jax.Array,
+                 key_cont: jax.Array) -> BranchResult:
+    check_chunks(cand_chunks)
+    _check_concrete_call(call, L)
+    call = jnp.asarray(call, jnp.int32)
+    cond = policy.cond_from_obs(params, carry.history[None])
+    ctrl0 = cont.init(params, carry.state)
+    cand_actions = policy.executed(params, cand_chunks)  # (N, T_a, act_dim) raw
+
+    def lane(actions: jax.Array, r: jax.Array):
+      key_r = jax.random.fold_in(key_cont, r)
+
+      def body(x):
+        j, cs, cr = x
+        key_begin, key_steps = jax.random.split(jax.random.fold_in(key_r, j))
+        is_cand = j == call
+        cs_new, plan = cont.begin(params, cs, cr, key_begin)
+
+        def step(y, xs):
+          cs_i, cr_i = y
+          i, k = xs
+          cs_i, a = cont.act(params, cs_i, plan, cr_i, i, k)
+          cr_i, _ = env_step(cr_i, jnp.where(is_cand, actions[i], a))
+          return (cs_i, cr_i), None
+
+        (cs_new, cr), _ = jax.lax.scan(step, (cs_new, cr),
+                                       (jnp.arange(c.action_horizon), jax.random.split(key_steps, c.action_horizon)))
+        cs = jax.tree.map(lambda old, new: jnp.where(is_cand, old, new), cs, cs_new)
+        return j + 1, cs, cr
+
+      _, _, final = jax.lax.while_loop(lambda x: (x[0] < L) & ~x[2].done, body, (call, ctrl0, carry))
+      return final.success_step, final.history[-1]
+
+    over_r = jax.vmap(lane, in_axes=(None, 0))
+    success_step, final_obs = jax.vmap(over_r, in_axes=(0, None))(cand_actions, jnp.arange(R))
+    return BranchResult(success=success_step <= horizon, success_step=success_step, cand_chunks=cand_chunks,
+                        obs=cond.reshape(c.obs_horizon, c.obs_dim), valid=~carry.done, final_obs=final_obs)
+
+  def from_chunks(params: PolicyParams, episode_key: jax.Array, call, cand_chunks: jax.Array,
+                  key: jax.Array) -> BranchResult:
+    check_chunks(cand_chunks)
+    _check_concrete_call(call, L)
+    _, key_cont = jax.random.split(key)
+    return from_state(params, replay(params, episode_key, call), call, cand_chunks, key_cont)
+
+  def branch(params: PolicyParams, episode_key: jax.Array, call, key: jax.Array) -> BranchResult:
+    key_cand, key_cont = jax.random.split(key)
+    carry = replay(params, episode_key, call)
+    cond = policy.cond_from_obs(params, carry.history[None])
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key_cand, jnp.arange(N))
+    chunks = jax.vmap(lambda k: policy.sample_chunk(params, cond, k, guide_mask=no_guide,
+                                                    stochastic_steps=stochastic_steps)[0])(keys)
+    return from_state(params, carry, call, chunks, key_cont)
+
+  return BranchFn(branch=branch, from_chunks=from_chunks, from_state=from_state, replay=replay,
+                  num_calls=L, horizon=int(horizon), num_candidates=N, num_continuations=R)
+
+
+def _state_sharding():
+  """(sharding of a leading state axis over the local devices, replicated sharding, device count)."""
+  devices = jax.local_devices()
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("states",))
+  spec = jax.sharding.PartitionSpec
+  return (jax.sharding.NamedSharding(mesh, spec("states")), jax.sharding.NamedSharding(mesh, spec()),
+          len(devices))
+
+
+@functools.lru_cache(maxsize=16)
+def _batched(branch_fn: BranchFn) -> Callable:
+  def one(params, episode_key_data, call, key_data):
+    return branch_fn.branch(params, jax.random.wrap_key_data(episode_key_data), call,
+                            jax.random.wrap_key_data(key_data))
+  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+
+
+def _key_data(keys) -> np.ndarray:
+  """(S, 2) uint32 key data from typed keys or key data."""
+  if hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+    keys = jax.random.key_data(keys)
+  return np.asarray(keys, np.uint32)
+
+
+def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls, key: jax.Array, *,
+                 ckpt_index=None, valid_length=None, chunk: int = 256, desc: Optional[str] = None) -> BranchResult:
+  """Runs the branches of S states: vmapped chunks of states, sharded over the local devices.
+
+  Params per state: with ``ckpt_index`` the states are grouped by checkpoint on the host and each
+  group runs with its checkpoint's params shared by the whole chunk (gathering a U-Net per state
+  inside the vmap would copy its weights S times and turn every matmul into a batched one). All
+  chunks have one size (``even_batches`` of the largest group, a multiple of the device count),
+  so one program is compiled; short chunks are padded with copies of their first state, whose
+  results are dropped. State s uses the branch key ``fold_in(key, s)`` whatever the chunking.
+
+  Args:
+    branch_fn: from ``make_branch_fn``.
+    params: PolicyParams; with ``ckpt_index``, stacked with a leading checkpoint axis C.
+    episode_keys: (S,) typed keys or (S, 2) uint32 key data: the episodes' rollout keys (the
+      rollouts stage's episode i is ``split(fold_in(key(seed), 2), n)[i]`` for every checkpoint).
+    calls: (S,) int call index of each state, in [0, L).
+    key: PRNG key of the branches.
+    ckpt_index: (S,) int index into params' checkpoint axis, or None for shared params.
+    valid_length: optional (S,) number of valid calls of each state's bag (``mask.sum(-1)``);
+      a call at or past it raises.
+    chunk: at most this many states per compiled call.
+    desc: a tqdm progress-bar label, or None for no bar.
+
+  Returns:
+    BranchResult of NumPy arrays with a leading state axis S, in the order of ``calls``.
+  """
+  calls = np.asarray(calls)
+  episode_keys = _key_data(episode_keys)
+  S = calls.shape[0] if calls.ndim == 1 else -1
+  if calls.ndim != 1 or S == 0:
+    raise ValueError(f"calls must be a non-empty (S,) array of call indices, got shape {calls.shape}")
+  if not np.issubdtype(calls.dtype, np.integer):
+    raise ValueError(f"calls must be integers, got dtype {calls.dtype}")
+  if episode_keys.shape != (S, 2):
+    raise ValueError(f"episode_keys must be (S={S},) keys or (S, 2) key data, got {episode_keys.shape}")
+  L = branch_fn.num_calls
+  bad = np.flatnonzero((calls < 0) | (calls >= L))
+  if bad.size:
+    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
+                     f"0..{L - 1} (horizon {branch_fn.horizon})")
+  if valid_length is not None:
+    valid_length = np.asarray(valid_length)
+    if valid_length.shape != (S,):
+      raise ValueError(f"valid_length must be (S={S},), got {valid_length.shape}")
+    bad = np.flatnonzero(calls >= valid_length)
+    if bad.size:
+      raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the bag's valid calls "
+                       f"(valid_length {valid_length[bad[0]]})")
+  if ckpt_index is None:
+    groups = [(None, np.arange(S))]
+  else:
+    ckpt_index = np.asarray(ckpt_index)
+    num_ckpt = jax.tree.leaves(params)[0].shape[0]
+    if ckpt_index.shape != (S,) or not np.issubdtype(ckpt_index.dtype, np.integer):
+      raise ValueError(f"ckpt_index must be (S={S},) integers, got {ckpt_index.shape} {ckpt_index.dtype}")
+    if ckpt_index.min() < 0 or ckpt_index.max() >= num_ckpt:
+      raise ValueError(f"ckpt_index must be in [0, {num_ckpt}) (the params' checkpoint axis), got "
+                       f"[{ckpt_index.min()}, {ckpt_index.max()}]")
+    groups = [(int(ci), np.flatnonzero(ckpt_index == ci)) for ci in np.unique(ckpt_index)]
+  # Chunks of similar call indices: a vmapped while loop runs as long as its longest lane.
+  groups = [(ci, idx[np.argsort(calls[idx], kind="stable")]) for ci, idx in groups]
+  state_keys = np.asarray(jax.random.key_data(
+      jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
+  sharded, replicated, ndev = _state_sharding()
+  size, _ = even_batches(max(len(idx) for _, idx in groups), chunk, ndev)
+  fn = _batched(branch_fn)
+  work = [(ci, idx[s:s + size]) for ci, idx in groups for s in range(0, len(idx), size)]
+  if desc is not None:
+    from tqdm.auto import tqdm
+    work = tqdm(work, desc=desc, unit="chunk", leave=False)
+  out, last_ci, p = None, object(), None
+  for ci, idx in work:
+    if ci != last_ci:
+      p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
+      last_ci = ci
+    padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
+    args = [jax.device_put(x[padded], sharded) for x in (episode_keys, calls.astype(np.int32), state_keys)]
+    res = jax.device_get(fn(p, args[0], args[1], args[2]))
+    if out is None:
+      out = jax.tree.map(lambda a: np.zeros((S,) + a.shape[1:], a.dtype), res)
+    out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)
+  return out
+
+
+def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+  out[idx] = values
+  return out
+
+
+@struct.dataclass
+class StateSelection:
+  """States chosen along the rollouts' bags (NumPy arrays of length S).
+
+  Attributes:
+    bag: (S,) int bag index.
+    call: (S,) int call index within the bag (a valid call).
+    position: (S,) float, the relative position along the bag's valid calls that chose the call.
+    success: (S,) bool, the bag's outcome.
+  """
+  bag: np.ndarray
+  call: np.ndarray
+  position: np.ndarray
+  success: np.ndarray
+
+
+def _class_pairs(bags: np.ndarray, valid: list, positions: np.ndarray, rng: np.random.Generator) -> list:
+  """Unique (bag, call, position) triples of one outcome class, each bag used once per pass.
+
+  In pass p the k-th bag (shuffled) takes position (k + p + shift) mod P, so every pass spreads
+  its states evenly over the positions.
+  """
+  order = rng.permutation(bags)
+  shift = int(rng.integers(len(positions)))
+  seen, out = set(), []
+  for p in range(len(positions)):
+    for k, b in enumerate(order):
+      pos = positions[(k + p + shift) % len(positions)]
+      v = valid[b]
+      call = int(v[min(int(np.floor(pos * len(v))), len(v) - 1)])
+      if (b, call) not in seen:
+        seen.add((b, call))
+        out.append((int(b), call, float(pos)))
+  return out
+
+
+def select_states(bags_success, mask, num_states: int, key, *,
+                  positions: Sequence[float] = tuple(np.linspace(0.1, 0.9, 9))) -> StateSelection:
+  """A seeded host-side choice of S (bag, call) states spread along the episodes.
+
+  Each state's call is at a relative position of its bag's valid calls (call =
+  valid_calls[floor(position * num_valid)]); the states are split half and half between
+  successful and failed bags where both exist (the rest from the other class when one runs out
+  of distinct (bag, call) pairs), each bag used once before any is used twice.
+
+  Args:
+    bags_success: (B,) bool bag outcomes.
+    mask: (B, L) bool valid calls of each bag.
+    num_states: S.
+    key: a jax PRNG key or an int seed.
+    positions: relative positions in [0, 1).
+
+  Returns:
+    StateSelection sorted by (bag, call).
+  """
+  success = np.asarray(bags_success, bool)
+  mask = np.asarray(mask, bool)
+  if not isinstance(num_states, (int, np.integer)) or num_states < 1:
+    raise ValueError(f"num_states must be a positive integer, got {num_states!r}")
+  if mask.ndim != 2 or success.shape != (mask.shape[0],):
+    raise ValueError(f"mask must be (B, L) and bags_success (B,), got {mask.shape} and {success.shape}")
+  positions = np.asarray(positions, np.float64)
+  if positions.ndim != 1 or positions.size == 0 or positions.min() < 0 or positions.max() >= 1:
+    raise ValueError(f"positions must be a non-empty list of relative positions in [0, 1), got {positions}")
+  if isinstance(key, (int, np.integer)):
+    rng = np.random.default_rng(int(key))
+  else:
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+  valid = [np.flatnonzero(m) for m in mask]
+  usable = np.array([len(v) > 0 for v in valid], bool)
+  pools = [_class_pairs(np.flatnonzero(usable & (success == cls)), valid, positions, rng) for cls in (True, False)]
+  capacity = len(pools[0]) + len(pools[1])
+  if num_states > capacity:
+    raise ValueError(f"num_states={num_states} exceeds the {capacity} distinct (bag, call) states the bags "
+                     f"give at {len(positions)} positions")
+  want = [num_states // 2, num_states - num_states // 2] if pools[0] and pools[1] else \
+         [num_states if pools[0] else 0, num_states if pools[1] else 0]
+  # A class short of pairs hands its remainder to the other one.
+  for a, b in ((0, 1), (1, 0)):
+    if want[a] > len(pools[a]):
+      want[b] += want[a] - len(pools[a])
+      want[a] = len(pools[a])
+  chosen = sorted(pools[0][:want[0]] + pools[1][:want[1]])
+  bag = np.array([t[0] for t in chosen], np.int64)
+  return StateSelection(bag=bag, call=np.array([t[1] for t in chosen], np.int64),
+                        position=np.array([t[2] for t in chosen], np.float64), success=success[bag])

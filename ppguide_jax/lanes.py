@@ -1,0 +1,353 @@
+"""Lane refill: a fixed pool of lanes runs many episodes; a lane that finishes takes the next one.
+
+``rollout.make_episode`` vmapped over E episodes scans every episode to the full horizon: an
+episode that succeeded at step 70 of 300 keeps its lane (physics and sampler) busy until the
+end. Here K lanes (K static) run the E episodes (E static, the episodes themselves are data: an
+(E,) array of keys) at the granularity of policy calls:
+
+- every loop step, every lane makes one policy call and executes its T_a actions;
+- a lane whose episode is done (success, or the horizon reached) after that call writes the
+  episode's outcome into the per-episode outputs (a scatter by episode index) and loads the next
+  pending episode: ``env.reset`` with that episode's own key;
+- lanes left without an episode idle (reset every step, their results dropped) until all are done.
+
+Each episode is computed exactly as ``make_episode`` computes it: ``key_reset, key_policy =
+split(episode key)``, the policy key of call c is ``split(key_policy, L)[c]`` (L =
+ceil(horizon / T_a) calls), the same observation history and the same success bookkeeping. Its
+outcome therefore does not depend on the lane it ran in or when it started, as long as one
+element of a batched computation does not depend on the batch size: see ``tests/test_lanes.py``
+for what was measured on CPU.
+
+Step budget. Episodes are handed out in index order, and each takes at most L calls. A lane's
+j-th episode (0-based) then starts at a step <= j * L, so by step j * L every lane has started
+j + 1 episodes or the queue is empty: episode i starts by step floor(i / K) * L and ends by
+(floor(i / K) + 1) * L. All E episodes are done after at most ``ceil(E / K) * L`` steps, the
+fixed-batch cost; the ``lax.while_loop`` stops as soon as every lane is idle, which with
+early successes is much sooner (about sum of episode calls / K, plus the tail of the last
+episodes).
+
+Typical use, a drop-in for the sweep's evaluator (same inputs and outputs)::
+
+    fn = make_refill_evaluator(env, policy, horizon=env.episode_length, num_lanes=1024,
+                               stochastic_steps=1, guidance_builder=builder)
+    success = fn(params, guide_params, keys, z_idx, w_sr, w_fr, mask)  # (C, n)
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Optional, Protocol
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env
+from flax import struct
+
+from ppguide_jax.data.bags import Bags
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.rollout import GuidanceBuilder, num_calls
+
+
+class ActFn(Protocol):
+  def __call__(self, params: Any, history: jax.Array, key: jax.Array, guide_mask: jax.Array,
+               guide_args: Any) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """One lane's policy call: history (T_o, obs_dim) raw observations, key the call's key ->
+    (actions (T_a, act_dim) raw, (obs chunk (T_o, obs_dim), action chunk (T_p, act_dim))): the
+    executed actions and the instance recorded in the episode's bag."""
+
+
+@struct.dataclass
+class RefillResult:
+  """Per-episode outcome of a lane-refill run (leading axes (..., E)).
+
+  Attributes:
+    success: (..., E) bool, succeeded within the horizon.
+    success_step: (..., E) int32, env steps until success (horizon + 1 if never).
+    calls: (..., E) int32, policy calls the episode used (1..L; 0 if it never finished, which
+      the step budget rules out).
+    lane: (..., E) int32, the lane that ran it.
+    start: (..., E) int32, the loop step of its first call.
+    steps: (...) int32, loop steps run (each is one policy call in every lane).
+    bags: trajectory bags (E, L, ...) when recorded, else None. Instances after the episode's
+      end are never computed: they are zero with mask False (``make_episode`` computes them and
+      masks them out), so bags agree with ``make_episode``'s where the mask is True.
+  """
+  success: jax.Array
+  success_step: jax.Array
+  calls: jax.Array
+  lane: jax.Array
+  start: jax.Array
+  steps: jax.Array
+  bags: Optional[Bags] = None
+
+
+@struct.dataclass
+class _Lanes:
+  """The lanes between two loop steps; every field has a leading (K,) axis."""
+  episode: jax.Array  # (K,) int32, the episode in the lane; E when idle
+  call: jax.Array  # (K,) int32, policy calls done in that episode
+  key_policy: jax.Array  # (K,) typed keys, the episode's policy key
+  env_state: Any
+  history: jax.Array  # (K, T_o, obs_dim)
+  done: jax.Array  # (K,) bool
+  t: jax.Array  # (K,) int32 env steps done
+  success_step: jax.Array  # (K,) int32
+
+
+@struct.dataclass
+class _Loop:
+  lanes: _Lanes
+  next_episode: jax.Array  # () int32, the first episode not yet handed out
+  step: jax.Array  # () int32
+  success_step: jax.Array  # (E,)
+  calls: jax.Array  # (E,)
+  lane: jax.Array  # (E,)
+  start: jax.Array  # (E,)
+  bags: Any  # (obs (E, L, T_o, obs_dim), act (E, L, T_p, act_dim), mask (E, L)) or None
+
+
+def step_budget(num_episodes: int, num_lanes: int, calls_per_episode: int) -> int:
+  """Loop steps that guarantee completion: ceil(E / K) * L (see the module docstring)."""
+  return math.ceil(num_episodes / num_lanes) * calls_per_episode
+
+
+def policy_act(policy: DiffusionPolicy, *, stochastic_steps: int = 1,
+               guidance_builder: Optional[GuidanceBuilder] = None) -> ActFn:
+  """The diffusion policy's call as ``make_episode`` makes it (batch of one, then vmapped)."""
+  c = policy.config
+
+  def act(params, history, key, guide_mask, guide_args):
+    guidance = guidance_builder(guide_args) if guidance_builder is not None else None
+    cond = policy.cond_from_obs(params, history[None])
+    chunk = policy.sample_chunk(params, cond, key, guidance=guidance, guide_mask=guide_mask,
+                                stochastic_steps=stochastic_steps)
+    return policy.executed(params, chunk)[0], (cond.reshape(c.obs_horizon, c.obs_dim), chunk[0])
+
+  return act
+
+
+def _gather(tree: Any, axes: Any, index: jax.Array) -> Any:
+  """Leaves of ``tree`` whose ``axes`` entry is 0 indexed at ``index`` (K,); None leaves kept."""
+  return jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(lambda x: x[index], sub),
+                      axes, tree, is_leaf=lambda x: x is None)
+
+
+def _lane_axes(axes: Any) -> Any:
+  return jax.tree.map(lambda ax: None if ax is None else 0, axes, is_leaf=lambda x: x is None)
+
+
+def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_horizon: int,
+                num_lanes: int, guide_axes: Any = None, record_bags: bool = False) -> Callable:
+  """Builds the pure lane-refill run of E episodes (E is the length of the key array).
+
+  Args:
+    env: a brax Env.
+    act: the policy call (e.g. ``policy_act(policy, ...)``), vmapped over the lanes.
+    horizon: env steps per episode.
+    obs_horizon, action_horizon: T_o and T_a of the policy.
+    num_lanes: K, lanes run in parallel (capped at E).
+    guide_axes: a prefix of ``guide_args`` like ``vmap``'s ``in_axes``: 0 for leaves with a
+      leading per-episode (E,) axis (each lane gets its episode's row), None for shared leaves.
+      None (default): guide_args is shared by all episodes.
+    record_bags: also return the trajectory bags (E, L, ...).
+
+  Returns:
+    ``run(params, keys (E,) typed keys, guide_mask (S,), guide_args) -> RefillResult`` with (E,)
+    leaves.
+  """
+  if horizon < 1:
+    raise ValueError(f"horizon must be >= 1, got {horizon}")
+  if num_lanes < 1:
+    raise ValueError(f"num_lanes must be >= 1, got {num_lanes}")
+  calls = num_calls(horizon, action_horizon)
+
+  def start(key):
+    key_reset, key_policy = jax.random.split(key)
+    state = env.reset(key_reset)
+    return state, jnp.repeat(state.obs[None], obs_horizon, axis=0), key_policy
+
+  def env_step(carry, action):  # as make_episode's
+    state, history, done, t, success_step = carry
+    state = env.step(state, action)
+    t = t + 1
+    history = jnp.concatenate([history[1:], state.obs[None]], axis=0)
+    newly = (state.metrics["success"] > 0) & ~done & (t <= horizon)
+    success_step = jnp.where(newly, t, success_step)
+    done = done | newly | (t >= horizon)
+    return (state, history, done, t, success_step), None
+
+  def lane_call(params, guide_mask, lane_args, state, history, done, t, success_step, key_policy, call):
+    key_call = jax.random.split(key_policy, calls)[call]
+    actions, record = act(params, history, key_call, guide_mask, lane_args)
+    carry, _ = jax.lax.scan(env_step, (state, history, done, t, success_step), actions)
+    return carry, record
+
+  def run(params, keys: jax.Array, guide_mask: jax.Array, guide_args: Any = None) -> RefillResult:
+    e = keys.shape[0]
+    k = min(num_lanes, e)
+    budget = step_budget(e, k, calls)
+    axes = guide_axes
+    if axes is None:
+      axes = jax.tree.map(lambda _: None, guide_args)
+    lane_axes = _lane_axes(axes)
+    fresh = jax.vmap(start)
+    over_lanes = jax.vmap(lane_call, in_axes=(None, None, lane_axes, 0, 0, 0, 0, 0, 0, 0))
+    lane_ids = jnp.arange(k, dtype=jnp.int32)
+
+    def load(lanes: _Lanes, take: jax.Array, reset: jax.Array, episode: jax.Array) -> _Lanes:
+      """Lanes where ``reset``: a fresh start of ``episode`` (idle where not ``take``)."""
+      state, history, key_policy = fresh(keys[jnp.clip(episode, 0, e - 1)])
+      pick = lambda new, old: jax.tree.map(
+          lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+      return _Lanes(episode=jnp.where(reset, jnp.where(take, episode, e), lanes.episode),
+                    call=jnp.where(reset, 0, lanes.call),
+                    key_policy=pick(key_policy, lanes.key_policy),
+                    env_state=pick(state, lanes.env_state), history=pick(history, lanes.history),
+                    done=jnp.where(reset, False, lanes.done), t=jnp.where(reset, 0, lanes.t),
+                    success_step=jnp.where(reset, horizon + 1, lanes.success_step))
+
+    # Initial lanes: episodes 0..K-1 (K <= E: none idle).
+    state0, history0, key0 = fresh(keys[:k])
+    lanes0 = _Lanes(episode=lane_ids, call=jnp.zeros((k,), jnp.int32), key_policy=key0, env_state=state0,
+                    history=history0, done=jnp.zeros((k,), bool), t=jnp.zeros((k,), jnp.int32),
+                    success_step=jnp.full((k,), horizon + 1, jnp.int32))
+    bags0 = None
+    if record_bags:
+      _, rec = jax.eval_shape(lambda: over_lanes(params, guide_mask, _gather(guide_args, axes, lane_ids),
+                                                 state0, history0, lanes0.done, lanes0.t, lanes0.success_step,
+                                                 key0, lanes0.call))
+      bags0 = (jnp.zeros((e, calls) + rec[0].shape[1:], rec[0].dtype),
+               jnp.zeros((e, calls) + rec[1].shape[1:], rec[1].dtype), jnp.zeros((e, calls), bool))
+    loop0 = _Loop(lanes=lanes0, next_episode=jnp.int32(k), step=jnp.int32(0),
+                  success_step=jnp.full((e,), horizon + 1, jnp.int32), calls=jnp.zeros((e,), jnp.int32),
+                  lane=jnp.where(jnp.arange(e) < k, jnp.arange(e), -1).astype(jnp.int32),
+                  start=jnp.where(jnp.arange(e) < k, 0, -1).astype(jnp.int32), bags=bags0)
+
+    def cond_fn(loop: _Loop):
+      return (loop.step < budget) & jnp.any(loop.lanes.episode < e)
+
+    def body(loop: _Loop) -> _Loop:
+      lanes = loop.lanes
+      active = lanes.episode < e
+      lane_args = _gather(guide_args, axes, jnp.clip(lanes.episode, 0, e - 1))
+      (state, history, done, t, success_step), rec = over_lanes(
+          params, guide_mask, lane_args, lanes.env_state, lanes.history, lanes.done, lanes.t,
+          lanes.success_step, lanes.key_policy, lanes.call)
+      bags = loop.bags
+      if record_bags:
+        row = jnp.where(active, lanes.episode, e)  # out of range: dropped
+        obs, act_, mask = bags
+        bags = (obs.at[row, lanes.call].set(rec[0], mode="drop"),
+                act_.at[row, lanes.call].set(rec[1], mode="drop"),
+                mask.at[row, lanes.call].set(True, mode="drop"))
+      lanes = lanes.replace(env_state=state, history=history, done=done, t=t, success_step=success_step,
+                            call=lanes.call + 1)
+      finished = active & done
+      row = jnp.where(finished, lanes.episode, e)
+      out_step = loop.success_step.at[row].set(success_step, mode="drop")
+      out_calls = loop.calls.at[row].set(lanes.call, mode="drop")
+      # The finished lanes, in lane order, take the next pending episodes.
+      rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
+      episode = loop.next_episode + rank
+      take = finished & (episode < e)
+      lanes = load(lanes, take, finished | ~active, episode)
+      new_row = jnp.where(take, episode, e)
+      out_lane = loop.lane.at[new_row].set(lane_ids, mode="drop")
+      out_start = loop.start.at[new_row].set(loop.step + 1, mode="drop")
+      next_episode = jnp.minimum(loop.next_episode + jnp.sum(finished.astype(jnp.int32)), e)
+      return _Loop(lanes=lanes, next_episode=next_episode, step=loop.step + 1, success_step=out_step,
+                   calls=out_calls, lane=out_lane, start=out_start, bags=bags)
+
+    loop = jax.lax.while_loop(cond_fn, body, loop0)
+    success = loop.success_step <= horizon
+    bags = None
+    if record_bags:
+      obs, act_, mask = loop.bags
+      bags = Bags(obs_chunks=obs, act_chunks=act_, mask=mask, success=success)
+    return RefillResult(success=success, success_step=loop.success_step, calls=loop.calls, lane=loop.lane,
+                        start=loop.start, steps=loop.step, bags=bags)
+
+  return run
+
+
+def make_policy_refill(env: Env, policy: DiffusionPolicy, *, horizon: int, num_lanes: int,
+                       stochastic_steps: int = 1, guidance_builder: Optional[GuidanceBuilder] = None,
+                       guide_axes: Any = None, record_bags: bool = False) -> Callable:
+  """``make_refill`` for a DiffusionPolicy: ``run(params, keys (E,), guide_mask (S,), guide_args)``."""
+  c = policy.config
+  if env.observation_size != c.obs_dim or env.action_size != c.act_dim:
+    raise ValueError(f"policy is for obs_dim={c.obs_dim}, act_dim={c.act_dim} but the env has "
+                     f"observation_size={env.observation_size}, action_size={env.action_size}")
+  act = policy_act(policy, stochastic_steps=stochastic_steps, guidance_builder=guidance_builder)
+  return make_refill(env, act, horizon=horizon, obs_horizon=c.obs_horizon, action_horizon=c.action_horizon,
+                     num_lanes=num_lanes, guide_axes=guide_axes, record_bags=record_bags)
+
+
+def make_refill_evaluator(env: Env, policy: DiffusionPolicy, *, horizon: int, num_lanes: int,
+                          stochastic_steps: int = 1, guidance_builder: Optional[GuidanceBuilder] = None,
+                          num_groups: int = 1, return_result: bool = False) -> Callable:
+  """The sweep evaluator's interface with lane refill.
+
+  Args:
+    env, policy, horizon, stochastic_steps: as ``rollout.make_episode``.
+    num_lanes: K, lanes per checkpoint (all groups together); capped at the item count.
+    guidance_builder: ``builder((guide_params, z_idx, w_sr, w_fr)) -> guidance`` with the
+      item's scalars, as the pipeline's ``make_evaluator`` builds it.
+    num_groups: independent lane pools, each running n / num_groups consecutive items on K /
+      num_groups lanes (both must divide): one per device when the items are sharded over
+      devices, so no lane reads another device's items.
+    return_result: return the whole ``RefillResult`` (leaves (C, n); ``steps`` (C, num_groups))
+      instead of only the success array.
+
+  Returns:
+    jitted ``fn(params (C, ...), guide_params (N_z, ...), keys (n, 2) uint32 raw key data,
+    z_idx (n,), w_sr (n,), w_fr (n,), mask (S,)) -> success (C, n) bool``, item i's outcome
+    being that of ``make_episode`` with key i and guide args (guide_params, z_idx[i], w_sr[i],
+    w_fr[i]) (see the module docstring).
+  """
+  if num_groups < 1 or num_lanes % num_groups:
+    raise ValueError(f"num_lanes={num_lanes} must be a positive multiple of num_groups={num_groups}")
+  run = make_policy_refill(env, policy, horizon=horizon, num_lanes=num_lanes // num_groups,
+                           stochastic_steps=stochastic_steps, guidance_builder=guidance_builder,
+                           guide_axes=(None, 0, 0, 0))
+
+  def one_checkpoint(params, guide_params, key_data, z_idx, w_sr, w_fr, mask):
+    n = key_data.shape[0]
+    if num_groups == 1:  # no group axis at all: the same batched ops as the fixed-batch evaluator
+      res = run(params, jax.random.wrap_key_data(key_data), mask, (guide_params, z_idx, w_sr, w_fr))
+      return res.replace(steps=res.steps[None])
+    if n % num_groups:
+      raise ValueError(f"{n} items do not split into num_groups={num_groups} equal groups")
+    group = lambda x: x.reshape((num_groups, n // num_groups) + x.shape[1:])
+    res = jax.vmap(run, in_axes=(None, 0, None, (None, 0, 0, 0)))(
+        params, jax.random.wrap_key_data(group(key_data)), mask,
+        (guide_params, group(z_idx), group(w_sr), group(w_fr)))
+    return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]) if x.ndim >= 2 else x, res)
+
+  over_ckpts = jax.vmap(one_checkpoint, in_axes=(0, None, None, None, None, None, None))
+
+  def fn(params, guide_params, key_data, z_idx, w_sr, w_fr, mask):
+    res = over_ckpts(params, guide_params, key_data, z_idx, w_sr, w_fr, mask)
+    return res if return_result else res.success
+
+  return jax.jit(fn)
+
+
+def refill_rollout(env: Env, policy: DiffusionPolicy, params, key: jax.Array, num_episodes: int, *,
+                   num_lanes: int, horizon: Optional[int] = None, stochastic_steps: int = 1,
+                   guidance_builder: Optional[GuidanceBuilder] = None, guide_args: Any = None,
+                   guide_mask: Optional[jax.Array] = None, stacked_params: bool = False,
+                   record_bags: bool = True) -> RefillResult:
+  """``rollout.rollout`` with lane refill: episode i gets ``split(key, num_episodes)[i]``.
+
+  Returns a RefillResult with leading axes (E,) or (C, E) (bags where recorded; see
+  ``RefillResult``).
+  """
+  horizon = int(env.episode_length if horizon is None else horizon)
+  if guide_mask is None:
+    guide_mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  run = make_policy_refill(env, policy, horizon=horizon, num_lanes=num_lanes, stochastic_steps=stochastic_steps,
+                           guidance_builder=guidance_builder, record_bags=record_bags)
+  keys = jax.random.split(key, num_episodes)
+  if stacked_params:
+    run = jax.vmap(run, in_axes=(0, None, None, None))
+  return run(params, keys, guide_mask, guide_args)

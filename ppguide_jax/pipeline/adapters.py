@@ -1,0 +1,60 @@
+"""Config sections -> library objects, and the pipeline's one printing function.
+
+Every stage builds its library objects (PolicyConfig, TrainConfig, MILConfig, GuideTrainConfig,
+the task env) from the config through these, so a config field means the same in every stage.
+"""
+from __future__ import annotations
+
+import ml_collections
+
+from ppguide_jax import envs
+from ppguide_jax.diffusion.policy import PolicyConfig
+from ppguide_jax.diffusion.train import TrainConfig
+from ppguide_jax.guidance.classifier import GuideTrainConfig, classifier_mode_config
+from ppguide_jax.mil.train import MILConfig
+
+
+def log(msg: str) -> None:
+  from tqdm.auto import tqdm
+  tqdm.write(msg)  # a line of its own even while (or just after) a progress bar draws
+
+
+def policy_config(cfg: ml_collections.ConfigDict, env) -> PolicyConfig:
+  p = cfg.policy
+  return PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, obs_horizon=p.obs_horizon,
+                      pred_horizon=p.pred_horizon, action_horizon=p.action_horizon,
+                      down_dims=tuple(p.down_dims), diffusion_step_embed_dim=p.diffusion_step_embed_dim,
+                      kernel_size=p.kernel_size, n_groups=p.n_groups, num_train_steps=p.num_train_steps,
+                      schedule=p.schedule, sampler=p.sampler, num_inference_steps=p.num_inference_steps,
+                      conv_impl=p.conv_impl, inference_dtype=p.get("inference_dtype", "float32"))
+
+
+def train_config(cfg: ml_collections.ConfigDict) -> TrainConfig:
+  t = cfg.train
+  return TrainConfig(num_epochs=t.num_epochs, checkpoint_epochs=tuple(t.checkpoint_epochs),
+                     batch_size=t.batch_size, learning_rate=t.learning_rate, weight_decay=t.weight_decay,
+                     warmup_steps=t.warmup_steps, resume_every=t.resume_every)
+
+
+def mil_config(cfg) -> MILConfig:
+  return MILConfig(encoder_dims=tuple(cfg.mil.encoder_dims), attention_dim=cfg.mil.attention_dim,
+                   steps=cfg.mil.num_steps)
+
+
+def guide_config(cfg) -> GuideTrainConfig:
+  """The z classifiers' GuideTrainConfig; ``classifier.mode`` absent (an old config) means noise_aware."""
+  c = cfg.classifier
+  return classifier_mode_config(c.get("mode", "noise_aware"), hidden_dims=tuple(c.hidden_dims), steps=c.num_steps,
+                                batch_size=c.batch_size, imbalance=c.imbalance, noise_actions=c.noise_actions)
+
+
+def value_guide_config(cfg) -> GuideTrainConfig:
+  """The action-value guide's GuideTrainConfig: the classifiers' mode, its own widths and steps."""
+  c, b = cfg.classifier, cfg.branches
+  return classifier_mode_config(c.get("mode", "noise_aware"), hidden_dims=tuple(b.value_hidden_dims),
+                                steps=b.value_steps, batch_size=c.batch_size, imbalance="none",
+                                noise_actions=c.noise_actions)
+
+
+def make_task_env(cfg):
+  return envs.make_env(cfg.task, **dict(cfg.env))

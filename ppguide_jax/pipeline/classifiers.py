@@ -1,0 +1,50 @@
+"""Stage classifiers: one guide classifier per z threshold, all trained in one vmap."""
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ppguide_jax import checkpoint
+from ppguide_jax.data.bags import flatten_instances
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.guidance.classifier import train_guide_classifiers
+from ppguide_jax.pipeline.adapters import guide_config
+from ppguide_jax.pipeline.rollouts import load_bags
+
+
+def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
+  bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
+  labels = checkpoint.load_arrays(os.path.join(relabel_dir, "labels.npz"))["labels"]
+  obs, act, _ = flatten_instances(bags)
+  labels = labels.reshape(labels.shape[0], -1)
+  gc = guide_config(cfg)
+  key = jax.random.fold_in(jax.random.key(cfg.seed), 4)
+  params, losses = train_guide_classifiers(key, obs, act, labels, gc,
+                                           alphas_cumprod=policy.schedule.alphas_cumprod,
+                                           learning_rate=cfg.classifier.learning_rate)
+  checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
+  # Recall per class on the (clean) training instances, per z.
+  logits = jax.vmap(lambda p: gc.model().apply(p, jnp.asarray(obs), jnp.asarray(act), None))(params)
+  pred = np.asarray(jnp.argmax(logits, -1))
+  recall = {}
+  for i, zz in enumerate(cfg.z_grid):
+    recall[str(zz)] = [float(np.mean(pred[i][labels[i] == c] == c)) if np.any(labels[i] == c) else float("nan")
+                       for c in range(3)]
+  checkpoint.save_arrays(os.path.join(out, "losses.npz"), {"loss": losses})
+  return {"final_loss": float(np.asarray(losses)[:, -1].mean()), "train_recall_SR_FR_IR": recall}
+
+
+def guide_params_like(cfg, policy: DiffusionPolicy):
+  gc = guide_config(cfg)
+  c = policy.config
+  one = jax.eval_shape(lambda: gc.model().init(jax.random.key(0), jnp.zeros((1, c.obs_horizon, c.obs_dim)),
+                                               jnp.zeros((1, c.pred_horizon, c.act_dim)), jnp.zeros((1,), jnp.int32)))
+  z = len(cfg.z_grid)
+  return jax.tree.map(lambda s: jnp.zeros((z,) + s.shape, s.dtype), one)
+
+
+def about(cfg, env) -> str:
+  return f"trains {len(cfg.z_grid)} guide classifiers (one per z) in one vmap, {cfg.classifier.num_steps} steps"

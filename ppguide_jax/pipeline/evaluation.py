@@ -1,0 +1,270 @@
+"""Stage evaluation: the grid search on validation seeds, then each method's cell on test seeds.
+
+The evaluator is one jitted function over (checkpoint, item); ``run_items`` feeds it equal chunks
+of items sharded over the local devices; episode keys depend only on (seed, split, episode), so
+every method and cell sees the same episodes (paired evaluation).
+
+The grid of a method (``method_cells``): raw-weight gradient methods z x w_sr x w_fr, shift methods
+z x shift (direction w_sr : w_fr = eval.sr_fr_ratio : 1), re-ranking z only; z over
+``eval.z_choices`` (all of ``z_grid`` when empty), the Value-* methods one z-free guide. DP and
+DP-SS run on the validation seeds too (``eval.baselines_on_val``), one "cell" each.
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ppguide_jax import checkpoint
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.guidance.rerank import classifier_score
+from ppguide_jax.guidance.steer import make_guidance, make_x0_guidance
+from ppguide_jax.methods import Method, get_method
+from ppguide_jax.pipeline.adapters import guide_config, log, value_guide_config
+from ppguide_jax.pipeline.classifiers import guide_params_like
+from ppguide_jax.pipeline.policy import load_policy_series
+from ppguide_jax.rollout import even_batches, make_episode
+
+
+def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
+                   guide: str = "mil", num_candidates: int = 1) -> Callable:
+  """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
+  [, shift (B,), rep_alt (B,)], mask (S,)) -> success (C, B)``: one rollout per item and checkpoint.
+
+  Every classifier of ``guide_params`` (the N_z MIL classifiers, or the one value guide) is
+  evaluated and the item's one selected (all are tiny next to the U-Net), so classifier weights
+  are never gathered per item. ``shift`` (> 0: strength in units of the x0 shift) and ``rep_alt``
+  (True: repulsion log(1 - P(FR))) are per item and default to 0 / False (the paper's form).
+
+  Args:
+    family: "gradient", "x0" (x0 guidance through the denoiser) or "rerank" (best of
+      ``num_candidates`` unguided samples by the classifier's log P(SR) - log P(FR)); DP and DP-SS
+      run through "gradient" with the "none" mask.
+    guide: "mil" (the z classifiers, ``guide_config``) or "value" (the action-value guide).
+  """
+  gc = guide_config(cfg) if guide == "mil" else value_guide_config(cfg)
+  c = policy.config
+  apply_one = gc.model().apply
+  abar = policy.schedule.alphas_cumprod
+  obs_shape = (c.obs_horizon, c.obs_dim)
+
+  def select(guide_params, z_idx):
+    return lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
+
+  def builder(args):
+    guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net_params = args
+    apply_z = select(guide_params, z_idx)
+    if family == "rerank":
+      return None
+    if family == "x0":
+      eps_fn = lambda x, k, cond: policy.eps(net_params, x, k, cond)
+      return make_x0_guidance(apply_z, guide_params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=abar,
+                              obs_shape=obs_shape, repulsion=rep_alt, shift=shift)
+    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
+                         scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=rep_alt, shift=shift)
+
+  def scorer(args):
+    guide_params, z_idx = args[0], args[1]
+    return classifier_score(select(guide_params, z_idx), guide_params, obs_shape)
+
+  episode = make_episode(env, policy, horizon=env.episode_length, stochastic_steps=stochastic_steps,
+                         guidance_builder=builder,
+                         score_builder=scorer if family == "rerank" else None,
+                         num_candidates=num_candidates if family == "rerank" else 1)
+
+  def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
+    key = jax.random.wrap_key_data(key_data)
+    return episode(params, key, mask, (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)).success
+
+  items = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))
+  jitted = jax.jit(jax.vmap(items, in_axes=(0, None, None, None, None, None, None, None, None)))
+
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, *rest):
+    if len(rest) == 1:  # the paper's form: no shift, repulsion -log P(FR)
+      shift, rep_alt, mask = jnp.zeros(jnp.shape(w_sr), jnp.float32), jnp.zeros(jnp.shape(w_sr), bool), rest[0]
+    else:
+      shift, rep_alt, mask = rest
+    return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, shift, rep_alt, mask)
+
+  return fn
+
+
+def _mesh_sharding():
+  devices = jax.local_devices()
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("items",))
+  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("items")), len(devices)
+
+
+def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: int, desc: str,
+              extra: tuple = (), batch: int | None = None) -> np.ndarray:
+  """Runs items in equal chunks of at most ``chunk`` (one compile), sharded over local devices.
+
+  keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr and each array of ``extra`` (further
+  per-item arguments of ``fn``, after w_fr): (n,). Returns (C, n) bool.
+  The n items are split into ceil(n / chunk) equal chunks (rounded up to a multiple of the
+  device count), so 1200 items with chunk 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
+  a set smaller than ``chunk`` runs at its own size (one more compiled shape, cached by jit).
+  With ``batch`` every chunk has exactly that size instead (one compiled shape shared by calls
+  with different n, e.g. a method's validation and test items). The last chunk is padded with
+  copies of the first item, whose results are dropped.
+  """
+  sharding, ndev = _mesh_sharding()
+  n = keys.shape[0]
+  if batch is None:
+    chunk, n_pad = even_batches(n, chunk, ndev)
+  else:
+    chunk = -(-int(batch) // ndev) * ndev
+    n_pad = -(-n // chunk) * chunk
+  pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x
+  arrays = [pad(np.asarray(x)) for x in (keys, z_idx, w_sr, w_fr) + tuple(extra)]
+  from tqdm.auto import tqdm
+  # Counts episodes (items x checkpoints), so the ETA is in the unit a person plans with; the
+  # first chunk includes the compile.
+  leaves = jax.tree.leaves(params)
+  num_ckpt = int(leaves[0].shape[0]) if leaves and getattr(leaves[0], "ndim", 0) else None
+  bar = tqdm(total=n * num_ckpt if num_ckpt else None, desc=desc, unit="episode", leave=False)
+  outs = []
+  for s in range(0, n_pad, chunk):
+    args = [jax.device_put(x[s:s + chunk], sharding) for x in arrays]
+    outs.append(np.asarray(fn(params, guide_params, *args, mask)))
+    if bar.total is None:
+      bar.total = n * outs[-1].shape[0]
+    bar.update(max(0, min(chunk, n - s)) * outs[-1].shape[0])
+  bar.close()
+  return np.concatenate(outs, axis=1)[:, :n]
+
+
+def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, chunk: int,
+             desc: str, shift: float = 0.0, rep_alt: bool = False, batch: int | None = None) -> np.ndarray:
+  """One grid cell (z index, w_sr, w_fr[, shift, repulsion]) on every episode key, as the test split runs it.
+
+  keys: (n, 2) uint32 raw episode keys. Returns (C, n) bool success.
+  """
+  n = keys.shape[0]
+  full = lambda v, dt: np.full((n,), v, dt)
+  return run_items(fn, params, guide_params, mask, keys, full(z_i, np.int32), full(w_sr, np.float32),
+                   full(w_fr, np.float32), chunk, desc, extra=(full(shift, np.float32), full(rep_alt, bool)),
+                   batch=batch)
+
+
+def episode_keys(cfg, split: int, n: int) -> np.ndarray:
+  """(n, 2) uint32 raw keys; episode i of a split gets the same key in every method and cell."""
+  base = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), 5), split)
+  return np.asarray(jax.random.key_data(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))))
+
+
+def method_cells(cfg, method: Method) -> np.ndarray:
+  """(G, 5) float32 grid cells of a method: (z index, z, w_sr, w_fr, shift); shift 0 = raw weights.
+
+  DP and DP-SS: one cell of zeros. The Value-* methods: z index 0 and z NaN (one guide).
+  """
+  if not method.guided:
+    return np.zeros((1, 5), np.float32)
+  z_grid = [float(z) for z in cfg.z_grid]
+  choices = tuple(cfg.eval.get("z_choices", ())) or tuple(z_grid)
+  if method.guide == "value":
+    zs = [(0, float("nan"))]
+  else:
+    zs = [(int(np.argmin(np.abs(np.asarray(z_grid) - z))), float(z)) for z in choices]
+  if method.family == "rerank":
+    pairs = [(0.0, 0.0, 0.0)]
+  elif method.strength == "shift":
+    ratio = float(cfg.eval.get("sr_fr_ratio", 0.1))
+    pairs = [(ratio, 1.0, float(s)) for s in cfg.eval.get("shift_grid", (0.03, 0.1))]
+  else:
+    pairs = [(float(a), float(b), 0.0) for a in cfg.eval.w_sr_grid for b in cfg.eval.w_fr_grid]
+  return np.asarray([(zi, z, a, b, s) for zi, z in zs for a, b, s in pairs], np.float32)
+
+
+def _evaluator_key(cfg, method: Method) -> tuple:
+  n = int(cfg.eval.get("rerank_candidates", 1)) if method.family == "rerank" else 1
+  family = "gradient" if method.family == "none" else method.family
+  return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n)
+
+
+def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, out: str,
+                     branches_dir: str | None = None) -> dict:
+  """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
+
+  Writes ``<method>.npz`` per method (resumable): ``val`` (C, G, E_val) success over the grid
+  cells (guided methods; DP and DP-SS with G = 1 when ``eval.baselines_on_val``), ``cell_values``
+  (G, 4) (z, w_sr, w_fr, shift), ``best``, ``test`` (C, E_test) success, and the chosen cell.
+  """
+  epochs = tuple(cfg.eval.epochs)
+  params = load_policy_series(policy, policy_dir, epochs)
+  guides = {"mil": checkpoint.load_tree(os.path.join(classifiers_dir, "params.msgpack"), guide_params_like(cfg, policy))}
+  if any(get_method(m).guide == "value" for m in cfg.eval.methods):
+    from ppguide_jax.pipeline.branches import load_value_guide
+    guides["value"] = load_value_guide(cfg, policy, branches_dir)
+  n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
+  val_keys, test_keys = episode_keys(cfg, 0, n_val), episode_keys(cfg, 1, n_test)
+  baselines_on_val = bool(cfg.eval.get("baselines_on_val", False))
+  # Validation and test items of a method share the test split's batch size: one compile each.
+  batch, _ = even_batches(n_test, cfg.eval.chunk, len(jax.local_devices()))
+  evaluators = {}
+  summary, timing = {}, {}
+  for name in cfg.eval.methods:
+    path = os.path.join(out, f"{name}.npz")
+    if os.path.exists(path):
+      log(f"[evaluation] {name}: cached")
+      continue
+    method = get_method(name)
+    ek = _evaluator_key(cfg, method)
+    if ek not in evaluators:
+      evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3])
+    fn = evaluators[ek]
+    guide_params = guides[method.guide]
+    mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
+    rep_alt = method.repulsion == "log_not_p"
+    cells = method_cells(cfg, method)
+    log(f"[evaluation] method {cfg.eval.methods.index(name) + 1}/{len(cfg.eval.methods)} {name}: "
+        f"{_method_episodes(cfg, method)} episodes")
+    start = time.time()
+    result = {}
+    if method.guided or baselines_on_val:
+      g = cells.shape[0]
+      keys = np.concatenate([val_keys] * g)  # item = cell * n_val + episode
+      col = lambda j, dt: np.repeat(cells[:, j], n_val).astype(dt)
+      val = run_items(fn, params, guide_params, mask, keys, col(0, np.int32), col(2, np.float32), col(3, np.float32),
+                      cfg.eval.chunk, f"{name} val",
+                      extra=(col(4, np.float32), np.full((g * n_val,), rep_alt, bool)),
+                      batch=batch).reshape(len(epochs), g, n_val)
+      best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
+      result.update(val=val, cell_values=cells[:, 1:], best=np.int32(best))
+    else:
+      best = 0
+    zi, z, w_sr, w_fr, shift = (float(v) for v in cells[best])
+    test = run_cell(fn, params, guide_params, mask, test_keys, int(zi), w_sr, w_fr, cfg.eval.chunk, f"{name} test",
+                    shift=shift, rep_alt=rep_alt, batch=batch)
+    n_items = test.size + (result["val"].size if "val" in result else 0)
+    wall = time.time() - start
+    guided, weighted = method.guided, method.guided and method.family != "rerank"
+    result.update(test=test, z=np.float32(z if guided else np.nan), w_sr=np.float32(w_sr if weighted else np.nan),
+                  w_fr=np.float32(w_fr if weighted else np.nan), shift=np.float32(shift if weighted and shift > 0 else np.nan),
+                  wall_s=np.float32(wall), episodes=np.int64(n_items))
+    checkpoint.save_arrays(path, result)
+    log(f"[evaluation] {name}: test success {test.mean():.3f} over {test.size} episodes "
+        f"({n_items / wall:.1f} episodes/s incl. compile)")
+  for name in cfg.eval.methods:
+    r = checkpoint.load_arrays(os.path.join(out, f"{name}.npz"))
+    summary[name] = float(r["test"].mean())
+    timing[name] = float(r["wall_s"])
+  return {"test_success": summary, "wall_s_by_method": timing}
+
+
+def _method_episodes(cfg, method: Method) -> int:
+  """Episodes a method runs: its validation cells (if any) and the test cell, on every eval checkpoint."""
+  on_val = method.guided or bool(cfg.eval.get("baselines_on_val", False))
+  cells = method_cells(cfg, method).shape[0] if on_val else 0
+  return len(tuple(cfg.eval.epochs)) * (cells * cfg.eval.val_episodes + cfg.eval.test_episodes)
+
+
+def about(cfg, env) -> str:
+  n = sum(_method_episodes(cfg, get_method(m)) for m in cfg.eval.methods)
+  return (f"{len(cfg.eval.methods)} methods on checkpoints {tuple(cfg.eval.epochs)}: {n} episodes x "
+          f"{env.episode_length} steps (validation grid, then each method's chosen cell on "
+          f"{cfg.eval.test_episodes} test seeds)")

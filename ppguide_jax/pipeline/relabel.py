@@ -1,0 +1,25 @@
+"""Stage relabel: the MIL attention, z-scored per trajectory, labels instances SR/FR/IR per z."""
+from __future__ import annotations
+
+import os
+
+import jax.numpy as jnp
+import numpy as np
+
+from ppguide_jax import checkpoint
+from ppguide_jax.mil.relabel import class_counts, relabel
+from ppguide_jax.pipeline.rollouts import load_bags
+
+
+def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:
+  bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
+  attention = checkpoint.load_arrays(os.path.join(mil_dir, "attention.npz"))["attention"]
+  z = jnp.asarray(cfg.z_grid, jnp.float32)
+  labels = np.asarray(relabel(jnp.asarray(attention), jnp.asarray(bags.mask), jnp.asarray(bags.success), z))
+  counts = np.asarray(class_counts(jnp.asarray(labels), jnp.asarray(bags.mask)))
+  checkpoint.save_arrays(os.path.join(out, "labels.npz"), {"labels": labels, "counts": counts, "z": np.asarray(z)})
+  return {"counts_SR_FR_IR": {str(zz): counts[i].tolist() for i, zz in enumerate(cfg.z_grid)}}
+
+
+def about(cfg, env) -> str:
+  return f"labels every instance SR / FR / IR from the MIL attention, for z in {tuple(cfg.z_grid)}"

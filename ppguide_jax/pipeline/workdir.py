@@ -1,0 +1,407 @@
+"""The stage table, the stages' fingerprints and the work directory's stage folders.
+
+A stage works in ``<workdir>/<stage>.partial/`` and, when complete, renames that folder to
+``<workdir>/<stage>/`` with a ``stage.json`` holding its fingerprint, its wall time (summed over
+the processes that worked on it: an interrupted one leaves its time in ``runs.json`` of the
+partial folder), a summary and the size and sha256 of every file it wrote (a rerun checks them).
+A process working in the directory holds ``<workdir>/.lock`` (``WorkdirLock``).
+
+Fingerprints. The stages of the legacy chain (those that always run) form a chain: each hashes
+``{"previous": fingerprint of the chain stage before it, "fields": the config fields it reads}``,
+so a changed field re-runs its stage and every later one. An optional stage (``enabled`` set)
+is off that chain: it hashes the chain stage before it and its own fields, and a later stage
+mixes its fingerprint in (an ``"extra"`` key) only when that stage actually reads it for this
+config. Config fields added after a work directory was written are listed in ``LEGACY_NEUTRAL``
+with the value that means "as before"; at that value, or absent (an old config.json), a field is
+left out of every hash, so old work directories stay valid.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import time
+from typing import Any, Callable
+
+import ml_collections
+
+from ppguide_jax import checkpoint
+from ppguide_jax import config as config_lib
+from ppguide_jax.methods import METHODS
+from ppguide_jax.pipeline import branches, classifiers, demos, evaluation, mil, policy, relabel, report, rollouts
+
+
+@dataclasses.dataclass(frozen=True)
+class Context:
+  """What a stage function gets besides its output folder."""
+  cfg: ml_collections.ConfigDict
+  env: Any
+  policy: Any                       # DiffusionPolicy
+  root: str                         # the work directory
+  dirs: dict[str, str]              # finished stage -> its folder (every stage read is in it)
+  timings: dict[str, float]         # finished stage -> wall seconds
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+  """One pipeline stage.
+
+  name: its folder name. fields: the config fields it reads ("a" a field or section, "a.b" a
+  field of section a, "a.-b,c" section a without fields b and c). reads: the stages whose
+  folders it reads, a tuple or ``cfg -> tuple`` (the optional stages among them count in its
+  fingerprint only when enabled and read). fn: ``fn(ctx, out) -> summary dict``, writing into
+  the folder ``out``. enabled: None for a stage that always runs (the legacy chain), else
+  ``cfg -> bool``. about, rerun_if_changed: see below.
+  """
+  name: str
+  fields: tuple[str, ...]
+  reads: tuple[str, ...] | Callable[[ml_collections.ConfigDict], tuple[str, ...]]
+  fn: Callable[[Context, str], dict]
+  enabled: Callable[[ml_collections.ConfigDict], bool] | None = None
+  # (cfg, env) -> what the stage does and its size, printed when it starts.
+  about: Callable[[ml_collections.ConfigDict, Any], str] | None = None
+  # A finished stage whose files no longer match their checksums re-runs; False for a stage too
+  # costly to redo unasked (the policy's training): the run stops and says what to delete.
+  rerun_if_changed: bool = True
+
+  def reads_for(self, cfg) -> tuple[str, ...]:
+    return tuple(self.reads(cfg) if callable(self.reads) else self.reads)
+
+  def runs_for(self, cfg) -> bool:
+    return self.enabled is None or bool(self.enabled(cfg))
+
+
+# How the policy samples (DDPM/DDIM, step count, compute dtype) does not change its training, so
+# a DDIM sweep reuses the trained checkpoints and re-runs from the rollouts on.
+_INFERENCE_FIELDS = ("sampler", "num_inference_steps", "inference_dtype")
+
+def _branches_enabled(cfg) -> bool:
+  return "branches" in cfg and bool(cfg.branches.enabled)
+
+
+def _uses_value(cfg) -> bool:
+  return any(METHODS[m].guide == "value" for m in cfg.eval.methods if m in METHODS)
+
+
+# The stages in run order. A new stage is one entry here (and its module).
+STAGE_TABLE: tuple[Stage, ...] = (
+    Stage("demos", ("task", "env", "seed", "demos"), (),
+          lambda c, out: demos.stage_demos(c.cfg, c.env, out), about=demos.about),
+    Stage("policy", ("policy.-" + ",".join(_INFERENCE_FIELDS), "train"), ("demos",),
+          lambda c, out: policy.stage_policy(c.cfg, c.policy, c.dirs["demos"], out), about=policy.about,
+          rerun_if_changed=False),
+    Stage("rollouts", ("rollouts",) + tuple("policy." + f for f in _INFERENCE_FIELDS), ("policy",),
+          lambda c, out: rollouts.stage_rollouts(c.cfg, c.env, c.policy, c.dirs["policy"], out),
+          about=rollouts.about),
+    Stage("mil", ("mil",), ("rollouts",),
+          lambda c, out: mil.stage_mil(c.cfg, c.dirs["rollouts"], out), about=mil.about),
+    Stage("relabel", ("z_grid",), ("rollouts", "mil"),
+          lambda c, out: relabel.stage_relabel(c.cfg, c.dirs["rollouts"], c.dirs["mil"], out), about=relabel.about),
+    Stage("classifiers", ("classifier",), ("rollouts", "relabel"),
+          lambda c, out: classifiers.stage_classifiers(c.cfg, c.policy, c.dirs["rollouts"], c.dirs["relabel"], out),
+          about=classifiers.about),
+    Stage("branches", ("branches",), ("rollouts", "policy", "mil", "relabel", "classifiers"),
+          lambda c, out: branches.stage_branches(c.cfg, c.env, c.policy, c.dirs["rollouts"], c.dirs["policy"],
+                                                 c.dirs["mil"], c.dirs["relabel"], c.dirs["classifiers"], out),
+          enabled=_branches_enabled),
+    Stage("evaluation", ("eval",), lambda cfg: ("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ()),
+          lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
+                                                     c.dirs["classifiers"], out, c.dirs.get("branches")),
+          about=evaluation.about),
+    Stage("report", (), lambda cfg: ("rollouts", "mil", "relabel", "evaluation")
+          + (("branches",) if _branches_enabled(cfg) else ()),
+          lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about),
+)
+STAGES = tuple(s.name for s in STAGE_TABLE)
+STAGE_BY_NAME = {s.name: s for s in STAGE_TABLE}
+_STAGE_FIELDS = {s.name: s.fields for s in STAGE_TABLE}
+
+# Config fields added after work directories were written, with the value that means "as before"
+# ("section.field" or a top-level name): at that value, or absent, a field is not hashed.
+# The eval fields that only the methods added with them read are neutral at their defaults.
+LEGACY_NEUTRAL: dict[str, Any] = {
+    "policy.inference_dtype": "float32",
+    "classifier.mode": "noise_aware",
+    "eval.z_choices": (),
+    "eval.shift_grid": (0.03, 0.1),
+    "eval.sr_fr_ratio": 0.1,
+    "eval.rerank_candidates": 4,
+    "eval.baselines_on_val": False,
+}
+
+
+def _check_order(table: tuple[Stage, ...]) -> None:
+  seen = set()
+  for s in table:
+    early = [] if callable(s.reads) else [r for r in s.reads if r not in seen]
+    assert not early, f"stage {s.name} reads {early}, which do not run before it"
+    seen.add(s.name)
+
+
+_check_order(STAGE_TABLE)
+
+
+def _canonical(value: Any) -> Any:
+  if isinstance(value, ml_collections.ConfigDict):
+    return {k: _canonical(value[k]) for k in sorted(value.keys())}
+  if isinstance(value, (list, tuple)):
+    return [_canonical(v) for v in value]
+  return value
+
+
+def _is_neutral(path: str, value: Any) -> bool:
+  return path in LEGACY_NEUTRAL and _canonical(value) == _canonical(LEGACY_NEUTRAL[path])
+
+
+def _hashed(value: Any, path: str) -> Any:
+  """``_canonical(value)`` without the LEGACY_NEUTRAL fields at their neutral value."""
+  if isinstance(value, ml_collections.ConfigDict):
+    return {k: _hashed(value[k], f"{path}.{k}") for k in sorted(value.keys())
+            if not _is_neutral(f"{path}.{k}", value[k])}
+  return _canonical(value)
+
+
+_ABSENT = object()
+
+
+def _field(cfg: ml_collections.ConfigDict, name: str) -> Any:
+  """``cfg[name]`` as hashed; "a.b" is a field of section a, "a.-b,c" section a without b, c.
+
+  Returns _ABSENT for a field that is absent or at its LEGACY_NEUTRAL value.
+  """
+  if "." not in name:
+    if name not in cfg:
+      return _ABSENT if name in LEGACY_NEUTRAL else cfg[name]  # a missing old field is an error
+    return _ABSENT if _is_neutral(name, cfg[name]) else _hashed(cfg[name], name)
+  section, field = name.split(".", 1)
+  if field.startswith("-"):
+    dropped = set(field[1:].split(","))
+    return {k: v for k, v in _hashed(cfg[section], section).items() if k not in dropped}
+  path = f"{section}.{field}"
+  if field not in cfg[section]:
+    return _ABSENT if path in LEGACY_NEUTRAL else cfg[section][field]
+  value = cfg[section][field]
+  return _ABSENT if _is_neutral(path, value) else _hashed(value, path)
+
+
+def _key(name: str) -> str:
+  """The name a field is hashed under: a drop list ("a.-b,c") without its LEGACY_NEUTRAL fields,
+  so that dropping a new field from a section leaves the section's hash as it was."""
+  section, _, field = name.partition(".")
+  if not field.startswith("-"):
+    return name
+  return f"{section}.-" + ",".join(f for f in field[1:].split(",") if f"{section}.{f}" not in LEGACY_NEUTRAL)
+
+
+def _hash(obj: dict) -> str:
+  return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def fingerprints(cfg: ml_collections.ConfigDict) -> dict[str, str]:
+  """Stage -> hash of the config fields it reads, chained through the stages before it.
+
+  Only the stages that run for ``cfg`` have one (an optional stage that is off has none).
+  """
+  out, previous = {}, ""
+  for stage in STAGE_TABLE:
+    if not stage.runs_for(cfg):
+      continue
+    fields = {_key(f): v for f in stage.fields if (v := _field(cfg, f)) is not _ABSENT}
+    blob = {"previous": previous, "fields": fields}
+    extra = {r: out[r] for r in stage.reads_for(cfg) if STAGE_BY_NAME[r].enabled is not None and r in out}
+    if extra:
+      blob["extra"] = extra
+    out[stage.name] = _hash(blob)
+    if stage.enabled is None:
+      previous = out[stage.name]
+  return out
+
+
+class Workdir:
+  """Paths and completion markers of the stages."""
+
+  def __init__(self, root: str, fps: dict[str, str]):
+    self.root = os.path.abspath(root)
+    self.fps = fps
+    os.makedirs(self.root, exist_ok=True)
+
+  def done_dir(self, stage: str) -> str:
+    return os.path.join(self.root, stage)
+
+  def partial_dir(self, stage: str) -> str:
+    return os.path.join(self.root, stage + ".partial")
+
+  def record(self, stage: str) -> dict | None:
+    path = os.path.join(self.done_dir(stage), STAGE_FILE)
+    if stage not in self.fps or not os.path.exists(path):
+      return None
+    try:
+      with open(path) as f:
+        rec = json.load(f)
+    except (OSError, json.JSONDecodeError):
+      return None
+    return rec if rec.get("fingerprint") == self.fps[stage] else None
+
+  def partial_is_current(self, stage: str) -> bool:
+    """Whether the stage's partial folder (an interrupted run) was begun with the current fingerprint."""
+    marker = os.path.join(self.partial_dir(stage), "fingerprint")
+    if stage not in self.fps or not os.path.exists(marker):
+      return False
+    with open(marker) as f:
+      return f.read().strip() == self.fps[stage]
+
+  def begin(self, stage: str) -> str:
+    """The partial folder to work in; kept from an interrupted run of the same fingerprint."""
+    part = self.partial_dir(stage)
+    if os.path.isdir(part) and not self.partial_is_current(stage):
+      shutil.rmtree(part)
+    os.makedirs(part, exist_ok=True)
+    with open(os.path.join(part, "fingerprint"), "w") as f:
+      f.write(self.fps[stage])
+    return part
+
+  def earlier_runs(self, stage: str) -> list[dict]:
+    """The runs (wall_s, pid, host, ...) of earlier processes that worked on the stage's current partial folder."""
+    path = os.path.join(self.partial_dir(stage), RUNS_FILE)
+    if not self.partial_is_current(stage) or not os.path.exists(path):
+      return []
+    try:
+      with open(path) as f:
+        return list(json.load(f))
+    except (OSError, ValueError):
+      return []
+
+  def save_runs(self, stage: str, runs: list[dict]) -> None:
+    """Keeps the runs so far in the partial folder (an interrupted stage's time counts when it finishes)."""
+    checkpoint.save_text(os.path.join(self.partial_dir(stage), RUNS_FILE), json.dumps(runs))
+
+  def commit(self, stage: str, wall_s: float, summary: dict, runs: list[dict] | None = None) -> None:
+    """Finishes the stage: stage.json with its fingerprint, its wall time (the sum over ``runs``, the
+    processes that worked on it, when given), its summary and the size and sha256 of every file in
+    its folder; then renames the partial folder to the stage's."""
+    part, done = self.partial_dir(stage), self.done_dir(stage)
+    runs_path = os.path.join(part, RUNS_FILE)
+    if os.path.exists(runs_path):
+      os.remove(runs_path)
+    rec = {"fingerprint": self.fps[stage], "wall_s": wall_s, "summary": summary}
+    if runs is not None:
+      rec["runs"] = runs
+    rec["files"] = file_checksums(part)
+    with open(os.path.join(part, STAGE_FILE), "w") as f:
+      json.dump(rec, f, indent=1, default=float)
+    if os.path.isdir(done):
+      shutil.rmtree(done)
+    os.replace(part, done)
+
+  def changed_files(self, stage: str, rec: dict) -> list[str]:
+    """The files of a finished stage that are missing or differ from the checksums in its record.
+
+    A record without checksums (written before they existed) is not verified: [].
+    """
+    files = rec.get("files")
+    if not files:
+      return []
+    done, bad = self.done_dir(stage), []
+    for rel, (size, digest) in sorted(files.items()):
+      path = os.path.join(done, rel)
+      if not os.path.isfile(path) or os.path.getsize(path) != size or _sha256(path) != digest:
+        bad.append(rel)
+    return bad
+
+  def lock(self) -> "WorkdirLock":
+    """The work directory's lock (``<root>/.lock``): ``with wd.lock(): ...``."""
+    return WorkdirLock(self.root)
+
+
+STAGE_FILE = "stage.json"
+RUNS_FILE = "runs.json"  # in a partial folder: the runs of the processes interrupted on it
+
+
+def _sha256(path: str) -> str:
+  with open(path, "rb") as f:
+    return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def file_checksums(folder: str) -> dict[str, list]:
+  """relative path -> [size, sha256] of every file under ``folder`` except stage.json."""
+  out = {}
+  for dirpath, _, names in os.walk(folder):
+    for name in names:
+      path = os.path.join(dirpath, name)
+      rel = os.path.relpath(path, folder)
+      if rel != STAGE_FILE and os.path.isfile(path):
+        out[rel] = [os.path.getsize(path), _sha256(path)]
+  return out
+
+
+class WorkdirLock:
+  """An exclusive ``fcntl.flock`` on ``<root>/.lock``, holding the holder's pid, host and start time.
+
+  The kernel drops the lock when the process exits, however it exits, so a killed run never
+  leaves a stale lock; the file itself stays.
+  """
+
+  def __init__(self, root: str):
+    self.path = os.path.join(root, ".lock")
+    self._fd = None
+
+  def __enter__(self) -> "WorkdirLock":
+    import fcntl
+    import socket
+
+    fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+      fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+      holder = self.holder()
+      os.close(fd)
+      from ppguide_jax.pipeline.errors import PipelineError
+      raise PipelineError(f"work directory {os.path.dirname(self.path)} is in use by {holder}: wait for it to "
+                          f"finish (or stop it), or give another --workdir") from None
+    os.ftruncate(fd, 0)
+    info = {"pid": os.getpid(), "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime())}
+    os.write(fd, json.dumps(info).encode())
+    os.fsync(fd)
+    self._fd = fd
+    return self
+
+  def holder(self) -> str:
+    """Who holds the lock, in words (from the lock file)."""
+    try:
+      with open(self.path) as f:
+        info = json.load(f)
+      return f"process {info['pid']} on {info['host']} (started {info['started']})"
+    except (OSError, ValueError, KeyError, TypeError):
+      return "another process"
+
+  def __exit__(self, *exc) -> None:
+    import fcntl
+
+    if self._fd is not None:
+      fcntl.flock(self._fd, fcntl.LOCK_UN)
+      os.close(self._fd)
+      self._fd = None
+
+
+def save_config(root: str, cfg: ml_collections.ConfigDict) -> None:
+  """Writes ``<root>/config.json``, the config a sweep ran with (read back by ``open_workdir``)."""
+  checkpoint.save_text(os.path.join(root, "config.json"), json.dumps(_canonical(cfg), indent=1, default=str))
+
+
+def open_workdir(root: str) -> tuple[ml_collections.ConfigDict, Workdir]:
+  """The config a sweep wrote to ``root`` and its Workdir (fingerprints of that config).
+
+  Raises checkpoint.CheckpointError naming the problem if config.json is missing or unreadable.
+  """
+  path = os.path.join(root, "config.json")
+  if not os.path.exists(path):
+    raise checkpoint.CheckpointError(f"{root}: no config.json (not a sweep work directory, or the sweep never started)")
+  try:
+    with open(path) as f:
+      cfg = config_lib.config_from_dict(json.load(f))
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise checkpoint.CheckpointError(f"{root}: cannot read config.json: {e}") from e
+  return cfg, Workdir(root, fingerprints(cfg))

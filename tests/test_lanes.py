@@ -1,0 +1,234 @@
+"""Lane refill: every episode's outcome equals the fixed-batch evaluation's, bitwise.
+
+What holds on CPU (jaxlib 0.10.2, measured while writing this): XLA:CPU sends float32 dots to
+YNNPACK (``ynn_fusion``) for M >= 2 rows and to a matrix-vector path for M = 1, and a row's
+result depends on M (the batch the dot runs at), though not on its position among the rows
+nor on the other rows' values: ``x @ W`` with W (24, 16) gives row 0 differently at M = 1 and
+M >= 2, with W (16, 32) differently at M <= 32 and M >= 64. So a chunk sampled at batch 10 differs
+from the same chunk at batch 3 by ~1e-6. With YNNPACK fusions off
+(``--xla_cpu_experimental_ynn_fusion_type=``) Eigen is used instead, and its results depend on M
+and on the row's position for the 1x1 residual convolution over the act_dim (= 2) input
+channels. Hence the comparison that is exact: the fixed-batch evaluator run in chunks of
+``num_lanes`` items (``run_items(..., chunk=num_lanes)``, the sweep's own chunking) against the
+refill with ``num_lanes`` lanes: every policy call is then a batch of ``num_lanes`` in both.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State, Wrapper
+
+from ppguide_jax import config as config_lib
+from ppguide_jax import lanes
+from ppguide_jax import make_env
+from ppguide_jax import pipeline
+from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer
+from ppguide_jax.diffusion.sampler import make_guide_mask
+from ppguide_jax.guidance.steer import make_guidance
+from ppguide_jax.rollout import make_episode, rollout
+
+H = 12  # toy horizon: 6 calls of T_a = 2
+S_MAX = 2.5  # the toy succeeds early once its actions' running sum passes this
+
+
+class Toy(Env):
+  """obs = (t, running sum of action[0], thr); succeeds at t >= thr (drawn at reset) or sum > S_MAX.
+
+  The reset key sets thr in [2, H + 6), so episodes end at different calls or never; the sum
+  makes the success step depend on the sampled actions too.
+  """
+  observation_size = 3
+  action_size = 2
+  episode_length = H
+
+  @property
+  def backend(self):
+    return "toy"
+
+  def reset(self, rng):
+    thr = jax.random.randint(rng, (), 2, H + 6).astype(jnp.float32)
+    return State(pipeline_state=None, obs=jnp.stack([0.0, 0.0, thr]), reward=jnp.zeros(()), done=jnp.zeros(()),
+                 metrics={"success": jnp.zeros(())}, info={"t": jnp.zeros((), jnp.int32)})
+
+  def step(self, state, action):
+    t = state.info["t"] + 1
+    obs = jnp.stack([t.astype(jnp.float32), state.obs[1] + action[0], state.obs[2]])
+    success = (t >= obs[2]) | (obs[1] > S_MAX)
+    return state.replace(obs=obs, info={"t": t}, metrics={"success": jnp.maximum(state.metrics["success"], success)})
+
+
+def tiny_policy(obs_dim, act_dim, **kw):
+  cfg = PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, pred_horizon=4, action_horizon=2, down_dims=(8, 16),
+                     diffusion_step_embed_dim=8, num_train_steps=4, **kw)
+  return DiffusionPolicy(cfg)
+
+
+def stacked_params(policy, normalizer, n):
+  return jax.tree.map(lambda *x: jnp.stack(x), *[PolicyParams(net=policy.init(jax.random.key(i)), normalizer=normalizer)
+                                                 for i in range(n)])
+
+
+def guidance_builder(cfg, policy):
+  """The builder of pipeline.make_evaluator (every z classifier evaluated, the item's selected)."""
+  apply_one = pipeline.guide_config(cfg).model().apply
+  c = policy.config
+
+  def builder(args):
+    guide_params, z_idx, w_sr, w_fr = args
+    apply_z = lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
+    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=policy.schedule.alphas_cumprod,
+                         obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=cfg.eval.scale_by_sigma)
+
+  return builder
+
+
+def random_guides(cfg, policy, n_z):
+  c = policy.config
+  model = pipeline.guide_config(cfg).model()
+  init = lambda k: model.init(k, jnp.zeros((1, c.obs_horizon, c.obs_dim)), jnp.zeros((1, c.pred_horizon, c.act_dim)),
+                              jnp.zeros((1,), jnp.int32))
+  return jax.vmap(init)(jax.random.split(jax.random.key(99), n_z))
+
+
+def in_chunks(fn, arrays, n, k):
+  """fn over items in chunks of k (the last padded with copies of the first item, as
+  pipeline.run_items pads), results concatenated along the item axis ``axis`` = 1."""
+  idx = np.concatenate([np.arange(n), np.zeros((-n) % k, int)])
+  outs = [jax.device_get(fn(*(a[idx[s:s + k]] for a in arrays))) for s in range(0, idx.size, k)]
+  return jax.tree.map(lambda *x: np.concatenate(x, axis=1)[:, :n], *outs)
+
+
+@pytest.fixture(scope="module")
+def toy():
+  env = Toy()
+  policy = tiny_policy(3, 2)
+  norm = fit_normalizer(np.array([[0.0, -3, 0], [H, 3, H + 6]]), np.array([[-1.0, -1], [1.0, 1]]))
+  return env, policy, stacked_params(policy, norm, 2)
+
+
+def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
+  """The sweep's evaluator (pipeline.make_evaluator through run_items in chunks of K) and the
+  refill evaluator with K lanes: the same success per (checkpoint, item), bitwise, and the same
+  success step as make_episode's; 10 guided items of different lengths on 4 lanes."""
+  env, policy, params = toy
+  cfg = config_lib.base_config("square", "ci")
+  n, k = 10, 4
+  guides = random_guides(cfg, policy, 2)
+  rng = np.random.default_rng(0)
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
+  z_idx = rng.integers(0, 2, n).astype(np.int32)
+  w_sr = rng.uniform(0, 0.5, n).astype(np.float32)
+  w_fr = rng.uniform(0, 0.5, n).astype(np.float32)
+  mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
+  fixed = pipeline.make_evaluator(cfg, env, policy, 1)
+  ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
+  refill = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=k,
+                                       guidance_builder=guidance_builder(cfg, policy), return_result=True)
+  res = jax.device_get(refill(params, guides, keys, z_idx, w_sr, w_fr, mask))
+  assert res.success.shape == (2, n) and res.success_step.shape == (2, n)
+  np.testing.assert_array_equal(res.success, ref)
+  # success_step, against make_episode in the evaluator's structure and the same chunks of k.
+  ep = make_episode(env, policy, horizon=H, guidance_builder=guidance_builder(cfg, policy))
+  one = lambda p, kd, z, a, b: ep(p, jax.random.wrap_key_data(kd), mask, (guides, z, a, b)).success_step
+  steps = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, None, None, None, None)))
+  np.testing.assert_array_equal(res.success_step,
+                                in_chunks(lambda *a: steps(params, *a), (keys, z_idx, w_sr, w_fr), n, k))
+  # The episodes did end at different calls and were refilled: some lane ran several, later.
+  assert len(set(res.calls.ravel().tolist())) > 2 and res.success.any() and not res.success.all()
+  assert (res.start > 0).any() and (res.calls > 0).all()
+  budget = lanes.step_budget(n, k, math.ceil(H / 2))
+  assert (res.steps <= budget).all() and (res.steps < budget).any()
+  # Outcome per episode: its calls fit between its start and the loop's end.
+  assert (res.start + res.calls <= res.steps[:, :1]).all()
+
+
+def test_refill_rollout_bags_equal_rollout_under_mask(toy):
+  """refill_rollout (3 lanes, 7 episodes, stochastic sampling M = 2) against rollout() in chunks of
+  3 episodes: bags equal where the mask is True, the mask itself equal, and the padding zero."""
+  env, policy, params = toy
+  e, k = 7, 3
+  key = jax.random.key(3)
+  res = jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, e, num_lanes=k, stochastic_steps=2,
+                                               stacked_params=True))(params)
+  ep = make_episode(env, policy, horizon=H, stochastic_steps=2)
+  mask_s = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  fixed = jax.jit(jax.vmap(jax.vmap(ep, in_axes=(None, 0, None, None)), in_axes=(0, None, None, None)))
+  ref = in_chunks(lambda kk: fixed(params, kk, mask_s, None), (jax.random.split(key, e),), e, k)
+  np.testing.assert_array_equal(res.success_step, ref.success_step)
+  np.testing.assert_array_equal(res.bags.mask, ref.bags.mask)
+  m = np.asarray(ref.bags.mask)[..., None, None]
+  np.testing.assert_array_equal(res.bags.act_chunks, np.where(m, ref.bags.act_chunks, 0))
+  np.testing.assert_array_equal(res.bags.obs_chunks, np.where(m, ref.bags.obs_chunks, 0))
+  np.testing.assert_array_equal(res.bags.success, ref.success)
+  # Checkpoints are independent: each has its own schedule of lanes.
+  assert res.steps.shape == (2,)
+
+
+class EefMoved(Wrapper):
+  """square, succeeding once the gripper is DIST from where it started: random actions reach it
+  at different steps (or not), so the physics decides when each episode ends."""
+  DIST = 0.02
+
+  def reset(self, rng):
+    state = self.env.reset(rng)
+    info = dict(state.info, eef0=state.info["features"]["eef_pos"])
+    return state.replace(info=info, metrics=dict(state.metrics, success=jnp.zeros(())))
+
+  def step(self, state, action):
+    state = self.env.step(state, action)
+    moved = jnp.linalg.norm(state.info["features"]["eef_pos"] - state.info["eef0"]) > self.DIST
+    return state.replace(metrics=dict(state.metrics, success=jnp.maximum(state.metrics["success"], moved)))
+
+
+def test_refill_on_square_equals_fixed_batch():
+  """MJX square with a random tiny policy: 6 episodes on 4 lanes vs rollout() in chunks of 4."""
+  horizon = 12
+  env = EefMoved(make_env("square", episode_length=horizon))
+  policy = tiny_policy(env.observation_size, env.action_size)
+  c = policy.config
+  ones, zeros = jnp.ones, jnp.zeros
+  params = PolicyParams(net=policy.init(jax.random.key(0)),
+                        normalizer=Normalizer(ones(c.obs_dim), zeros(c.obs_dim), ones(c.act_dim), zeros(c.act_dim)))
+  e, k = 6, 4
+  key = jax.random.key(11)
+  res = jax.device_get(jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, e, num_lanes=k, horizon=horizon))(params))
+  ep = jax.jit(jax.vmap(make_episode(env, policy, horizon=horizon), in_axes=(None, 0, None, None)))
+  mask_s = jnp.zeros((c.num_sampling_steps,), bool)
+  ref = in_chunks(lambda kk: jax.tree.map(lambda x: x[None], ep(params, kk, mask_s, None)),
+                  (jax.random.split(key, e),), e, k)
+  ref = jax.tree.map(lambda x: x[0], ref)
+  np.testing.assert_array_equal(res.success_step, ref.success_step)
+  m = np.asarray(ref.bags.mask)[..., None, None]
+  np.testing.assert_array_equal(res.bags.act_chunks, np.where(m, ref.bags.act_chunks, 0))
+  assert len(set(res.calls.tolist())) > 1, res.calls  # episodes of different lengths
+
+
+def test_step_budget_bounds_greedy_refill():
+  """Episodes handed out in order to the first free lane finish within ceil(E / K) * L steps."""
+  rng = np.random.default_rng(0)
+  for _ in range(200):
+    e, k, l = int(rng.integers(1, 40)), int(rng.integers(1, 9)), int(rng.integers(1, 8))
+    lengths = rng.integers(1, l + 1, e)
+    free = np.zeros(k, int)
+    for length in lengths:
+      j = int(np.argmin(free))  # the earliest free lane (ties: any; the bound holds for all)
+      free[j] += length
+    assert free.max() <= lanes.step_budget(e, k, l)
+
+
+def test_more_lanes_than_episodes_and_one_lane(toy):
+  env, policy, params = toy
+  one = jax.tree.map(lambda x: x[0], params)
+  key = jax.random.key(4)
+  a = jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, 3, num_lanes=8, record_bags=False))(one)
+  b = jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, 3, num_lanes=1, record_bags=False))(one)
+  assert a.success.shape == (3,) and a.bags is None
+  assert (a.lane == np.arange(3)).all() and (a.start == 0).all()  # lanes capped at E: one episode each
+  assert (b.lane == 0).all() and int(b.steps) == int(b.calls.sum())  # one lane runs them back to back
+  assert (b.calls > 0).all()
+  ref = jax.jit(lambda p: rollout(env, policy, p, key, 3))(one)  # batch 3, as the capped lanes
+  np.testing.assert_array_equal(a.success_step, ref.success_step)
+  with pytest.raises(ValueError, match="num_lanes"):
+    lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=3, num_groups=2)

@@ -1,0 +1,158 @@
+"""Stage fingerprints: existing work directories stay valid as config fields and stages are added."""
+import dataclasses
+import json
+import os
+
+import pytest
+
+from ppguide_jax.config import config_from_dict
+from ppguide_jax.pipeline import workdir
+from ppguide_jax.pipeline.workdir import Stage, fingerprints
+
+# The config.json that the single-module pipeline.py (before ppguide_jax/pipeline/ and before any
+# LEGACY_NEUTRAL field) wrote for configs/square.py's presets, and the fingerprints it computed:
+# work directories written since then are valid only while these stay exactly the same.
+with open(os.path.join(os.path.dirname(__file__), "data", "workdir_legacy_configs.json")) as f:
+  LEGACY_CONFIGS = json.load(f)
+LEGACY = {
+    "ci": {"demos": "a13b70465c84ebeb", "policy": "e5cd17c4bee41db5", "rollouts": "4d23f2146e07855a",
+           "mil": "55f1e47794546fa5", "relabel": "4ac13fc7e800b30b", "classifiers": "3d0de5a8ebfc2e9f",
+           "evaluation": "5bc4aca090bf548c", "report": "0ab45c4701529dfa"},
+    "smoke": {"demos": "5fbd77689ad3cf65", "policy": "97ef1ff544e612e6", "rollouts": "2f9782218033f056",
+              "mil": "bc150a9581eeebb7", "relabel": "b5d071d1542cd232", "classifiers": "23b9b94c76e23cad",
+              "evaluation": "858afd3f28590d06", "report": "5947526da69cbe5e"},
+    "full": {"demos": "e36c318c55fde165", "policy": "61de4fe86d29b786", "rollouts": "395028dca8a57847",
+             "mil": "609d00f21de86715", "relabel": "2a6c4f280a5dd935", "classifiers": "b4c80ae67bbdc113",
+             "evaluation": "d079680e3a213a24", "report": "edac026755315d0c"},
+}
+LATER = ("classifiers", "evaluation", "report")
+
+
+def legacy_part(fps):
+  return {s: fps[s] for s in LEGACY["ci"]}
+
+
+def load_task_config(task, preset):
+  """The legacy config.json of ``preset``, read back as ``pipeline.open_workdir`` reads it."""
+  assert task == "square"
+  return config_from_dict(LEGACY_CONFIGS[preset])
+
+
+@pytest.mark.parametrize("preset", sorted(LEGACY))
+def test_fingerprints_of_the_presets_are_unchanged(preset):
+  assert legacy_part(fingerprints(load_task_config("square", preset))) == LEGACY[preset]
+
+
+@pytest.mark.parametrize("preset", sorted(LEGACY))
+def test_every_legacy_neutral_field_at_its_value_keeps_fingerprints(preset):
+  cfg = load_task_config("square", preset)
+  for path, value in workdir.LEGACY_NEUTRAL.items():
+    section, name = path.split(".")
+    cfg[section][name] = value
+  assert legacy_part(fingerprints(cfg)) == LEGACY[preset]
+
+
+@pytest.mark.parametrize("field,neutral", [("classifier.fake_mode", "legacy"), ("eval.fake_repulsion", 0.0),
+                                           ("eval.fake_grid", ())])
+def test_new_field_at_its_neutral_value_or_absent_keeps_fingerprints(monkeypatch, field, neutral):
+  monkeypatch.setitem(workdir.LEGACY_NEUTRAL, field, neutral)
+  section, name = field.split(".")
+  cfg = load_task_config("square", "ci")
+  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]  # absent (an old config.json)
+  cfg[section][name] = neutral
+  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
+  cfg[section][name] = "other" if isinstance(neutral, str) else (1.0,) if neutral == () else 1.0
+  changed = fingerprints(cfg)
+  first = "classifiers" if section == "classifier" else "evaluation"
+  for stage, fp in LEGACY["ci"].items():
+    assert (changed[stage] != fp) == (stage in LATER[LATER.index(first):]), stage
+
+
+def test_new_inference_field_at_its_neutral_value_keeps_fingerprints(monkeypatch):
+  """A new field that a stage reads by name, and that the policy's training section drops, as
+  policy.inference_dtype: its neutral value hashes as before; another value re-runs from rollouts."""
+  monkeypatch.setitem(workdir.LEGACY_NEUTRAL, "policy.fake_dtype", "float32")
+
+  def add(s):
+    if s.name == "policy":
+      return dataclasses.replace(s, fields=(s.fields[0] + ",fake_dtype",) + s.fields[1:])
+    if s.name == "rollouts":
+      return dataclasses.replace(s, fields=s.fields + ("policy.fake_dtype",))
+    return s
+  monkeypatch.setattr(workdir, "STAGE_TABLE", tuple(map(add, workdir.STAGE_TABLE)))
+  cfg = load_task_config("square", "ci")
+  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
+  cfg.policy.fake_dtype = "float32"
+  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
+  cfg.policy.fake_dtype = "bfloat16"
+  changed = fingerprints(cfg)
+  assert changed["demos"] == LEGACY["ci"]["demos"] and changed["policy"] == LEGACY["ci"]["policy"]
+  assert all(changed[s] != LEGACY["ci"][s] for s in ("rollouts", "mil", "evaluation", "report"))
+
+
+def test_policy_inference_dtype_does_not_retrain():
+  cfg = load_task_config("square", "ci")
+  cfg.policy.inference_dtype = "bfloat16"
+  changed = fingerprints(cfg)
+  assert changed["policy"] == LEGACY["ci"]["policy"] and changed["rollouts"] != LEGACY["ci"]["rollouts"]
+
+
+def with_optional_stage(monkeypatch, evaluation_reads):
+  """The table with an optional `branches` stage after classifiers, which the evaluation and the
+  report read when ``evaluation_reads(cfg)`` says so (the mechanism, whatever the real table's
+  stages read)."""
+  branches = Stage("branches", ("branches",), ("rollouts", "policy", "classifiers"), lambda c, out: {},
+                   enabled=lambda cfg: "branches" in cfg and cfg.branches.enabled)
+  table = []
+  for s in workdir.STAGE_TABLE:
+    if s.name == "branches":  # the real one, once there: replaced by this one
+      continue
+    if s.name in ("evaluation", "report"):  # the report reads what the evaluation reads, here
+      s = dataclasses.replace(s, reads=lambda cfg, s=s: tuple(r for r in s.reads_for(cfg) if r != "branches")
+                              + tuple(evaluation_reads(cfg)))
+    table.append(s)
+    if s.name == "classifiers":
+      table.append(branches)
+  monkeypatch.setattr(workdir, "STAGE_TABLE", tuple(table))
+  monkeypatch.setattr(workdir, "STAGE_BY_NAME", {s.name: s for s in table})
+
+
+def test_optional_stage_changes_later_stages_only_when_they_read_it(monkeypatch):
+  with_optional_stage(monkeypatch, lambda cfg: ("branches",) if "branches" in cfg.eval.methods else ())
+  cfg = load_task_config("square", "ci")
+  off = fingerprints(cfg)
+  assert "branches" not in off and off == LEGACY["ci"]  # no branches section: off
+  cfg.branches = {"enabled": False, "num_states": 8}
+  assert fingerprints(cfg) == LEGACY["ci"]  # disabled
+  cfg.branches.enabled = True
+  on = fingerprints(cfg)
+  assert legacy_part(on) == LEGACY["ci"]  # on, but no evaluated method reads it
+  cfg.branches.num_states = 16
+  assert fingerprints(cfg)["branches"] != on["branches"] and legacy_part(fingerprints(cfg)) == LEGACY["ci"]
+  # A method that reads the branches: evaluation and report now depend on them.
+  cfg.eval.methods = tuple(cfg.eval.methods) + ("branches",)
+  a = fingerprints(cfg)
+  cfg.branches.num_states = 8
+  b = fingerprints(cfg)
+  assert a["branches"] != b["branches"] and a["evaluation"] != b["evaluation"] and a["report"] != b["report"]
+  assert all(a[s] == b[s] for s in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"))
+  cfg.branches.enabled = False  # read but off: as if never there
+  c = fingerprints(cfg)
+  legacy_cfg = load_task_config("square", "ci")
+  legacy_cfg.eval.methods = cfg.eval.methods
+  assert c == fingerprints(legacy_cfg)
+
+
+def test_a_stage_cannot_read_a_later_one():
+  table = (Stage("a", (), ("b",), lambda c, out: {}), Stage("b", (), (), lambda c, out: {}))
+  with pytest.raises(AssertionError, match="reads"):
+    workdir._check_order(table)
+
+
+def test_branches_section_switched_off_keeps_fingerprints():
+  """The real table: an old config with the branches section added but disabled hashes as before."""
+  from ppguide_jax.config import base_config
+  cfg = load_task_config("square", "ci")
+  cfg.branches = base_config("square", "ci").branches
+  cfg.branches.enabled = False
+  assert fingerprints(cfg) == LEGACY["ci"]
