@@ -96,10 +96,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         f"{steps} steps; RANDOM (untrained) weights: timing only.", flush=True)
   fns = {d: jax.jit(lambda p, cond, k, pol=policies[d]: pol.sample_chunk(p, cond, k)) for d in DTYPES}
   flops_one = unet_flops(policies["float32"], params, 1)
-  per_chunk = flops_one["float32"] * steps
-  print(f"XLA cost analysis: one U-Net evaluation = {flops_one['float32'] / 1e9:.3f} GFLOP per sample (float32 "
-        f"graph; bf16 graph {flops_one['bfloat16'] / 1e9:.3f}, converts included), one {steps}-step chunk = "
-        f"{per_chunk / 1e9:.2f} GFLOP.\n", flush=True)
+  per_chunk = flops_one['float32'] * steps
+  print(f"XLA cost analysis: one U-Net evaluation = {flops_one['float32'] / 1e9:.4g} GFLOP per sample (float32 "
+        f"graph; bf16 graph {flops_one['bfloat16'] / 1e9:.4g}, converts included), one {steps}-step chunk = "
+        f"{per_chunk / 1e9:.4g} GFLOP.\n", flush=True)
   peaks = peak_for(env["device_kind"]) if env["backend"] == "gpu" else None
   f32_peak_key = "float32" if args.matmul_precision == "highest" else "tf32"
   result = {"figure": "bf16", "env": env, "flags": vars(args), "num_params": n_params, "weights": "random (untrained)",
@@ -157,7 +157,7 @@ def report(result: dict, args: argparse.Namespace) -> str:
   f32_key = result["f32_peak"]
   out = [f"## Sampler float32 vs bfloat16: {args.method.upper()} {steps} steps, ConditionalUnet1D "
          f"{result['num_params']:,} params (random weights), on {env['device_kind']} ({env['backend']}), jax {env['jax']}",
-         "", f"FLOPs (XLA cost analysis, float32 graph): {result['flops_per_chunk'] / 1e9:.2f} GFLOP per chunk. "
+         "", f"FLOPs (XLA cost analysis, float32 graph): {result['flops_per_chunk'] / 1e9:.4g} GFLOP per chunk. "
          f"Dense peaks used: {'float32 as ' + f32_key.upper() + ', bfloat16' if peaks else 'none known for this device'}"
          f"{' ' + str(peaks) if peaks else ''}.", "",
          "Time per call: median [min, max] over interleaved rounds. Speed-up = float32 time / bf16 time "

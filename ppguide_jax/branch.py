@@ -2,18 +2,30 @@
 
 A *state* is (checkpoint, episode key, call index c) of a closed-loop rollout
 (``rollout.make_episode``). Rollouts are deterministic in their keys, so the state is rebuilt
-by replaying the episode's prefix (calls 0..c-1 with the episode's own keys) instead of storing
-MJX data: on CPU the replayed observation history equals the rollout's bag ``obs_chunks[c]``
-bit for bit (tests/test_branch.py). At the state, N candidate chunks are drawn from the policy
-(same observation history, sampler keys ``fold_in(key_cand, n)``), each candidate's T_a actions
-are executed, and the episode goes on to its horizon with a continuation controller (the
-unguided policy by default) under R continuation seeds. The continuation's keys depend on r
-and the call index only, never on n: candidates are compared under common random numbers.
-Success counts within the episode's horizon measured from the episode start.
+by replaying the episode's prefix (calls 0..c-1 from ``env.reset(key_reset)``) instead of
+storing MJX data, in one of two ways:
+- re-sampling each prefix chunk with the episode's own keys, exactly as ``make_episode`` did;
+- executing the bag's recorded ``act_chunks`` (``prefix_chunks``): no sampler in the prefix.
+Either gives the rollout bag's ``obs_chunks[c]`` bit for bit on CPU when the replay is compiled
+as a program of its own, which is how ``run_branches`` runs it (tests/test_branch.py: square
+and a toy env, at batch sizes other than the rollout's). Compiled inside one program with the
+branch loops (``branch`` jitted as a whole), MJX's step came out different in the last bits
+(~1e-7 in normalised observations, not growing over 23 calls of an untrained square policy),
+and so did a prefix in a ``while_loop`` instead of a ``scan``. ``BranchResult.obs`` is the
+replayed condition, to compare with the bag's ``obs_chunks[c]``. No guarantee is made for GPU
+kernels (cuBLAS and XLA:GPU choose algorithms by shape).
+
+At the state, N candidate chunks are drawn from the policy (same observation history, sampler
+keys ``fold_in(key_cand, n)``), each candidate's T_a actions are executed, and the episode goes
+on to its horizon with a continuation controller (the unguided policy by default) under R
+continuation seeds. The continuation's keys depend on r and the call index only, never on n:
+candidates are compared under common random numbers. Success counts within the episode's
+horizon measured from the episode start.
 
     fn = make_branch_fn(env, policy, horizon=300, num_candidates=8, num_continuations=4)
     res = fn(params, episode_key, 5, key)             # one state, unbatched: success (8, 4)
-    res = run_branches(fn, params_stacked, episode_keys, calls, key, ckpt_index=ckpt)  # (S, 8, 4)
+    res = run_branches(fn, params_stacked, episode_keys, calls, key, ckpt_index=ckpt,
+                       prefix_chunks=bags.act_chunks[bag])   # S states: success (S, 8, 4)
 
 All loops have static shapes, so one compiled program serves every call index: the prefix is a
 ``lax.scan`` over L - 1 calls frozen after call c; the candidate call and the continuation are
@@ -32,7 +44,7 @@ from brax.envs.base import Env
 from flax import struct
 
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
-from ppguide_jax.rollout import (StepCarry, check_env_policy, even_batches, initial_carry,
+from ppguide_jax.rollout import (StepCarry, check_env_policy, even_batches, execute_actions, initial_carry,
                                  make_env_step, make_policy_call, num_calls)
 
 
@@ -113,29 +125,34 @@ class BranchFn(NamedTuple):
   """The pure branch functions of ``make_branch_fn``; calling it is ``branch``.
 
   Attributes:
-    branch: ``branch(params, episode_key, call, key) -> BranchResult`` for one state:
-      ``key_cand, key_cont = split(key)``; candidates use ``fold_in(key_cand, n)``.
-    from_chunks: ``from_chunks(params, episode_key, call, cand_chunks (N, T_p, act_dim), key)``
-      executes given normalised candidates; ``from_chunks(p, e, c, branch(p, e, c, k).cand_chunks, k)``
-      equals ``branch(p, e, c, k)``.
+    branch: ``branch(params, episode_key, call, key, prefix_chunks=None) -> BranchResult`` for
+      one state: ``key_cand, key_cont = split(key)``; candidates use ``fold_in(key_cand, n)``;
+      ``prefix_chunks`` (L, T_p, act_dim), the bag's ``act_chunks``, replays the recorded prefix.
+    from_chunks: ``from_chunks(params, episode_key, call, cand_chunks (N, T_p, act_dim), key,
+      prefix_chunks=None)`` executes given normalised candidates;
+      ``from_chunks(p, e, c, branch(p, e, c, k).cand_chunks, k)`` equals ``branch(p, e, c, k)``.
     from_state: ``from_state(params, carry, call, cand_chunks, key_cont) -> BranchResult`` from a
       given ``StepCarry`` (e.g. one a scripted expert reached); ``call`` is the call index the
       carry is at (the continuation's keys and call budget count from it).
-    replay: ``replay(params, episode_key, call) -> StepCarry``, the episode's state before call c.
+    at_state: ``at_state(params, carry, call, key) -> BranchResult``, ``branch`` after its replay:
+      ``branch(p, e, c, k) == at_state(p, replay(p, e, c), c, k)``.
+    replay: ``replay(params, episode_key, call, prefix_chunks=None) -> StepCarry``, the
+      episode's state before call c.
     num_calls: L = ceil(horizon / T_a); valid call indices are 0..L-1.
     horizon, num_candidates, num_continuations: N and R, static.
   """
   branch: Callable[..., BranchResult]
   from_chunks: Callable[..., BranchResult]
   from_state: Callable[..., BranchResult]
+  at_state: Callable[..., BranchResult]
   replay: Callable[..., StepCarry]
   num_calls: int
   horizon: int
   num_candidates: int
   num_continuations: int
 
-  def __call__(self, params, episode_key, call, key) -> BranchResult:
-    return self.branch(params, episode_key, call, key)
+  def __call__(self, params, episode_key, call, key, prefix_chunks=None) -> BranchResult:
+    return self.branch(params, episode_key, call, key, prefix_chunks)
 
 
 def _check_positive(**values) -> None:
@@ -163,8 +180,8 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
     num_candidates: N candidate chunks per state.
     num_continuations: R continuation seeds per candidate.
     continuation: after the candidate chunk; default ``policy_continuation(policy)``.
-    stochastic_steps: the sampler's M for the prefix replay, the candidates and the default
-      continuation; the prefix replays the rollouts exactly only with the rollouts' value (1).
+    stochastic_steps: the sampler's M for the re-sampled prefix, the candidates and the default
+      continuation; a re-sampled prefix replays the rollouts only with the rollouts' value (1).
 
   Returns:
     A ``BranchFn`` (see there). Every function is unbatched and pure; vmap or ``run_branches``
@@ -179,24 +196,32 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
   cont = policy_continuation(policy, stochastic_steps=stochastic_steps) if continuation is None else continuation
   no_guide = jnp.zeros((c.num_sampling_steps,), bool)
 
-  def replay(params: PolicyParams, episode_key: jax.Array, call) -> StepCarry:
+  def replay(params: PolicyParams, episode_key: jax.Array, call,
+             prefix_chunks: Optional[jax.Array] = None) -> StepCarry:
     _check_concrete_call(call, L)
+    if prefix_chunks is not None and prefix_chunks.shape != (L, c.pred_horizon, c.act_dim):
+      raise ValueError(f"prefix_chunks must be the bag's act_chunks (L={L}, T_p={c.pred_horizon}, "
+                       f"act_dim={c.act_dim}), got {prefix_chunks.shape}")
     key_reset, key_policy = jax.random.split(episode_key)
     carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=horizon)
-    keys = jax.random.split(key_policy, L)
+    keys = jax.random.split(key_policy, L)[:L - 1]
     policy_call = make_policy_call(policy, env_step, params, guide_mask=no_guide,
                                    stochastic_steps=stochastic_steps)
 
     def body(cr, xs):
-      j, k = xs
-      new, _ = policy_call(cr, k)
+      j, k, chunk = xs
+      if chunk is None:
+        new, _ = policy_call(cr, k)
+      else:
+        new = execute_actions(env_step, cr, policy.executed(params, chunk))
       return jax.tree.map(lambda a, b: jnp.where(j < call, a, b), new, cr), None
 
-    # A scan of static length L - 1, frozen after call c, not a while loop: the scan replays the
-    # rollout bit for bit on CPU (MJX's step compiled inside a while loop differed in the last
-    # bits), and one policy call per state and call is small next to the N x R branch lanes.
+    # A scan of static length L - 1, frozen after call c, not a while loop: compiled alone, the
+    # scan replays the rollout bit for bit on CPU (inside a while loop MJX's step and the sampler
+    # differed in the last bits), and one prefix call per state is small next to the N x R lanes.
     # Calls go on after success as in make_episode (the env keeps stepping), so no done test.
-    carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys[:L - 1]))
+    stored = None if prefix_chunks is None else prefix_chunks[:L - 1]
+    carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys, stored))
     return carry
 
   def check_chunks(cand_chunks):
@@ -243,23 +268,26 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
                         obs=cond.reshape(c.obs_horizon, c.obs_dim), valid=~carry.done, final_obs=final_obs)
 
   def from_chunks(params: PolicyParams, episode_key: jax.Array, call, cand_chunks: jax.Array,
-                  key: jax.Array) -> BranchResult:
+                  key: jax.Array, prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
     check_chunks(cand_chunks)
     _check_concrete_call(call, L)
     _, key_cont = jax.random.split(key)
-    return from_state(params, replay(params, episode_key, call), call, cand_chunks, key_cont)
+    return from_state(params, replay(params, episode_key, call, prefix_chunks), call, cand_chunks, key_cont)
 
-  def branch(params: PolicyParams, episode_key: jax.Array, call, key: jax.Array) -> BranchResult:
+  def at_state(params: PolicyParams, carry: StepCarry, call, key: jax.Array) -> BranchResult:
     key_cand, key_cont = jax.random.split(key)
-    carry = replay(params, episode_key, call)
     cond = policy.cond_from_obs(params, carry.history[None])
     keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key_cand, jnp.arange(N))
     chunks = jax.vmap(lambda k: policy.sample_chunk(params, cond, k, guide_mask=no_guide,
                                                     stochastic_steps=stochastic_steps)[0])(keys)
     return from_state(params, carry, call, chunks, key_cont)
 
-  return BranchFn(branch=branch, from_chunks=from_chunks, from_state=from_state, replay=replay,
-                  num_calls=L, horizon=int(horizon), num_candidates=N, num_continuations=R)
+  def branch(params: PolicyParams, episode_key: jax.Array, call, key: jax.Array,
+             prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
+    return at_state(params, replay(params, episode_key, call, prefix_chunks), call, key)
+
+  return BranchFn(branch=branch, from_chunks=from_chunks, from_state=from_state, at_state=at_state,
+                  replay=replay, num_calls=L, horizon=int(horizon), num_candidates=N, num_continuations=R)
 
 
 def _state_sharding():
@@ -272,11 +300,22 @@ def _state_sharding():
 
 
 @functools.lru_cache(maxsize=16)
-def _batched(branch_fn: BranchFn) -> Callable:
-  def one(params, episode_key_data, call, key_data):
-    return branch_fn.branch(params, jax.random.wrap_key_data(episode_key_data), call,
-                            jax.random.wrap_key_data(key_data))
-  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+def _batched(branch_fn: BranchFn, stored_prefix: bool) -> tuple[Callable, Callable]:
+  """(replay program, branch program), each jitted and vmapped over states.
+
+  Two programs, not one: XLA:CPU compiled MJX's step in the replay differently when the branch
+  loops were in the same program (~1e-7 in the observations), while a program of the replay
+  alone gives the rollout's bags bit for bit (tests/test_branch.py).
+  """
+  def replay(params, episode_key_data, call, prefix_chunks):
+    carry = branch_fn.replay(params, jax.random.wrap_key_data(episode_key_data), call, prefix_chunks)
+    return carry, params.normalizer.normalize_obs(carry.history)
+
+  def at_state(params, carry, call, key_data):
+    return branch_fn.at_state(params, carry, call, jax.random.wrap_key_data(key_data))
+
+  return (jax.jit(jax.vmap(replay, in_axes=(None, 0, 0, 0 if stored_prefix else None))),
+          jax.jit(jax.vmap(at_state, in_axes=(None, 0, 0, 0))))
 
 
 def _key_data(keys) -> np.ndarray:
@@ -287,7 +326,8 @@ def _key_data(keys) -> np.ndarray:
 
 
 def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls, key: jax.Array, *,
-                 ckpt_index=None, valid_length=None, chunk: int = 256, desc: Optional[str] = None) -> BranchResult:
+                 ckpt_index=None, prefix_chunks=None, valid_length=None, chunk: int = 256,
+                 desc: Optional[str] = None) -> BranchResult:
   """Runs the branches of S states: vmapped chunks of states, sharded over the local devices.
 
   Params per state: with ``ckpt_index`` the states are grouped by checkpoint on the host and each
@@ -296,6 +336,8 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   chunks have one size (``even_batches`` of the largest group, a multiple of the device count),
   so one program is compiled; short chunks are padded with copies of their first state, whose
   results are dropped. State s uses the branch key ``fold_in(key, s)`` whatever the chunking.
+  Each chunk runs two compiled programs, the prefix replay and then the branches from the
+  replayed states (kept on the devices): on CPU this replays the rollouts' bags bit for bit.
 
   Args:
     branch_fn: from ``make_branch_fn``.
@@ -305,6 +347,9 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
     calls: (S,) int call index of each state, in [0, L).
     key: PRNG key of the branches.
     ckpt_index: (S,) int index into params' checkpoint axis, or None for shared params.
+    prefix_chunks: optional (S, L, T_p, act_dim) the states' bag ``act_chunks`` (normalised): the
+      prefix executes the rollout's recorded chunks instead of sampling them again (see
+      ``make_branch_fn``); None re-samples them from the episode keys.
     valid_length: optional (S,) number of valid calls of each state's bag (``mask.sum(-1)``);
       a call at or past it raises.
     chunk: at most this many states per compiled call.
@@ -327,6 +372,10 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   if bad.size:
     raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
                      f"0..{L - 1} (horizon {branch_fn.horizon})")
+  if prefix_chunks is not None:
+    prefix_chunks = np.asarray(prefix_chunks, np.float32)
+    if prefix_chunks.shape[:2] != (S, L) or prefix_chunks.ndim != 4:
+      raise ValueError(f"prefix_chunks must be (S={S}, L={L}, T_p, act_dim), got {prefix_chunks.shape}")
   if valid_length is not None:
     valid_length = np.asarray(valid_length)
     if valid_length.shape != (S,):
@@ -352,7 +401,7 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
       jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
   sharded, replicated, ndev = _state_sharding()
   size, _ = even_batches(max(len(idx) for _, idx in groups), chunk, ndev)
-  fn = _batched(branch_fn)
+  replay_fn, branch_program = _batched(branch_fn, prefix_chunks is not None)
   work = [(ci, idx[s:s + size]) for ci, idx in groups for s in range(0, len(idx), size)]
   if desc is not None:
     from tqdm.auto import tqdm
@@ -363,8 +412,11 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
       p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
       last_ci = ci
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
-    args = [jax.device_put(x[padded], sharded) for x in (episode_keys, calls.astype(np.int32), state_keys)]
-    res = jax.device_get(fn(p, args[0], args[1], args[2]))
+    per_state = (episode_keys, calls.astype(np.int32), state_keys) + (() if prefix_chunks is None else (prefix_chunks,))
+    args = [jax.device_put(x[padded], sharded) for x in per_state]
+    carry, obs = replay_fn(p, args[0], args[1], args[3] if prefix_chunks is not None else None)
+    res = branch_program(p, carry, args[1], args[2]).replace(obs=obs)
+    res = jax.device_get(res)
     if out is None:
       out = jax.tree.map(lambda a: np.zeros((S,) + a.shape[1:], a.dtype), res)
     out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)

@@ -11,12 +11,16 @@ end. Here K lanes (K static) run the E episodes (E static, the episodes themselv
   pending episode: ``env.reset`` with that episode's own key;
 - lanes left without an episode idle (reset every step, their results dropped) until all are done.
 
-Each episode is computed exactly as ``make_episode`` computes it: ``key_reset, key_policy =
+Each episode is computed exactly as ``make_episode`` computes it, with its helpers
+(``rollout.initial_carry``, ``make_env_step``, ``make_policy_call``): ``key_reset, key_policy =
 split(episode key)``, the policy key of call c is ``split(key_policy, L)[c]`` (L =
 ceil(horizon / T_a) calls), the same observation history and the same success bookkeeping. Its
 outcome therefore does not depend on the lane it ran in or when it started, as long as one
-element of a batched computation does not depend on the batch size: see ``tests/test_lanes.py``
-for what was measured on CPU.
+element of a batched computation depends neither on the batch size nor on the program around
+it. On XLA:CPU neither holds to the last bit (YNNPACK's dots depend on the row count; the fusion
+emitters compile MJX's step differently in the two loops): with the fixed evaluator run in
+chunks of ``num_lanes`` items and ``xla_cpu_use_fusion_emitters`` off, every episode is
+bitwise the same (``tests/test_lanes.py`` has the measurements).
 
 Step budget. Episodes are handed out in index order, and each takes at most L calls. A lane's
 j-th episode (0-based) then starts at a step <= j * L, so by step j * L every lane has started
@@ -35,7 +39,7 @@ Typical use, a drop-in for the sweep's evaluator (same inputs and outputs)::
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional, Protocol
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -44,15 +48,13 @@ from flax import struct
 
 from ppguide_jax.data.bags import Bags
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.rollout import GuidanceBuilder, num_calls
+from ppguide_jax.rollout import (GuidanceBuilder, StepCarry, check_env_policy, initial_carry, make_env_step,
+                                 make_policy_call, num_calls)
 
-
-class ActFn(Protocol):
-  def __call__(self, params: Any, history: jax.Array, key: jax.Array, guide_mask: jax.Array,
-               guide_args: Any) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-    """One lane's policy call: history (T_o, obs_dim) raw observations, key the call's key ->
-    (actions (T_a, act_dim) raw, (obs chunk (T_o, obs_dim), action chunk (T_p, act_dim))): the
-    executed actions and the instance recorded in the episode's bag."""
+# build_call(params, guide_mask, guide_args) -> policy_call(carry: StepCarry, key_call) ->
+# (carry, (obs_chunk (T_o, obs_dim), chunk (T_p, act_dim), valid ())): one lane's policy call and
+# its T_a env steps, as ``rollout.make_policy_call`` makes it (unbatched; vmapped over the lanes).
+CallBuilder = Callable[[Any, jax.Array, Any], Callable]
 
 
 @struct.dataclass
@@ -86,11 +88,7 @@ class _Lanes:
   episode: jax.Array  # (K,) int32, the episode in the lane; E when idle
   call: jax.Array  # (K,) int32, policy calls done in that episode
   key_policy: jax.Array  # (K,) typed keys, the episode's policy key
-  env_state: Any
-  history: jax.Array  # (K, T_o, obs_dim)
-  done: jax.Array  # (K,) bool
-  t: jax.Array  # (K,) int32 env steps done
-  success_step: jax.Array  # (K,) int32
+  carry: StepCarry  # env state, history (K, T_o, obs_dim), done, t, success_step
 
 
 @struct.dataclass
@@ -110,19 +108,20 @@ def step_budget(num_episodes: int, num_lanes: int, calls_per_episode: int) -> in
   return math.ceil(num_episodes / num_lanes) * calls_per_episode
 
 
-def policy_act(policy: DiffusionPolicy, *, stochastic_steps: int = 1,
-               guidance_builder: Optional[GuidanceBuilder] = None) -> ActFn:
-  """The diffusion policy's call as ``make_episode`` makes it (batch of one, then vmapped)."""
-  c = policy.config
+def policy_call_builder(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
+                        guidance_builder: Optional[GuidanceBuilder] = None,
+                        score_builder: Optional[Callable[[Any], Callable]] = None,
+                        num_candidates: int = 1) -> CallBuilder:
+  """The diffusion policy's call exactly as ``make_episode`` makes it (a batch of one, vmapped)."""
+  env_step = make_env_step(env, horizon=horizon)
 
-  def act(params, history, key, guide_mask, guide_args):
+  def build(params, guide_mask, guide_args):
     guidance = guidance_builder(guide_args) if guidance_builder is not None else None
-    cond = policy.cond_from_obs(params, history[None])
-    chunk = policy.sample_chunk(params, cond, key, guidance=guidance, guide_mask=guide_mask,
-                                stochastic_steps=stochastic_steps)
-    return policy.executed(params, chunk)[0], (cond.reshape(c.obs_horizon, c.obs_dim), chunk[0])
+    score_fn = score_builder(guide_args) if score_builder is not None else None
+    return make_policy_call(policy, env_step, params, guidance=guidance, guide_mask=guide_mask,
+                            stochastic_steps=stochastic_steps, score_fn=score_fn, num_candidates=num_candidates)
 
-  return act
+  return build
 
 
 def _gather(tree: Any, axes: Any, index: jax.Array) -> Any:
@@ -135,13 +134,14 @@ def _lane_axes(axes: Any) -> Any:
   return jax.tree.map(lambda ax: None if ax is None else 0, axes, is_leaf=lambda x: x is None)
 
 
-def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_horizon: int,
+def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon: int, action_horizon: int,
                 num_lanes: int, guide_axes: Any = None, record_bags: bool = False) -> Callable:
   """Builds the pure lane-refill run of E episodes (E is the length of the key array).
 
   Args:
     env: a brax Env.
-    act: the policy call (e.g. ``policy_act(policy, ...)``), vmapped over the lanes.
+    build_call: the lanes' policy call (``policy_call_builder(...)`` for a DiffusionPolicy; any
+      ``CallBuilder``, e.g. a scripted controller), vmapped over the lanes.
     horizon: env steps per episode.
     obs_horizon, action_horizon: T_o and T_a of the policy.
     num_lanes: K, lanes run in parallel (capped at E).
@@ -162,24 +162,11 @@ def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_
 
   def start(key):
     key_reset, key_policy = jax.random.split(key)
-    state = env.reset(key_reset)
-    return state, jnp.repeat(state.obs[None], obs_horizon, axis=0), key_policy
+    return initial_carry(env, key_reset, obs_horizon=obs_horizon, horizon=horizon), key_policy
 
-  def env_step(carry, action):  # as make_episode's
-    state, history, done, t, success_step = carry
-    state = env.step(state, action)
-    t = t + 1
-    history = jnp.concatenate([history[1:], state.obs[None]], axis=0)
-    newly = (state.metrics["success"] > 0) & ~done & (t <= horizon)
-    success_step = jnp.where(newly, t, success_step)
-    done = done | newly | (t >= horizon)
-    return (state, history, done, t, success_step), None
-
-  def lane_call(params, guide_mask, lane_args, state, history, done, t, success_step, key_policy, call):
+  def lane_call(params, guide_mask, lane_args, carry, key_policy, call):
     key_call = jax.random.split(key_policy, calls)[call]
-    actions, record = act(params, history, key_call, guide_mask, lane_args)
-    carry, _ = jax.lax.scan(env_step, (state, history, done, t, success_step), actions)
-    return carry, record
+    return build_call(params, guide_mask, lane_args)(carry, key_call)
 
   def run(params, keys: jax.Array, guide_mask: jax.Array, guide_args: Any = None) -> RefillResult:
     e = keys.shape[0]
@@ -190,31 +177,25 @@ def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_
       axes = jax.tree.map(lambda _: None, guide_args)
     lane_axes = _lane_axes(axes)
     fresh = jax.vmap(start)
-    over_lanes = jax.vmap(lane_call, in_axes=(None, None, lane_axes, 0, 0, 0, 0, 0, 0, 0))
+    over_lanes = jax.vmap(lane_call, in_axes=(None, None, lane_axes, 0, 0, 0))
     lane_ids = jnp.arange(k, dtype=jnp.int32)
 
     def load(lanes: _Lanes, take: jax.Array, reset: jax.Array, episode: jax.Array) -> _Lanes:
       """Lanes where ``reset``: a fresh start of ``episode`` (idle where not ``take``)."""
-      state, history, key_policy = fresh(keys[jnp.clip(episode, 0, e - 1)])
+      carry, key_policy = fresh(keys[jnp.clip(episode, 0, e - 1)])
       pick = lambda new, old: jax.tree.map(
           lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b), new, old)
       return _Lanes(episode=jnp.where(reset, jnp.where(take, episode, e), lanes.episode),
-                    call=jnp.where(reset, 0, lanes.call),
-                    key_policy=pick(key_policy, lanes.key_policy),
-                    env_state=pick(state, lanes.env_state), history=pick(history, lanes.history),
-                    done=jnp.where(reset, False, lanes.done), t=jnp.where(reset, 0, lanes.t),
-                    success_step=jnp.where(reset, horizon + 1, lanes.success_step))
+                    call=jnp.where(reset, 0, lanes.call), key_policy=pick(key_policy, lanes.key_policy),
+                    carry=pick(carry, lanes.carry))
 
     # Initial lanes: episodes 0..K-1 (K <= E: none idle).
-    state0, history0, key0 = fresh(keys[:k])
-    lanes0 = _Lanes(episode=lane_ids, call=jnp.zeros((k,), jnp.int32), key_policy=key0, env_state=state0,
-                    history=history0, done=jnp.zeros((k,), bool), t=jnp.zeros((k,), jnp.int32),
-                    success_step=jnp.full((k,), horizon + 1, jnp.int32))
+    carry0, key0 = fresh(keys[:k])
+    lanes0 = _Lanes(episode=lane_ids, call=jnp.zeros((k,), jnp.int32), key_policy=key0, carry=carry0)
     bags0 = None
     if record_bags:
       _, rec = jax.eval_shape(lambda: over_lanes(params, guide_mask, _gather(guide_args, axes, lane_ids),
-                                                 state0, history0, lanes0.done, lanes0.t, lanes0.success_step,
-                                                 key0, lanes0.call))
+                                                 carry0, key0, lanes0.call))
       bags0 = (jnp.zeros((e, calls) + rec[0].shape[1:], rec[0].dtype),
                jnp.zeros((e, calls) + rec[1].shape[1:], rec[1].dtype), jnp.zeros((e, calls), bool))
     loop0 = _Loop(lanes=lanes0, next_episode=jnp.int32(k), step=jnp.int32(0),
@@ -229,9 +210,7 @@ def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_
       lanes = loop.lanes
       active = lanes.episode < e
       lane_args = _gather(guide_args, axes, jnp.clip(lanes.episode, 0, e - 1))
-      (state, history, done, t, success_step), rec = over_lanes(
-          params, guide_mask, lane_args, lanes.env_state, lanes.history, lanes.done, lanes.t,
-          lanes.success_step, lanes.key_policy, lanes.call)
+      carry, rec = over_lanes(params, guide_mask, lane_args, lanes.carry, lanes.key_policy, lanes.call)
       bags = loop.bags
       if record_bags:
         row = jnp.where(active, lanes.episode, e)  # out of range: dropped
@@ -239,11 +218,10 @@ def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_
         bags = (obs.at[row, lanes.call].set(rec[0], mode="drop"),
                 act_.at[row, lanes.call].set(rec[1], mode="drop"),
                 mask.at[row, lanes.call].set(True, mode="drop"))
-      lanes = lanes.replace(env_state=state, history=history, done=done, t=t, success_step=success_step,
-                            call=lanes.call + 1)
-      finished = active & done
+      lanes = lanes.replace(carry=carry, call=lanes.call + 1)
+      finished = active & carry.done
       row = jnp.where(finished, lanes.episode, e)
-      out_step = loop.success_step.at[row].set(success_step, mode="drop")
+      out_step = loop.success_step.at[row].set(carry.success_step, mode="drop")
       out_calls = loop.calls.at[row].set(lanes.call, mode="drop")
       # The finished lanes, in lane order, take the next pending episodes.
       rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
@@ -271,14 +249,19 @@ def make_refill(env: Env, act: ActFn, *, horizon: int, obs_horizon: int, action_
 
 def make_policy_refill(env: Env, policy: DiffusionPolicy, *, horizon: int, num_lanes: int,
                        stochastic_steps: int = 1, guidance_builder: Optional[GuidanceBuilder] = None,
+                       score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
                        guide_axes: Any = None, record_bags: bool = False) -> Callable:
-  """``make_refill`` for a DiffusionPolicy: ``run(params, keys (E,), guide_mask (S,), guide_args)``."""
+  """``make_refill`` for a DiffusionPolicy: ``run(params, keys (E,), guide_mask (S,), guide_args)``.
+
+  The policy arguments are ``make_episode``'s (guidance, re-ranking); guide_axes and record_bags
+  are ``make_refill``'s.
+  """
   c = policy.config
-  if env.observation_size != c.obs_dim or env.action_size != c.act_dim:
-    raise ValueError(f"policy is for obs_dim={c.obs_dim}, act_dim={c.act_dim} but the env has "
-                     f"observation_size={env.observation_size}, action_size={env.action_size}")
-  act = policy_act(policy, stochastic_steps=stochastic_steps, guidance_builder=guidance_builder)
-  return make_refill(env, act, horizon=horizon, obs_horizon=c.obs_horizon, action_horizon=c.action_horizon,
+  check_env_policy(env, policy, horizon)
+  build = policy_call_builder(env, policy, horizon=horizon, stochastic_steps=stochastic_steps,
+                              guidance_builder=guidance_builder, score_builder=score_builder,
+                              num_candidates=num_candidates)
+  return make_refill(env, build, horizon=horizon, obs_horizon=c.obs_horizon, action_horizon=c.action_horizon,
                      num_lanes=num_lanes, guide_axes=guide_axes, record_bags=record_bags)
 
 

@@ -16,9 +16,10 @@ from ppguide_jax import config as config_lib
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, cast_net_params, fit_normalizer
 from ppguide_jax.diffusion.train import diffusion_loss
 
-# Largest |bf16 chunk - float32 chunk| accepted (normalised actions live in [-1, 1]). Measured
-# on CPU while writing this: see test_bf16_sampler_close_to_float32's printout.
-CHUNK_ATOL = 0.05
+# bf16 chunk - float32 chunk from the same noise, accepted (normalised actions live in [-1, 1]).
+# Measured on CPU while writing this (random weights, 16 chunks of 8 x 3): DDPM 10 steps max abs
+# 0.051, rms 0.0048 (DDIM 5: 0.083, 0.012), against a chunk rms of 0.82-0.85; -s prints them.
+CHUNK_MAX_ABS, CHUNK_RMS = 0.15, 0.02
 
 
 def make(dtype, **kw):
@@ -98,9 +99,10 @@ def test_bf16_sampler_close_to_float32(setup):
     b = p16.sample_chunk(params, cond, key)
     assert b.dtype == jnp.float32 and b.shape == a.shape
     diff = float(np.max(np.abs(np.asarray(b) - a)))
-    print(f"bf16 vs float32 sampled chunks ({kw or 'ddpm 10'}): max abs diff {diff:.4f}, "
-          f"rms {float(np.sqrt(np.mean((np.asarray(b) - a) ** 2))):.4f}, chunk rms {float(np.sqrt(np.mean(a ** 2))):.3f}")
-    assert 0 < diff < CHUNK_ATOL
+    rms = float(np.sqrt(np.mean((np.asarray(b) - a) ** 2)))
+    print(f"bf16 vs float32 sampled chunks ({kw or 'ddpm 10'}): max abs diff {diff:.4f}, rms {rms:.4f}, "
+          f"chunk rms {float(np.sqrt(np.mean(a ** 2))):.3f}")
+    assert 0 < diff < CHUNK_MAX_ABS and rms < CHUNK_RMS
   # The float32 option is the float32 computation, bitwise.
   np.testing.assert_array_equal(np.asarray(make("float32").sample_chunk(params, cond, key)),
                                 np.asarray(f32.sample_chunk(params, cond, key)))

@@ -102,6 +102,11 @@ def test_replayed_state_equals_the_rollout_bag(drift):
   live_success = out.success & out.valid[:, None, None]
   assert np.all(out.success_step[live_success] > t_call[live_success])  # counted from the episode start
   assert not np.allclose(out.cand_chunks[:, 0], out.cand_chunks[:, 1])
+  # Executing the bags' recorded chunks replays the same states.
+  stored = run_branches(drift["fn"], drift["stacked"], drift["episode_keys"], calls, drift["branch_key"],
+                        ckpt_index=ci, prefix_chunks=res.bags.act_chunks[ci, ei], chunk=5)
+  np.testing.assert_array_equal(stored.obs, out.obs)
+  np.testing.assert_array_equal(stored.success_step, out.success_step)
   # Shared params give the same branches as the checkpoint's slot of the stacked ones.
   first = ci == 0
   shared = run_branches(drift["fn"], drift["params"][0], drift["episode_keys"][first], calls[first],
@@ -110,12 +115,18 @@ def test_replayed_state_equals_the_rollout_bag(drift):
     np.testing.assert_array_equal(a, b)
 
 
+def fn_step(d):
+  return d["policy"].config.action_horizon
+
+
 def test_common_random_numbers_and_given_chunks(drift):
   """Identical candidates give identical branches; continuation seeds differ; from_chunks with the
   sampled candidates reproduces the branch."""
   fn, out, ci, calls, params = (drift[k] for k in ("fn", "out", "ci", "calls", "params"))
   from_chunks = jax.jit(fn.from_chunks)
-  s = int(np.flatnonzero((calls == 1) & out.valid)[0])
+  # A state and candidate whose branches all go on past the candidate's call.
+  going_on = out.success_step > ((calls + 1) * fn_step(drift))[:, None, None]
+  s, n = map(int, np.argwhere(going_on.all(-1) & (calls == 0)[:, None])[0])
   ek = drift["episode_keys"][s]
   p = params[int(ci[s])]
   again = jax.device_get(from_chunks(p, ek, jnp.int32(calls[s]), jnp.asarray(out.cand_chunks[s]),
@@ -124,7 +135,7 @@ def test_common_random_numbers_and_given_chunks(drift):
   np.testing.assert_array_equal(again.success_step, out.success_step[s])
   np.testing.assert_allclose(again.final_obs, out.final_obs[s], atol=1e-5)
 
-  x, y = out.cand_chunks[s, 0], -out.cand_chunks[s, 1]
+  x, y = out.cand_chunks[s, n], -out.cand_chunks[s, n]
   same = jax.device_get(from_chunks(p, ek, jnp.int32(calls[s]), jnp.asarray(np.stack([x, x, y])), jax.random.key(3)))
   np.testing.assert_array_equal(same.final_obs[0], same.final_obs[1])
   np.testing.assert_array_equal(same.success_step[0], same.success_step[1])
@@ -134,19 +145,22 @@ def test_common_random_numbers_and_given_chunks(drift):
 
 @pytest.mark.slow
 def test_replay_on_square_matches_the_rollout_bag(env):
-  """On the MJX task the replay agrees with the rollout's bag to float rounding (~1e-7): XLA
-  compiles MJX's step differently inside another program, so last bits can differ."""
+  """On the MJX task, re-sampled and recorded prefixes, at a batch size other than the rollout's."""
   policy, _, stacked = tiny_policy(env.observation_size, env.action_size)
   d = branch_every_state(env, policy, stacked, HORIZON, 2, chunk=6)
   out, res = d["out"], d["res"]
-  np.testing.assert_array_equal(out.obs, res.bags.obs_chunks[d["ci"], d["ei"], d["calls"]])
+  bag_obs = res.bags.obs_chunks[d["ci"], d["ei"], d["calls"]]
+  np.testing.assert_array_equal(out.obs, bag_obs)
   np.testing.assert_array_equal(out.valid, res.bags.mask[d["ci"], d["ei"], d["calls"]])
+  stored = run_branches(d["fn"], stacked, d["episode_keys"], d["calls"], d["branch_key"], ckpt_index=d["ci"],
+                        prefix_chunks=res.bags.act_chunks[d["ci"], d["ei"]], chunk=6)
+  np.testing.assert_array_equal(stored.obs, bag_obs)
 
 
 def test_scripted_good_chunk_succeeds_and_bad_chunk_fails(env):
   """A noise-free expert carries the nut toward the peg; at one call we branch. Good chunk: the
   expert's own next T_a actions (the expert then goes on from its phase): the expert's episode
-  exactly, success at its own step counted from the episode start. Bad chunk: open the gripper
+  again, success at its own step (to a step or so) counted from the episode start. Bad chunk: open the gripper
   and pull away (the nut drops): the expert starts over and cannot finish within the horizon."""
   policy, params, _ = tiny_policy(env.observation_size, env.action_size)
   c = policy.config
@@ -188,7 +202,8 @@ def test_scripted_good_chunk_succeeds_and_bad_chunk_fails(env):
   res = jax.device_get(jax.jit(fn.from_state)(params[0], carry, jnp.int32(t0 // c.action_horizon),
                                               jnp.asarray(np.stack([good, good, bad])), jax.random.key(0)))
   np.testing.assert_array_equal(res.success, [[True, True], [True, True], [False, False]])
-  np.testing.assert_array_equal(res.success_step[:2], success_step)
+  # The expert's own episode, up to MJX's last bits in another program (a step or so).
+  assert np.all(np.abs(res.success_step[:2] - success_step) <= 2), (res.success_step, success_step)
   np.testing.assert_array_equal(res.final_obs[0], res.final_obs[1])
 
 

@@ -1,16 +1,27 @@
 """Lane refill: every episode's outcome equals the fixed-batch evaluation's, bitwise.
 
-What holds on CPU (jaxlib 0.10.2, measured while writing this): XLA:CPU sends float32 dots to
-YNNPACK (``ynn_fusion``) for M >= 2 rows and to a matrix-vector path for M = 1, and a row's
-result depends on M (the batch the dot runs at), though not on its position among the rows
-nor on the other rows' values: ``x @ W`` with W (24, 16) gives row 0 differently at M = 1 and
-M >= 2, with W (16, 32) differently at M <= 32 and M >= 64. So a chunk sampled at batch 10 differs
-from the same chunk at batch 3 by ~1e-6. With YNNPACK fusions off
-(``--xla_cpu_experimental_ynn_fusion_type=``) Eigen is used instead, and its results depend on M
-and on the row's position for the 1x1 residual convolution over the act_dim (= 2) input
-channels. Hence the comparison that is exact: the fixed-batch evaluator run in chunks of
-``num_lanes`` items (``run_items(..., chunk=num_lanes)``, the sweep's own chunking) against the
-refill with ``num_lanes`` lanes: every policy call is then a batch of ``num_lanes`` in both.
+What holds on CPU (jaxlib 0.10.2, measured while writing this), and why the comparisons below
+are set up as they are:
+
+1. Batch size. XLA:CPU sends float32 dots to YNNPACK (``ynn_fusion``) for M >= 2 rows and to a
+   matrix-vector path for M = 1, and a row's result depends on M (the batch the dot runs at),
+   though not on its position among the rows nor on the other rows' values: ``x @ W`` with W
+   (24, 16) gives row 0 differently at M = 1 and M >= 2, with W (16, 32) differently at M <= 32
+   and M >= 64. So a chunk sampled at batch 10 differs from the same chunk at batch 3 by ~1e-6.
+   (With YNNPACK fusions off, ``xla_cpu_experimental_ynn_fusion_type=""``, Eigen is used and
+   depends on M and on the row's position for the 1x1 residual convolution over act_dim = 2
+   input channels.) Hence the fixed-batch evaluator runs in chunks of ``num_lanes`` items
+   (``run_items(..., chunk=num_lanes)``, the sweep's own chunking) against ``num_lanes`` lanes:
+   every policy call is then a batch of ``num_lanes`` in both.
+2. The surrounding program. At equal batch and equal inputs, MJX's step compiled inside the
+   refill loop and inside make_episode's scan differs in the last bits after one step (first in
+   the constraint solve: qfrc_constraint and qacc of the fingers and the nut). The cause is
+   XLA:CPU's fusion emitters (``xla_cpu_use_fusion_emitters``, on by default): the same
+   fused computation gets different code in the two programs. With them off, the physics is
+   bitwise the same (checked: YNNPACK off, FMA off via ``xla_cpu_max_isa=AVX`` and
+   ``xla_cpu_enable_platform_dependent_math=false`` each left the difference in place).
+   The square test therefore compiles both programs with the fusion emitters off; the toy env
+   (no physics) needs nothing.
 """
 import math
 
@@ -182,8 +193,12 @@ class EefMoved(Wrapper):
     return state.replace(metrics=dict(state.metrics, success=jnp.maximum(state.metrics["success"], moved)))
 
 
+NO_FUSION_EMITTERS = {"xla_cpu_use_fusion_emitters": False}  # see the module docstring, 2.
+
+
+@pytest.mark.slow  # ~2.5 min of MJX compiles on 2 cores; the toy-env tests cover identity in the default run
 def test_refill_on_square_equals_fixed_batch():
-  """MJX square with a random tiny policy: 6 episodes on 4 lanes vs rollout() in chunks of 4."""
+  """MJX square with a random tiny policy: 6 episodes on 4 lanes vs make_episode in chunks of 4."""
   horizon = 12
   env = EefMoved(make_env("square", episode_length=horizon))
   policy = tiny_policy(env.observation_size, env.action_size)
@@ -193,8 +208,11 @@ def test_refill_on_square_equals_fixed_batch():
                         normalizer=Normalizer(ones(c.obs_dim), zeros(c.obs_dim), ones(c.act_dim), zeros(c.act_dim)))
   e, k = 6, 4
   key = jax.random.key(11)
-  res = jax.device_get(jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, e, num_lanes=k, horizon=horizon))(params))
-  ep = jax.jit(jax.vmap(make_episode(env, policy, horizon=horizon), in_axes=(None, 0, None, None)))
+  opts = NO_FUSION_EMITTERS if jax.default_backend() == "cpu" else {}
+  res = jax.device_get(jax.jit(lambda p: lanes.refill_rollout(env, policy, p, key, e, num_lanes=k, horizon=horizon),
+                               compiler_options=opts)(params))
+  ep = jax.jit(jax.vmap(make_episode(env, policy, horizon=horizon), in_axes=(None, 0, None, None)),
+               compiler_options=opts)
   mask_s = jnp.zeros((c.num_sampling_steps,), bool)
   ref = in_chunks(lambda kk: jax.tree.map(lambda x: x[None], ep(params, kk, mask_s, None)),
                   (jax.random.split(key, e),), e, k)
@@ -202,7 +220,9 @@ def test_refill_on_square_equals_fixed_batch():
   np.testing.assert_array_equal(res.success_step, ref.success_step)
   m = np.asarray(ref.bags.mask)[..., None, None]
   np.testing.assert_array_equal(res.bags.act_chunks, np.where(m, ref.bags.act_chunks, 0))
+  np.testing.assert_array_equal(res.bags.obs_chunks, np.where(m, ref.bags.obs_chunks, 0))
   assert len(set(res.calls.tolist())) > 1, res.calls  # episodes of different lengths
+  assert (res.start > 0).any()  # and some ran in a refilled lane
 
 
 def test_step_budget_bounds_greedy_refill():
@@ -232,3 +252,20 @@ def test_more_lanes_than_episodes_and_one_lane(toy):
   np.testing.assert_array_equal(a.success_step, ref.success_step)
   with pytest.raises(ValueError, match="num_lanes"):
     lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=3, num_groups=2)
+
+
+def test_lane_groups(toy):
+  """num_groups = 2: two independent pools of 2 lanes over 5 items each; every item completes."""
+  env, policy, params = toy
+  cfg = config_lib.base_config("square", "ci")
+  n = 10
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
+  zeros = np.zeros((n,), np.float32)
+  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  fn = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=4, num_groups=2,
+                                   guidance_builder=guidance_builder(cfg, policy), return_result=True)
+  res = jax.device_get(fn(params, random_guides(cfg, policy, 2), keys, np.zeros((n,), np.int32), zeros, zeros, mask))
+  assert res.success.shape == (2, n) and res.steps.shape == (2, 2)
+  assert (res.calls > 0).all() and set(res.lane.ravel().tolist()) <= {0, 1}
+  # Group g runs items 5g..5g+4: its first two items start at step 0 in lanes 0 and 1.
+  np.testing.assert_array_equal(res.start[:, [0, 1, 5, 6]], 0)

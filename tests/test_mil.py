@@ -243,3 +243,29 @@ def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
   assert saved["attention"].shape == (n, l) and saved["val_index"].shape == (40,)
   assert saved["val_loss"].shape == (400,)
   np.testing.assert_allclose(saved["val_loss"][-1], summary["val_loss"], rtol=1e-4)
+
+
+def test_stage_mil_warns_about_too_few_bags_of_one_outcome(tmp_path, capsys):
+  from ppguide_jax import checkpoint
+  from ppguide_jax.config import base_config
+  from ppguide_jax.pipeline import stage_mil
+  rng = np.random.default_rng(1)
+  n, l = 48, 4
+  success = np.zeros(n, bool)
+  success[:3] = True  # 3 successful bags of 48, as a weak smoke policy gives
+  rollouts = tmp_path / "rollouts"
+  rollouts.mkdir()
+  checkpoint.save_arrays(str(rollouts / "bags.npz"), {
+      "obs_chunks": rng.normal(size=(n, l, 2, 4)).astype(np.float32),
+      "act_chunks": rng.normal(size=(n, l, 16, 2)).astype(np.float32), "mask": np.ones((n, l), bool),
+      "success": success})
+  cfg = base_config("square", "ci")
+  cfg.mil.num_steps, cfg.mil.val_fraction = 20, 0.2
+  out = tmp_path / "mil"
+  out.mkdir()
+  summary = stage_mil(cfg, str(rollouts), str(out))
+  captured = capsys.readouterr()
+  text = captured.out + captured.err
+  assert "only 3 of 48 rollout bags are successful: too few" in text
+  if summary["val_majority_accuracy"] >= 1.0:  # the held-out bags are all failures
+    assert "all have one label" in text and "memorised" not in text

@@ -49,9 +49,11 @@ def test_pipeline_writes_report(uninterrupted):
   for method in ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide"):
     assert f"| {method} |" in text
   rows = read_csv(report / "results.csv").strip().splitlines()
-  assert len(rows) == 1 + 2 * 5  # header + 2 eval checkpoints x 5 methods
-  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "evaluation", "report"):
+  assert len(rows) == 1 + 3 * 5  # header + (2 eval checkpoints and their pool) x 5 methods
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches", "evaluation", "report"):
     assert f"[{stage}] done" in out
+  assert "## Does the guide rank actions?" in text and "random (control)" in text
+  assert (report / "branches.png").exists()
   assert "MIL bag accuracy: train" in text and "held-out" in text
   assert "The held-out BCE was lowest" in text and "`mil.select` = last" in text
 
@@ -59,7 +61,7 @@ def test_pipeline_writes_report(uninterrupted):
 def test_rerun_skips_everything(uninterrupted):
   root, _ = uninterrupted
   out = sweep(root / "a", root / "cache")
-  assert "done in" not in out and out.count("cached") >= 8
+  assert "done in" not in out and out.count("cached") >= 9
 
 
 def test_kill_and_resume_gives_identical_numbers(uninterrupted):
@@ -77,7 +79,11 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
   assert not (work / "report").exists()
   out = sweep(work, root / "cache")
   assert "[demos] cached" in out and "[policy] cached" in out and "[rollouts] cached" in out
+  assert "[branches] done" in out  # the new stage ran after the resume and matches the uninterrupted run
   assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
+  a, b = (np.load(d / "branches" / "branches.npz") for d in (root / "a", work))
+  for name in ("success", "cand_chunks", "obs", "call"):
+    np.testing.assert_array_equal(a[name], b[name])
   a = np.load(root / "a" / "mil" / "attention.npz")["attention"]
   b = np.load(work / "mil" / "attention.npz")["attention"]
   np.testing.assert_array_equal(a, b)
@@ -87,7 +93,7 @@ def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   root, _ = uninterrupted
   # Two methods (one guided, so the grid matters) keep the rerun short; both are eval fields.
   out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)", "--config.eval.methods=('DP','PPGuide')")
-  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] done" in out and "[report] done" in out
 

@@ -24,11 +24,21 @@ def mil_split(num_bags: int, val_fraction: float, key: jax.Array) -> tuple[np.nd
   return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+# Fewer bags than this of the rarer outcome: the MIL's contrast (and its attention) means little.
+MIN_MINORITY_BAGS = 10
+
+
 def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
-  if bags.success.all() or not bags.success.any():
+  n_success = int(np.sum(bags.success))
+  minority = min(n_success, bags.num_bags - n_success)
+  if minority == 0:
     log(f"[mil] warning: all {bags.num_bags} rollout bags have the same label "
         f"(success={bool(bags.success[0])}); the MIL has nothing to contrast")
+  elif minority < MIN_MINORITY_BAGS:
+    log(f"[mil] warning: only {minority} of {bags.num_bags} rollout bags are "
+        f"{'successful' if n_success == minority else 'failed'}: too few for the MIL's attention (and its "
+        f"labels) to mean anything; use more rollout episodes or better checkpoints")
   mc = mil_config(cfg)
   key = jax.random.fold_in(jax.random.key(cfg.seed), 3)
   key_train, key_split = jax.random.split(key)
@@ -54,7 +64,10 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
     summary.update(val_bag_accuracy=float(correct[val_idx].mean()), val_loss=val_loss,
                    val_majority_accuracy=majority, val_loss_min=float(val_curve[best]),
                    val_loss_min_step=best + 1)
-    if summary["val_bag_accuracy"] <= majority + 0.05 and summary["train_bag_accuracy"] >= 0.95:
+    if majority >= 1.0:
+      log(f"[mil] warning: the {val_idx.size} held-out bags all have one label: their accuracy says nothing "
+          "about whether the MIL generalises")
+    elif summary["val_bag_accuracy"] <= majority + 0.05 and summary["train_bag_accuracy"] >= 0.95:
       log(f"[mil] warning: train bag accuracy {summary['train_bag_accuracy']:.2f} but held-out "
           f"{summary['val_bag_accuracy']:.2f} (majority class {majority:.2f}): the MIL memorised its bags")
   checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
