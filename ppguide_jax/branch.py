@@ -6,14 +6,15 @@ by replaying the episode's prefix (calls 0..c-1 from ``env.reset(key_reset)``) i
 storing MJX data, in one of two ways:
 - re-sampling each prefix chunk with the episode's own keys, exactly as ``make_episode`` did;
 - executing the bag's recorded ``act_chunks`` (``prefix_chunks``): no sampler in the prefix.
-Either gives the rollout bag's ``obs_chunks[c]`` bit for bit on CPU when the replay is compiled
-as a program of its own, which is how ``run_branches`` runs it (tests/test_branch.py: square
-and a toy env, at batch sizes other than the rollout's). Compiled inside one program with the
-branch loops (``branch`` jitted as a whole), MJX's step came out different in the last bits
-(~1e-7 in normalised observations, not growing over 23 calls of an untrained square policy),
-and so did a prefix in a ``while_loop`` instead of a ``scan``. ``BranchResult.obs`` is the
-replayed condition, to compare with the bag's ``obs_chunks[c]``. No guarantee is made for GPU
-kernels (cuBLAS and XLA:GPU choose algorithms by shape).
+Both replay the same arithmetic as the rollout with the same keys; whether XLA compiles it to
+the same bits depends on the program around it. On CPU (tests/test_branch.py): on a toy env the
+branch program reproduces the rollout bags' ``obs_chunks[c]`` bit for bit; on square, a program
+of the prefix replay alone did too (at batch 2 and 7), but the branch program (and a replay
+program that also returns the MJX state) differs from the bags in the last bits: ~1e-7 in
+normalised observations, ~1e-7 still after 23 calls of an untrained policy with recorded chunks,
+~1e-6 re-sampled (the sampler's float rounding adds to it). ``BranchResult.obs`` is the
+replayed condition: compare it with the bag's ``obs_chunks[c]`` to bound each state's replay
+error. No claim is made for GPU kernels (they choose algorithms by shape).
 
 At the state, N candidate chunks are drawn from the policy (same observation history, sampler
 keys ``fold_in(key_cand, n)``), each candidate's T_a actions are executed, and the episode goes
@@ -216,9 +217,9 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
         new = execute_actions(env_step, cr, policy.executed(params, chunk))
       return jax.tree.map(lambda a, b: jnp.where(j < call, a, b), new, cr), None
 
-    # A scan of static length L - 1, frozen after call c, not a while loop: compiled alone, the
-    # scan replays the rollout bit for bit on CPU (inside a while loop MJX's step and the sampler
-    # differed in the last bits), and one prefix call per state is small next to the N x R lanes.
+    # A scan of static length L - 1, frozen after call c: on CPU a scan compiled alone replayed the
+    # rollout bit for bit and a while_loop did not; one prefix call per state is small next to
+    # the N x R branch lanes anyway.
     # Calls go on after success as in make_episode (the env keeps stepping), so no done test.
     stored = None if prefix_chunks is None else prefix_chunks[:L - 1]
     carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys, stored))
@@ -300,22 +301,11 @@ def _state_sharding():
 
 
 @functools.lru_cache(maxsize=16)
-def _batched(branch_fn: BranchFn, stored_prefix: bool) -> tuple[Callable, Callable]:
-  """(replay program, branch program), each jitted and vmapped over states.
-
-  Two programs, not one: XLA:CPU compiled MJX's step in the replay differently when the branch
-  loops were in the same program (~1e-7 in the observations), while a program of the replay
-  alone gives the rollout's bags bit for bit (tests/test_branch.py).
-  """
-  def replay(params, episode_key_data, call, prefix_chunks):
-    carry = branch_fn.replay(params, jax.random.wrap_key_data(episode_key_data), call, prefix_chunks)
-    return carry, params.normalizer.normalize_obs(carry.history)
-
-  def at_state(params, carry, call, key_data):
-    return branch_fn.at_state(params, carry, call, jax.random.wrap_key_data(key_data))
-
-  return (jax.jit(jax.vmap(replay, in_axes=(None, 0, 0, 0 if stored_prefix else None))),
-          jax.jit(jax.vmap(at_state, in_axes=(None, 0, 0, 0))))
+def _batched(branch_fn: BranchFn, stored_prefix: bool) -> Callable:
+  def one(params, episode_key_data, call, key_data, prefix_chunks):
+    return branch_fn.branch(params, jax.random.wrap_key_data(episode_key_data), call,
+                            jax.random.wrap_key_data(key_data), prefix_chunks)
+  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0 if stored_prefix else None)))
 
 
 def _key_data(keys) -> np.ndarray:
@@ -336,8 +326,6 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   chunks have one size (``even_batches`` of the largest group, a multiple of the device count),
   so one program is compiled; short chunks are padded with copies of their first state, whose
   results are dropped. State s uses the branch key ``fold_in(key, s)`` whatever the chunking.
-  Each chunk runs two compiled programs, the prefix replay and then the branches from the
-  replayed states (kept on the devices): on CPU this replays the rollouts' bags bit for bit.
 
   Args:
     branch_fn: from ``make_branch_fn``.
@@ -401,7 +389,7 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
       jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
   sharded, replicated, ndev = _state_sharding()
   size, _ = even_batches(max(len(idx) for _, idx in groups), chunk, ndev)
-  replay_fn, branch_program = _batched(branch_fn, prefix_chunks is not None)
+  fn = _batched(branch_fn, prefix_chunks is not None)
   work = [(ci, idx[s:s + size]) for ci, idx in groups for s in range(0, len(idx), size)]
   if desc is not None:
     from tqdm.auto import tqdm
@@ -414,9 +402,7 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
     per_state = (episode_keys, calls.astype(np.int32), state_keys) + (() if prefix_chunks is None else (prefix_chunks,))
     args = [jax.device_put(x[padded], sharded) for x in per_state]
-    carry, obs = replay_fn(p, args[0], args[1], args[3] if prefix_chunks is not None else None)
-    res = branch_program(p, carry, args[1], args[2]).replace(obs=obs)
-    res = jax.device_get(res)
+    res = jax.device_get(fn(p, *args[:3], args[3] if prefix_chunks is not None else None))
     if out is None:
       out = jax.tree.map(lambda a: np.zeros((S,) + a.shape[1:], a.dtype), res)
     out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)

@@ -293,7 +293,7 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"epoch {d['epoch']}, {d['num_candidates']} policy chunks each, every chunk executed and the episode "
            f"continued with the unguided policy under {d['num_continuations']} seeds (common to the candidates); "
            f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
-           f"{100 * d['base_success']:.1f}%. States are rebuilt by replaying each episode's prefix from its key "
+           f"{100 * d['base_success']:.1f}%. States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
            f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).", "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
            "beyond the continuation noise (within-state permutation test at 5%; about 5% under no effect of the "

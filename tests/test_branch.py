@@ -145,16 +145,18 @@ def test_common_random_numbers_and_given_chunks(drift):
 
 @pytest.mark.slow
 def test_replay_on_square_matches_the_rollout_bag(env):
-  """On the MJX task, re-sampled and recorded prefixes, at a batch size other than the rollout's."""
+  """On the MJX task, re-sampled and recorded prefixes, at a batch size other than the rollout's:
+  equal to the last bits that XLA:CPU rounds differently in the branch program (~1e-7)."""
   policy, _, stacked = tiny_policy(env.observation_size, env.action_size)
   d = branch_every_state(env, policy, stacked, HORIZON, 2, chunk=6)
   out, res = d["out"], d["res"]
   bag_obs = res.bags.obs_chunks[d["ci"], d["ei"], d["calls"]]
-  np.testing.assert_array_equal(out.obs, bag_obs)
+  np.testing.assert_allclose(out.obs, bag_obs, rtol=0, atol=1e-5)
+  np.testing.assert_array_equal(out.obs[d["calls"] == 0], bag_obs[d["calls"] == 0])  # the reset
   np.testing.assert_array_equal(out.valid, res.bags.mask[d["ci"], d["ei"], d["calls"]])
   stored = run_branches(d["fn"], stacked, d["episode_keys"], d["calls"], d["branch_key"], ckpt_index=d["ci"],
                         prefix_chunks=res.bags.act_chunks[d["ci"], d["ei"]], chunk=6)
-  np.testing.assert_array_equal(stored.obs, bag_obs)
+  np.testing.assert_allclose(stored.obs, bag_obs, rtol=0, atol=1e-5)
 
 
 def test_scripted_good_chunk_succeeds_and_bad_chunk_fails(env):

@@ -1,7 +1,7 @@
 """Stage branches: counterfactual branch rollouts and what they say about the guide.
 
 From ``branches.num_states`` states along the rollouts of checkpoint ``branches.epoch`` (rebuilt
-by replaying each episode's prefix from its key, ``ppguide_jax.branch``), N candidate chunks of
+by replaying each episode's prefix from its reset key and its recorded chunks, ``ppguide_jax.branch``), N candidate chunks of
 the policy are executed and continued with the unguided policy under R seeds. From the outcomes:
 
 - action relevance: the share of states where the candidates' success differs beyond the
@@ -82,8 +82,11 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
   log(f"[branches] {s} states of epoch {b.epoch} ({int(sel.success.sum())} from successful bags) x {n} "
       f"candidates x {r} continuations = {s * n * r} branch episodes")
+  # The prefix executes the bag's recorded chunks (no sampling before the branch point): the state
+  # is the rollout's own, up to the physics' last bits in another compiled program.
   res = branch_lib.run_branches(fn, params, ep_keys, sel.call, jax.random.fold_in(key, _KEY_BRANCH),
-                                valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches")
+                                prefix_chunks=a["act_chunks"][rows][sel.bag], valid_length=mask.sum(1)[sel.bag],
+                                chunk=int(b.chunk), desc="branches")
   stored_obs = a["obs_chunks"][rows][sel.bag, sel.call]
   replay_err = float(np.max(np.abs(np.asarray(res.obs) - stored_obs)))
   succ = np.asarray(res.success, bool)
