@@ -154,7 +154,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   if preset in ("full", "hetero"):
     # The powered protocol: a small grid at 250 validation episodes per cell and checkpoint, and
     # 1000 paired test episodes per method and checkpoint (minimum detectable paired difference
-    # about 5-6 points at 80% power; the report prints it).
+    # about 5 points at 80% power if a third of the pairs are discordant; the report prints it).
     c.eval.methods = ("DP", "PPGuide", "Rerank", "Value-rerank", "PPGuide-shift", "Value-shift", "PPGuide-CG",
                       "PPGuide-x0", "DP-SS", "PPGuide-SS")
     c.eval.z_choices = (2.0,)

@@ -80,7 +80,7 @@ def test_episode_mask_after_success():
   np.testing.assert_allclose(raw, [1.0, 2.0], atol=1e-5)
 
 
-def test_rerank_with_one_candidate_is_the_plain_rollout_and_more_candidates_pick_the_best(setup):
+def test_rerank_with_one_candidate_is_the_plain_rollout(setup):
   from ppguide_jax.rollout import make_episode
   env, policy, params, _, _ = setup
   p = params[0]
@@ -94,6 +94,18 @@ def test_rerank_with_one_candidate_is_the_plain_rollout_and_more_candidates_pick
   one = run(make_episode(env, policy, horizon=HORIZON, score_builder=score_builder, num_candidates=1))
   np.testing.assert_array_equal(np.asarray(one.bags.act_chunks), np.asarray(base.bags.act_chunks))
   np.testing.assert_array_equal(np.asarray(one.success_step), np.asarray(base.success_step))
+
+
+@pytest.mark.slow  # one more rollout compile (~40 s on 2 cores)
+def test_rerank_with_more_candidates_picks_the_best_scored(setup):
+  from ppguide_jax.rollout import make_episode
+  env, policy, params, _, _ = setup
+  p = params[0]
+  score_builder = lambda args: (lambda cond, chunks: chunks[:, :, 0].mean(axis=1))
+  keys = jax.random.split(jax.random.key(3), 2)
+  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  run = lambda ep: jax.jit(jax.vmap(lambda k: ep(p, k, mask, None)))(keys)
+  base = run(make_episode(env, policy, horizon=HORIZON))
   four = run(make_episode(env, policy, horizon=HORIZON, score_builder=score_builder, num_candidates=4))
   # At the first call (same state for both) the chosen chunk scores at least as high as DP's.
   first = lambda r: np.asarray(r.bags.act_chunks)[:, 0, :, 0].mean(-1)
