@@ -120,13 +120,17 @@ def _check_common(obs_shape, w_sr, w_fr, shift, scale_by_sigma, alphas_cumprod):
   return obs_shape, alphas_cumprod
 
 
-def _check_call(cond, x_k, k, obs_size, obs_shape):
+def _unflatten(cond, x_k, k, obs_shape):
+  """Checks a guidance call's shapes; returns obs (B, T_o, obs_dim) and steps (B,) int32."""
+  obs_size = math.prod(obs_shape)
   if cond.ndim != 2 or cond.shape[-1] != obs_size:
     raise ValueError(f"cond must be (B, {obs_size}) for obs_shape {obs_shape}, got {cond.shape}")
   if x_k.ndim != 3 or x_k.shape[0] != cond.shape[0]:
     raise ValueError(f"x_k must be (B, T_p, act_dim) with B = {cond.shape[0]}, got {x_k.shape}")
   if jnp.ndim(k) != 0:
     raise ValueError(f"k must be a scalar timestep, got shape {jnp.shape(k)}")
+  batch = x_k.shape[0]
+  return cond.reshape((batch,) + obs_shape), jnp.full((batch,), k, jnp.int32)
 
 
 def _scale(grad, k, *, shift, scale_by_sigma, alphas_cumprod):
@@ -176,13 +180,9 @@ def make_guidance(classifier_apply: ClassifierApply, classifier_params: Any,
   """
   obs_shape, alphas_cumprod = _check_common(obs_shape, w_sr, w_fr, shift, scale_by_sigma, alphas_cumprod)
   guidance_objective(jnp.zeros((1, 3)), 0.0, 0.0, attraction=attraction, repulsion=repulsion)  # validates
-  obs_size = math.prod(obs_shape)
 
   def guidance(cond: jax.Array, x_k: jax.Array, k: jax.Array) -> jax.Array:
-    _check_call(cond, x_k, k, obs_size, obs_shape)
-    batch = x_k.shape[0]
-    obs = cond.reshape((batch,) + obs_shape)
-    steps = jnp.full((batch,), k, jnp.int32)
+    obs, steps = _unflatten(cond, x_k, k, obs_shape)
 
     def objective(x):
       logits = classifier_apply(classifier_params, obs, x, steps)
@@ -221,18 +221,14 @@ def make_x0_guidance(classifier_apply: ClassifierApply, classifier_params: Any,
   """
   obs_shape, alphas_cumprod = _check_common(obs_shape, w_sr, w_fr, shift, True, alphas_cumprod)
   guidance_objective(jnp.zeros((1, 3)), 0.0, 0.0, attraction=attraction, repulsion=repulsion)
-  obs_size = math.prod(obs_shape)
 
   def guidance(cond: jax.Array, x_k: jax.Array, k: jax.Array) -> jax.Array:
-    _check_call(cond, x_k, k, obs_size, obs_shape)
-    batch = x_k.shape[0]
-    obs = cond.reshape((batch,) + obs_shape)
-    steps = jnp.full((batch,), k, jnp.int32)
+    obs, steps = _unflatten(cond, x_k, k, obs_shape)
     abar = alphas_cumprod[k]
 
     def objective(x):
       x0 = (x - jnp.sqrt(1.0 - abar) * eps_fn(x, steps, cond)) / jnp.sqrt(abar)
-      logits = classifier_apply(classifier_params, obs, x0, jnp.zeros((batch,), jnp.int32))
+      logits = classifier_apply(classifier_params, obs, x0, jnp.zeros_like(steps))
       return jnp.sum(guidance_objective(logits, w_sr, w_fr, attraction=attraction, repulsion=repulsion))
 
     grad = jax.grad(objective)(x_k)
