@@ -319,3 +319,15 @@ def param_count(params: Any) -> int:
 def random_cond(key: jax.Array, batch: int, cond_dim: int) -> jax.Array:
   """(batch, cond_dim) standard-normal stand-in for normalised observations."""
   return jax.random.normal(key, (batch, cond_dim), jnp.float32)
+
+
+def open_trained_workdir(workdir: str):
+  """(config, Workdir) of a sweep whose policy stage is finished; SystemExit naming the problem otherwise."""
+  from ppguide_jax import checkpoint, pipeline
+  try:
+    cfg, wd = pipeline.open_workdir(workdir)
+  except checkpoint.CheckpointError as e:
+    raise SystemExit(f"--workdir: {e}") from e
+  if wd.record("policy") is None:
+    raise SystemExit(f"--workdir={workdir}: the policy stage is not finished for its config.json")
+  return cfg, wd

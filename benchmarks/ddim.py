@@ -118,12 +118,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   from ppguide_jax.methods import get_method
 
   env_info = common.setup(args, "DDIM vs DDPM success on trained checkpoints (benchmarks/ddim.py)")
-  try:
-    cfg, wd = pipeline.open_workdir(args.workdir)
-  except checkpoint.CheckpointError as e:
-    raise SystemExit(f"--workdir: {e}") from e
-  if wd.record("policy") is None:
-    raise SystemExit(f"--workdir={args.workdir}: the policy stage is not finished for its config.json")
+  cfg, wd = common.open_trained_workdir(args.workdir)
   base_sampler = (cfg.policy.sampler, cfg.policy.num_inference_steps)
   n = args.episodes or cfg.eval.test_episodes
   epochs = tuple(cfg.eval.epochs)

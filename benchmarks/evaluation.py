@@ -43,7 +43,6 @@ from ppguide_jax import config as config_lib
 from ppguide_jax import lanes
 from ppguide_jax import pipeline
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams
-from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.methods import METHODS, get_method
 from ppguide_jax.rollout import num_calls
 
@@ -96,20 +95,6 @@ class SyntheticSuccess(Wrapper):
                          metrics=dict(state.metrics, success=success))
 
 
-def guidance_builder(cfg, policy: DiffusionPolicy):
-  """The guidance builder of ``pipeline.make_evaluator`` (the item's z classifier and weights)."""
-  apply_one = pipeline.guide_config(cfg).model().apply
-  c = policy.config
-
-  def builder(args):
-    guide_params, z_idx, w_sr, w_fr = args
-    apply_z = lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
-    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=policy.schedule.alphas_cumprod,
-                         obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=cfg.eval.scale_by_sigma)
-
-  return builder
-
-
 def _random_setup(args):
   cfg = config_lib.base_config("square", "full")
   from ppguide_jax.envs import make_env
@@ -137,12 +122,7 @@ def _random_setup(args):
 
 def _trained_setup(args):
   from ppguide_jax import checkpoint
-  try:
-    cfg, wd = pipeline.open_workdir(args.workdir)
-  except checkpoint.CheckpointError as e:
-    raise SystemExit(f"--workdir: {e}") from e
-  if wd.record("policy") is None:
-    raise SystemExit(f"--workdir={args.workdir}: the policy stage is not finished for its config.json")
+  cfg, wd = common.open_trained_workdir(args.workdir)
   env = pipeline.make_task_env(cfg)
   policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
   params = pipeline.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
@@ -183,7 +163,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           "(the random policy itself never succeeds; see --synthetic).", flush=True)
   print(f"fixed: chunks of at most {args.chunk} items; refill: {args.lanes} lanes, one call.\n", flush=True)
 
-  builder = {d: guidance_builder(cfg, p) for d, p in policies.items()}
+  builder = {d: pipeline.make_guidance_builder(cfg, p) for d, p in policies.items()}
   fns, outs = {}, {}
   for v in args.variants:
     dtype = "bfloat16" if v.endswith("bf16") else "float32"

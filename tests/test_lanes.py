@@ -37,7 +37,6 @@ from ppguide_jax import make_env
 from ppguide_jax import pipeline
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.diffusion.sampler import make_guide_mask
-from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.rollout import make_episode, rollout
 
 H = 12  # toy horizon: 6 calls of T_a = 2
@@ -81,20 +80,6 @@ def stacked_params(policy, normalizer, n):
                                                  for i in range(n)])
 
 
-def guidance_builder(cfg, policy):
-  """The builder of pipeline.make_evaluator (every z classifier evaluated, the item's selected)."""
-  apply_one = pipeline.guide_config(cfg).model().apply
-  c = policy.config
-
-  def builder(args):
-    guide_params, z_idx, w_sr, w_fr = args
-    apply_z = lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
-    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=policy.schedule.alphas_cumprod,
-                         obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=cfg.eval.scale_by_sigma)
-
-  return builder
-
-
 def random_guides(cfg, policy, n_z):
   c = policy.config
   model = pipeline.guide_config(cfg).model()
@@ -136,12 +121,12 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   fixed = pipeline.make_evaluator(cfg, env, policy, 1)
   ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
   refill = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=k,
-                                       guidance_builder=guidance_builder(cfg, policy), return_result=True)
+                                       guidance_builder=pipeline.make_guidance_builder(cfg, policy), return_result=True)
   res = jax.device_get(refill(params, guides, keys, z_idx, w_sr, w_fr, mask))
   assert res.success.shape == (2, n) and res.success_step.shape == (2, n)
   np.testing.assert_array_equal(res.success, ref)
   # success_step, against make_episode in the evaluator's structure and the same chunks of k.
-  ep = make_episode(env, policy, horizon=H, guidance_builder=guidance_builder(cfg, policy))
+  ep = make_episode(env, policy, horizon=H, guidance_builder=pipeline.make_guidance_builder(cfg, policy))
   one = lambda p, kd, z, a, b: ep(p, jax.random.wrap_key_data(kd), mask, (guides, z, a, b)).success_step
   steps = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, None, None, None, None)))
   np.testing.assert_array_equal(res.success_step,
@@ -263,7 +248,7 @@ def test_lane_groups(toy):
   zeros = np.zeros((n,), np.float32)
   mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   fn = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=4, num_groups=2,
-                                   guidance_builder=guidance_builder(cfg, policy), return_result=True)
+                                   guidance_builder=pipeline.make_guidance_builder(cfg, policy), return_result=True)
   res = jax.device_get(fn(params, random_guides(cfg, policy, 2), keys, np.zeros((n,), np.int32), zeros, zeros, mask))
   assert res.success.shape == (2, n) and res.steps.shape == (2, 2)
   assert (res.calls > 0).all() and set(res.lane.ravel().tolist()) <= {0, 1}

@@ -30,6 +30,22 @@ from ppguide_jax.pipeline.policy import load_policy_series
 from ppguide_jax.rollout import even_batches, make_episode
 
 
+def make_guidance_builder(cfg, policy: DiffusionPolicy) -> Callable:
+  """``builder((guide_params (N_z, ...), z_idx, w_sr, w_fr)) -> guidance``, the paper's form (raw
+  weights, repulsion -log P(FR)) with every z classifier evaluated and the item's one selected: the
+  ``guidance_builder`` of ``rollout.make_episode`` / ``lanes.make_refill_evaluator`` for PPGuide."""
+  apply_one = guide_config(cfg).model().apply
+  c = policy.config
+
+  def builder(args):
+    guide_params, z_idx, w_sr, w_fr = args
+    apply_z = lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
+    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=policy.schedule.alphas_cumprod,
+                         obs_shape=(c.obs_horizon, c.obs_dim), scale_by_sigma=cfg.eval.scale_by_sigma)
+
+  return builder
+
+
 def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
                    guide: str = "mil", num_candidates: int = 1) -> Callable:
   """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
