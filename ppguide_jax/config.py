@@ -155,7 +155,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     # The powered protocol: a small grid at 250 validation episodes per cell and checkpoint, and
     # 1000 paired test episodes per method and checkpoint (minimum detectable paired difference
     # about 5 points at 80% power if a third of the pairs are discordant; the report prints it).
-    c.eval.methods = ("DP", "PPGuide", "Rerank", "Value-rerank", "PPGuide-shift", "Value-shift", "PPGuide-CG",
+    # In the order a partial run should measure them: the baseline, the paper's method, then the
+    # variants most likely to steer (a stronger shift, the action-value guide), then the rest.
+    c.eval.methods = ("DP", "PPGuide", "PPGuide-shift", "Value-rerank", "Rerank", "Value-shift", "PPGuide-CG",
                       "PPGuide-x0", "DP-SS", "PPGuide-SS")
     c.eval.z_choices = (2.0,)
     c.eval.w_sr_grid = (0.03,)
