@@ -148,6 +148,11 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   c.eval.shift_grid = (0.03, 0.1)
   c.eval.sr_fr_ratio = 0.1
   c.eval.rerank_candidates = 4  # N of the Rerank methods (each call samples N chunks: N times DP's cost)
+  # Lane refill (ppguide_jax/lanes.py): each compiled call runs its `chunk` items per checkpoint on
+  # `lanes` lanes, a lane whose episode ended (success or horizon) taking the next item, so finished
+  # episodes stop costing physics and sampling; an item's outcome is its own episode's, whichever
+  # lane ran it. 0: every item holds its own lane for the whole horizon (the fixed batch).
+  c.eval.lanes = 512
   # DP and DP-SS also run on the validation seeds, so validation curves compare like with like.
   c.eval.baselines_on_val = True
 
@@ -164,9 +169,11 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     c.eval.w_fr_grid = (0.25, 0.35)
     c.eval.val_episodes = 250
     c.eval.test_episodes = 1000
-    # 500 items x 2 checkpoints per compiled call: the validation grids (1 or 2 cells x 250) and the
-    # test split (2 x 500) then need no padding, and one shape serves a method's whole evaluation.
-    c.eval.chunk = 500
+    # 1000 items x 2 checkpoints per compiled call on 512 lanes per checkpoint: the test split in one
+    # call (its 1000 episodes refill 512 lanes), a validation grid (250 or 500 items) in one call of
+    # the same shape (with lane refill its padding is never run): one compile per evaluator.
+    c.eval.chunk = 1000
+    c.eval.lanes = 512
   if preset == "hetero":
     c.train.num_epochs = 1600
     c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 1300, 1400, 1500, 1600)
@@ -184,7 +191,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     if task in _CPU_HORIZONS:
       c.env.episode_length = _CPU_HORIZONS[task][preset]
     if preset == "smoke":
-      c.eval.chunk = 32  # divides every item count below: one compiled shape, no padded work
+      c.eval.chunk = 16  # divides every item count below: one compiled shape, no padded work
       c.demos.num_episodes = 100
       # Measured on 2 CPU cores: batch 64 x 11 steps/epoch reaches 19-25% success by epoch 100-200
       # with this tiny network (batch 256 x 3 steps/epoch for 150 epochs stayed at 0%).
@@ -264,6 +271,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     fail("eval.shift_grid", f"shifts must be > 0, got {tuple(c.eval.shift_grid)}")
   if not c.eval.get("sr_fr_ratio", 0.1) >= 0:
     fail("eval.sr_fr_ratio", f"must be >= 0, got {c.eval.sr_fr_ratio}")
+  if int(c.eval.get("lanes", 0)) < 0:
+    fail("eval.lanes", f"must be >= 0 (0 = no lane refill), got {c.eval.lanes}")
   if int(c.eval.get("rerank_candidates", 1)) < 1:
     fail("eval.rerank_candidates", f"must be >= 1, got {c.eval.rerank_candidates}")
   uses_value = any(METHODS[m].guide == "value" for m in c.eval.methods if m in METHODS)

@@ -151,8 +151,10 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
     record_bags: also return the trajectory bags (E, L, ...).
 
   Returns:
-    ``run(params, keys (E,) typed keys, guide_mask (S,), guide_args) -> RefillResult`` with (E,)
-    leaves.
+    ``run(params, keys (E,) typed keys, guide_mask (S,), guide_args, num_valid=None) ->
+    RefillResult`` with (E,) leaves. ``num_valid`` (a traced () int, default E): only episodes
+    0..num_valid-1 run; the rest (padding of a fixed-shape call) are never started, cost no
+    loop steps and read as not successful with calls 0, lane and start -1.
   """
   if horizon < 1:
     raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -168,9 +170,11 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
     key_call = jax.random.split(key_policy, calls)[call]
     return build_call(params, guide_mask, lane_args)(carry, key_call)
 
-  def run(params, keys: jax.Array, guide_mask: jax.Array, guide_args: Any = None) -> RefillResult:
+  def run(params, keys: jax.Array, guide_mask: jax.Array, guide_args: Any = None,
+          num_valid: Optional[jax.Array] = None) -> RefillResult:
     e = keys.shape[0]
     k = min(num_lanes, e)
+    e_valid = jnp.int32(e) if num_valid is None else jnp.clip(jnp.asarray(num_valid, jnp.int32), 0, e)
     budget = step_budget(e, k, calls)
     axes = guide_axes
     if axes is None:
@@ -189,19 +193,21 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
                     call=jnp.where(reset, 0, lanes.call), key_policy=pick(key_policy, lanes.key_policy),
                     carry=pick(carry, lanes.carry))
 
-    # Initial lanes: episodes 0..K-1 (K <= E: none idle).
+    # Initial lanes: episodes 0..K-1 (K <= E), idle where beyond num_valid.
     carry0, key0 = fresh(keys[:k])
-    lanes0 = _Lanes(episode=lane_ids, call=jnp.zeros((k,), jnp.int32), key_policy=key0, carry=carry0)
+    lanes0 = _Lanes(episode=jnp.where(lane_ids < e_valid, lane_ids, e), call=jnp.zeros((k,), jnp.int32),
+                    key_policy=key0, carry=carry0)
     bags0 = None
     if record_bags:
       _, rec = jax.eval_shape(lambda: over_lanes(params, guide_mask, _gather(guide_args, axes, lane_ids),
                                                  carry0, key0, lanes0.call))
       bags0 = (jnp.zeros((e, calls) + rec[0].shape[1:], rec[0].dtype),
                jnp.zeros((e, calls) + rec[1].shape[1:], rec[1].dtype), jnp.zeros((e, calls), bool))
-    loop0 = _Loop(lanes=lanes0, next_episode=jnp.int32(k), step=jnp.int32(0),
+    started = jnp.arange(e) < jnp.minimum(k, e_valid)
+    loop0 = _Loop(lanes=lanes0, next_episode=jnp.minimum(jnp.int32(k), e_valid), step=jnp.int32(0),
                   success_step=jnp.full((e,), horizon + 1, jnp.int32), calls=jnp.zeros((e,), jnp.int32),
-                  lane=jnp.where(jnp.arange(e) < k, jnp.arange(e), -1).astype(jnp.int32),
-                  start=jnp.where(jnp.arange(e) < k, 0, -1).astype(jnp.int32), bags=bags0)
+                  lane=jnp.where(started, jnp.arange(e), -1).astype(jnp.int32),
+                  start=jnp.where(started, 0, -1).astype(jnp.int32), bags=bags0)
 
     def cond_fn(loop: _Loop):
       return (loop.step < budget) & jnp.any(loop.lanes.episode < e)
@@ -226,12 +232,12 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
       # The finished lanes, in lane order, take the next pending episodes.
       rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
       episode = loop.next_episode + rank
-      take = finished & (episode < e)
+      take = finished & (episode < e_valid)
       lanes = load(lanes, take, finished | ~active, episode)
       new_row = jnp.where(take, episode, e)
       out_lane = loop.lane.at[new_row].set(lane_ids, mode="drop")
       out_start = loop.start.at[new_row].set(loop.step + 1, mode="drop")
-      next_episode = jnp.minimum(loop.next_episode + jnp.sum(finished.astype(jnp.int32)), e)
+      next_episode = jnp.minimum(loop.next_episode + jnp.sum(finished.astype(jnp.int32)), e_valid)
       return _Loop(lanes=lanes, next_episode=next_episode, step=loop.step + 1, success_step=out_step,
                    calls=out_calls, lane=out_lane, start=out_start, bags=bags)
 

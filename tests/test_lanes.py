@@ -254,3 +254,45 @@ def test_lane_groups(toy):
   assert (res.calls > 0).all() and set(res.lane.ravel().tolist()) <= {0, 1}
   # Group g runs items 5g..5g+4: its first two items start at step 0 in lanes 0 and 1.
   np.testing.assert_array_equal(res.start[:, [0, 1, 5, 6]], 0)
+
+
+@pytest.mark.parametrize("family", ["gradient", "rerank"])
+def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
+  """pipeline.make_evaluator(num_lanes=K) through run_items, as the sweep calls it (calls of 8
+  items, the last one mostly padding, on K = 4 lanes; shift and alternative repulsion per item),
+  against the fixed-batch evaluator in chunks of K: the same success per (checkpoint, item)."""
+  env, policy, params = toy
+  cfg = config_lib.base_config("square", "ci")
+  n, k = 10, 4
+  guides = random_guides(cfg, policy, 2)
+  rng = np.random.default_rng(1)
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
+  z_idx = rng.integers(0, 2, n).astype(np.int32)
+  w_sr, w_fr = (rng.uniform(0, 0.5, n).astype(np.float32) for _ in range(2))
+  extra = (np.where(np.arange(n) % 2, 0.1, 0.0).astype(np.float32), np.arange(n) % 3 == 0)
+  mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
+  kw = dict(family=family, num_candidates=2 if family == "rerank" else 1)
+  fixed = pipeline.make_evaluator(cfg, env, policy, 1, **kw)
+  refill = pipeline.make_evaluator(cfg, env, policy, 1, num_lanes=k, **kw)
+  assert fixed.num_lanes == 0 and refill.num_lanes == k
+  ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed", extra=extra)
+  got = pipeline.run_items(refill, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "refill", extra=extra, batch=8)
+  assert got.shape == (2, n)
+  np.testing.assert_array_equal(got, ref)
+  assert got.any() and not got.all()
+
+
+def test_refill_never_runs_items_beyond_num_valid(toy):
+  """num_valid = 5 of 9 keys: items 5..8 are never started (calls 0, lane -1), the others equal
+  the run over the first 5 keys alone."""
+  env, policy, params = toy
+  one = jax.tree.map(lambda x: x[0], params)
+  run = lanes.make_policy_refill(env, policy, horizon=H, num_lanes=3)
+  keys = jax.random.split(jax.random.key(3), 9)
+  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+  part = jax.device_get(jax.jit(lambda p, kk: run(p, kk, mask, None, jnp.int32(5)))(one, keys))
+  alone = jax.device_get(jax.jit(lambda p, kk: run(p, kk, mask, None))(one, keys[:5]))
+  assert (part.calls[5:] == 0).all() and (part.lane[5:] == -1).all() and not part.success[5:].any()
+  np.testing.assert_array_equal(part.success[:5], alone.success)
+  np.testing.assert_array_equal(part.success_step[:5], alone.success_step)
+  assert int(part.steps) == int(alone.steps)

@@ -47,9 +47,11 @@ def make_guidance_builder(cfg, policy: DiffusionPolicy) -> Callable:
 
 
 def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
-                   guide: str = "mil", num_candidates: int = 1) -> Callable:
+                   guide: str = "mil", num_candidates: int = 1, num_lanes: int = 0,
+                   num_groups: int = 1) -> Callable:
   """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
-  [, shift (B,), rep_alt (B,)], mask (S,)) -> success (C, B)``: one rollout per item and checkpoint.
+  [, shift (B,), rep_alt (B,)], mask (S,)[, num_valid=()]) -> success (C, B)``: one rollout per item
+  and checkpoint.
 
   Every classifier of ``guide_params`` (the N_z MIL classifiers, or the one value guide) is
   evaluated and the item's one selected (all are tiny next to the U-Net), so classifier weights
@@ -61,6 +63,14 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
       ``num_candidates`` unguided samples by the classifier's log P(SR) - log P(FR)); DP and DP-SS
       run through "gradient" with the "none" mask.
     guide: "mil" (the z classifiers, ``guide_config``) or "value" (the action-value guide).
+    num_lanes: 0: every item has its own lane for the whole horizon (``make_episode`` vmapped).
+      K > 0: lane refill (``lanes.make_refill``): K lanes per checkpoint run the B items, a lane
+      whose episode ended taking the next one; item i's outcome is that of its own episode,
+      whichever lane ran it. Items from ``num_valid`` on (the padding of a fixed-shape call) are
+      then never run. ``fn.num_lanes`` tells which.
+    num_groups: with lanes, independent lane pools over consecutive equal slices of the B items
+      (one per device when the items are sharded, so no lane reads another device's items);
+      must divide K and B.
   """
   gc = guide_config(cfg) if guide == "mil" else value_guide_config(cfg)
   c = policy.config
@@ -87,10 +97,12 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
     guide_params, z_idx = args[0], args[1]
     return classifier_score(select(guide_params, z_idx), guide_params, obs_shape)
 
-  episode = make_episode(env, policy, horizon=env.episode_length, stochastic_steps=stochastic_steps,
-                         guidance_builder=builder,
-                         score_builder=scorer if family == "rerank" else None,
-                         num_candidates=num_candidates if family == "rerank" else 1)
+  policy_args = dict(stochastic_steps=stochastic_steps, guidance_builder=builder,
+                     score_builder=scorer if family == "rerank" else None,
+                     num_candidates=num_candidates if family == "rerank" else 1)
+  if num_lanes:
+    return _refill_evaluator(env, policy, policy_args, num_lanes, num_groups)
+  episode = make_episode(env, policy, horizon=env.episode_length, **policy_args)
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
     key = jax.random.wrap_key_data(key_data)
@@ -99,13 +111,49 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
   items = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))
   jitted = jax.jit(jax.vmap(items, in_axes=(0, None, None, None, None, None, None, None, None)))
 
-  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, *rest):
-    if len(rest) == 1:  # the paper's form: no shift, repulsion -log P(FR)
-      shift, rep_alt, mask = jnp.zeros(jnp.shape(w_sr), jnp.float32), jnp.zeros(jnp.shape(w_sr), bool), rest[0]
-    else:
-      shift, rep_alt, mask = rest
-    return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, shift, rep_alt, mask)
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, *rest, num_valid=None):
+    del num_valid  # every item runs (padding included)
+    return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, *_full_form(w_sr, rest))
 
+  fn.num_lanes = 0
+  return fn
+
+
+def _full_form(w_sr, rest: tuple) -> tuple:
+  """(shift, rep_alt, mask) from the evaluator's trailing arguments, old (mask) or new form."""
+  if len(rest) == 1:  # the paper's form: no shift, repulsion -log P(FR)
+    return jnp.zeros(jnp.shape(w_sr), jnp.float32), jnp.zeros(jnp.shape(w_sr), bool), rest[0]
+  return tuple(rest)
+
+
+def _refill_evaluator(env, policy: DiffusionPolicy, policy_args: dict, num_lanes: int, num_groups: int) -> Callable:
+  """``make_evaluator``'s fn with lane refill (same arguments; see its docstring)."""
+  from ppguide_jax.lanes import make_policy_refill
+  if num_groups < 1 or num_lanes % num_groups:
+    raise ValueError(f"eval.lanes={num_lanes} must be a positive multiple of the {num_groups} lane groups (devices)")
+  axes = (None, 0, 0, 0, 0, 0, None)  # (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net params)
+  run = make_policy_refill(env, policy, horizon=env.episode_length, num_lanes=num_lanes // num_groups,
+                           guide_axes=axes, record_bags=False, **policy_args)
+
+  def one_checkpoint(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask, num_valid):
+    n = key_data.shape[0]
+    if n % num_groups:
+      raise ValueError(f"{n} items do not split into {num_groups} equal lane groups")
+    per = n // num_groups
+    group = lambda x: x.reshape((num_groups, per) + x.shape[1:])
+    valid = jnp.clip(num_valid - per * jnp.arange(num_groups), 0, per)
+    res = jax.vmap(run, in_axes=(None, 0, None, (None, 0, 0, 0, 0, 0, None), 0))(
+        params, jax.random.wrap_key_data(group(key_data)), mask,
+        (guide_params, group(z_idx), group(w_sr), group(w_fr), group(shift), group(rep_alt), params.net), valid)
+    return res.success.reshape(n)
+
+  jitted = jax.jit(jax.vmap(one_checkpoint, in_axes=(0,) + (None,) * 9))
+
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, *rest, num_valid=None):
+    n = jnp.shape(keys)[0] if num_valid is None else num_valid
+    return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, *_full_form(w_sr, rest), jnp.int32(n))
+
+  fn.num_lanes = num_lanes
   return fn
 
 
@@ -146,7 +194,9 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   outs = []
   for s in range(0, n_pad, chunk):
     args = [jax.device_put(x[s:s + chunk], sharding) for x in arrays]
-    outs.append(np.asarray(fn(params, guide_params, *args, mask)))
+    # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
+    kw = {"num_valid": min(chunk, n - s)} if getattr(fn, "num_lanes", 0) else {}
+    outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
     if bar.total is None:
       bar.total = n * outs[-1].shape[0]
     bar.update(max(0, min(chunk, n - s)) * outs[-1].shape[0])
@@ -220,7 +270,11 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   val_keys, test_keys = episode_keys(cfg, 0, n_val), episode_keys(cfg, 1, n_test)
   baselines_on_val = bool(cfg.eval.get("baselines_on_val", False))
   # Validation and test items of a method share the test split's batch size: one compile each.
-  batch, _ = even_batches(n_test, cfg.eval.chunk, len(jax.local_devices()))
+  ndev = len(jax.local_devices())
+  batch, _ = even_batches(n_test, cfg.eval.chunk, ndev)
+  # Lanes per checkpoint and call: at most the call's items, a multiple of the devices (one lane
+  # pool per device).
+  lanes = min(-(-int(cfg.eval.get("lanes", 0)) // ndev) * ndev, batch)
   evaluators = {}
   summary, timing = {}, {}
   for name in cfg.eval.methods:
@@ -231,7 +285,8 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
     method = get_method(name)
     ek = _evaluator_key(cfg, method)
     if ek not in evaluators:
-      evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3])
+      evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3],
+                                      num_lanes=lanes, num_groups=ndev if lanes else 1)
     fn = evaluators[ek]
     guide_params = guides[method.guide]
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))

@@ -129,6 +129,7 @@ LEGACY_NEUTRAL: dict[str, Any] = {
     "eval.sr_fr_ratio": 0.1,
     "eval.rerank_candidates": 4,
     "eval.baselines_on_val": False,
+    "eval.lanes": 0,
 }
 
 
