@@ -20,7 +20,7 @@ PRESETS = ("full", "hetero", "smoke", "ci")
 # Episode horizons of the CPU presets: square's are cut to what its expert (at most 76 steps) and
 # a weak policy need; every other task keeps its default horizon, which its longer expert needs
 # (transport ~270 steps, kitchen ~265, coffee_prep ~225: a 200-step cut would leave no demos).
-_CPU_HORIZONS = {"square": {"smoke": 200, "ci": 100}}
+_CPU_HORIZONS = {"square": {"smoke": 120, "ci": 100}}
 
 
 def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
@@ -199,7 +199,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.train.num_epochs = 200
       c.train.checkpoint_epochs = (100, 125, 150, 175, 200)
       c.rollouts.epochs = (100, 125, 150)
-      c.rollouts.episodes_per_checkpoint = 16
+      c.rollouts.episodes_per_checkpoint = 24
       c.mil.num_steps = 500
       c.classifier.num_steps = 500
       c.branches.enabled = False  # the CPU smoke run stays short; the ci preset covers the stage
@@ -207,8 +207,8 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.eval.epochs = (175, 200)
       c.eval.w_sr_grid = (0.03,)
       c.eval.w_fr_grid = (0.25, 0.35)
-      c.eval.val_episodes = 16
-      c.eval.test_episodes = 32
+      c.eval.val_episodes = 8
+      c.eval.test_episodes = 16
     else:
       c.demos.num_episodes = 8
       c.demos.fraction = 0.5
