@@ -10,6 +10,8 @@ A task config file calls ``base_config(task, preset)`` and overrides a few field
 """
 from __future__ import annotations
 
+import os
+
 import ml_collections
 
 from ppguide_jax.methods import METHODS, PAPER_METHODS
@@ -45,6 +47,11 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   # Episodes per compiled expert rollout (0 = all at once). The CPU presets use 50: jaxlib 0.10's
   # batched CPU Cholesky (MJX's Newton solver) was seen to deadlock at 100+ parallel episodes.
   c.demos.batch_size = 0
+  # A low-dim robomimic-format file to train on instead of the scripted expert's demos (""):
+  # its obs keys in order (empty: the order the file stores) and an optional mask/ split.
+  c.demos.hdf5_path = ""
+  c.demos.hdf5_obs_keys = ()
+  c.demos.hdf5_filter_key = ""
 
   # Base diffusion policy (Diffusion Policy's low-dim CNN defaults).
   c.policy = ml_collections.ConfigDict()
@@ -156,6 +163,19 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   # DP and DP-SS also run on the validation seeds, so validation curves compare like with like.
   c.eval.baselines_on_val = True
 
+  # Videos (stage `videos`, after `evaluation`): per method of `methods`, the first `per_outcome`
+  # successful and failed test episodes on the first evaluation checkpoint, re-run and rendered
+  # with MuJoCo's renderer (EGL, else OSMesa, or MUJOCO_GL's backend) into the report; without
+  # a GL backend the report says why none was rendered. Off on the CPU presets.
+  c.videos = ml_collections.ConfigDict()
+  c.videos.enabled = preset in ("full", "hetero")
+  c.videos.methods = ("DP", "PPGuide")  # one compiled episode serves both
+  c.videos.per_outcome = 1
+  c.videos.fps = 20.0
+  c.videos.stride = 2  # every 2nd env step (played at fps / stride)
+  c.videos.width = 320
+  c.videos.height = 240
+
   if preset in ("full", "hetero"):
     # The powered protocol: a small grid at 250 validation episodes per cell and checkpoint, and
     # 1000 paired test episodes per method and checkpoint (minimum detectable paired difference
@@ -209,6 +229,10 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.eval.w_fr_grid = (0.25, 0.35)
       c.eval.val_episodes = 8
       c.eval.test_episodes = 16
+      # A stated subset of the paper's five methods, in one compiled evaluator: the stochastic-
+      # sampling pair (DP-SS, PPGuide-SS) needs a second compile and 4x the sampling, which cost
+      # 3 of the 10 minutes of a 2-core first run (2026-12-15); the ci and full presets run them.
+      c.eval.methods = ("DP", "PPGuide-CG", "PPGuide")
     else:
       c.demos.num_episodes = 8
       c.demos.fraction = 0.5
@@ -271,6 +295,16 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     fail("eval.shift_grid", f"shifts must be > 0, got {tuple(c.eval.shift_grid)}")
   if not c.eval.get("sr_fr_ratio", 0.1) >= 0:
     fail("eval.sr_fr_ratio", f"must be >= 0, got {c.eval.sr_fr_ratio}")
+  vid = c.get("videos")
+  if vid is not None and vid.enabled:
+    for m in vid.methods:
+      if m not in tuple(c.eval.methods):
+        fail("videos.methods", f"{m!r} is not one of eval.methods {tuple(c.eval.methods)}")
+    for name in ("per_outcome", "stride", "width", "height"):
+      if int(vid[name]) < 1:
+        fail(f"videos.{name}", f"must be >= 1, got {vid[name]}")
+    if not vid.fps > 0:
+      fail("videos.fps", f"must be > 0, got {vid.fps}")
   if int(c.eval.get("lanes", 0)) < 0:
     fail("eval.lanes", f"must be >= 0 (0 = no lane refill), got {c.eval.lanes}")
   if int(c.eval.get("rerank_candidates", 1)) < 1:
@@ -317,6 +351,11 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
                        ("mil.num_steps", c.mil.num_steps), ("classifier.num_steps", c.classifier.num_steps)):
     if int(value) < 1:
       fail(field, f"must be >= 1, got {value}")
+  path = str(c.demos.get("hdf5_path", "") or "")
+  if path and not os.path.isfile(path):
+    fail("demos.hdf5_path", f"no such file: {path}")
+  if (tuple(c.demos.get("hdf5_obs_keys", ())) or c.demos.get("hdf5_filter_key", "")) and not path:
+    fail("demos.hdf5_obs_keys", "set only with demos.hdf5_path (the file to read them from)")
   if int(c.demos.batch_size) < 0:
     fail("demos.batch_size", f"must be >= 0 (0 = all episodes at once), got {c.demos.batch_size}")
   if not 0.0 <= c.mil.val_fraction < 1.0:

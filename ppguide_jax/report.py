@@ -269,6 +269,8 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
       lines.append(f"| {float(z):g} | {cname} | {d['count']} | {d['share_at_call0']:.2f} | {d['mean_position']:.2f} |")
   if "branches" in dirs:
     lines += branches_section(dirs["branches"], out, plots)
+  if "videos" in dirs:
+    lines += videos_section(dirs["videos"], out)
   ev = stage_summaries.get("evaluation", {}).get("wall_s_by_method", {})
   total_eps = sum(int(r["episodes"]) for r in results.values())
   total_s = sum(float(r["wall_s"]) for r in results.values())
@@ -280,6 +282,31 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   with open(os.path.join(out, "report.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
   return {"rows": len(rows), "plots": plots}
+
+
+def videos_section(videos_dir: str, out: str) -> list[str]:
+  """The report's "Episodes" section: the rendered test episodes (copied into ``out/videos/``), or
+  why none was rendered."""
+  import shutil
+  with open(os.path.join(videos_dir, "videos.json")) as f:
+    d = json.load(f)
+  lines = ["", "## Episodes", ""]
+  if d["skipped"]:
+    return lines + [f"No video: {d['skipped']}."]
+  rows = [r for r in d["videos"] if r.get("file")]
+  if not rows:
+    return lines + ["No video: no method had a test episode to show."]
+  os.makedirs(os.path.join(out, "videos"), exist_ok=True)
+  lines += [f"Test episodes at epoch {d['epoch']}, re-run with each method's chosen cell and rendered with "
+            "MuJoCo (the re-run is a batch of its own; where its outcome differs from the evaluation's, "
+            "the row says so).", "", "| method | test episode | outcome shown | in the evaluation | video |",
+            "| --- | --- | --- | --- | --- |"]
+  for r in rows:
+    shutil.copyfile(os.path.join(videos_dir, r["file"]), os.path.join(out, "videos", r["file"]))
+    shown = f"{'success' if r['rerun_success'] else 'failure'} ({r['steps']} steps)"
+    lines.append(f"| {r['method']} | {r['episode']} | {shown} | {'success' if r['eval_success'] else 'failure'} | "
+                 f"[{r['file']}](videos/{r['file']}) |")
+  return lines
 
 
 def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import os
 import shutil
 import subprocess
@@ -286,3 +287,72 @@ def render_videos(directory: str | os.PathLike, mj_model: mujoco.MjModel, qpos: 
       return VideoResult(paths=paths, skipped=_reason(gl_backend(), f"{type(e).__name__}: {e}"))
     paths[name] = write_video(os.path.join(os.fspath(directory), f"{prefix}{name}"), frames, fps / stride)
   return VideoResult(paths=paths, skipped=None)
+
+
+def render_videos_isolated(directory: str | os.PathLike, mj_model: mujoco.MjModel, qpos: np.ndarray,
+                           episodes: Mapping[str, int], *, backends: Optional[Sequence[str]] = None,
+                           fps: float = 20.0, stride: int = 1, lengths: Optional[Sequence[int]] = None,
+                           model_fields: Optional[Mapping[str, Any]] = None, width: int = 320,
+                           height: int = 240, prefix: str = "", timeout_s: float = 600.0) -> VideoResult:
+  """``render_videos`` in a child process per GL backend, for a process whose mujoco is already
+  imported with an unknown or unusable MUJOCO_GL (e.g. the sweep, which imports it at start).
+
+  Tries ``backends`` in order (default: this process's MUJOCO_GL if it is set, else "egl" then
+  "osmesa") and returns the first that renders; when none does, ``skipped`` gives every
+  backend's reason. The child reads the scene (``mj_saveModel``) and the positions from a
+  temporary folder; it never touches an accelerator (JAX_PLATFORMS=cpu).
+  """
+  if backends is None:
+    backends = (os.environ["MUJOCO_GL"],) if os.environ.get("MUJOCO_GL") else ("egl", "osmesa")
+  qpos = np.asarray(qpos)
+  if qpos.ndim != 3:
+    raise ValueError(f"qpos must be (E, T + 1, nq), got shape {qpos.shape}")
+  reasons = []
+  with tempfile.TemporaryDirectory() as tmp:
+    mujoco.mj_saveModel(mj_model, os.path.join(tmp, "model.mjb"), None)
+    arrays = {"qpos": qpos, "lengths": np.asarray(qpos.shape[1] - 1 if lengths is None else lengths).reshape(-1)}
+    for k, v in (model_fields or {}).items():
+      arrays["field_" + k] = np.asarray(v)
+    np.savez(os.path.join(tmp, "episodes.npz"), **arrays)
+    spec = {"directory": os.fspath(directory), "episodes": {k: int(v) for k, v in episodes.items()},
+            "fps": fps, "stride": stride, "width": width, "height": height, "prefix": prefix,
+            "lengths": lengths is not None}
+    with open(os.path.join(tmp, "spec.json"), "w") as f:
+      json.dump(spec, f)
+    for backend in backends:
+      env = dict(os.environ, MUJOCO_GL=backend, JAX_PLATFORMS="cpu")
+      try:
+        proc = subprocess.run([sys.executable, "-m", "ppguide_jax.video", tmp], env=env, capture_output=True,
+                              text=True, timeout=timeout_s)
+      except subprocess.TimeoutExpired:
+        reasons.append(_reason(backend, f"rendering did not finish in {timeout_s:.0f} s"))
+        continue
+      lines = proc.stdout.strip().splitlines()
+      if proc.returncode != 0 or not lines:
+        detail = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
+        reasons.append(_reason(backend, detail))
+        continue
+      out = json.loads(lines[-1])
+      if out["skipped"] is None:
+        return VideoResult(paths=out["paths"], skipped=None)
+      reasons.append(out["skipped"])
+  return VideoResult(paths={}, skipped=" | ".join(reasons) or "videos skipped: no backend to try")
+
+
+def _render_child(folder: str) -> None:
+  """The child of ``render_videos_isolated``: prints the VideoResult as one JSON line."""
+  with open(os.path.join(folder, "spec.json")) as f:
+    spec = json.load(f)
+  model = mujoco.MjModel.from_binary_path(os.path.join(folder, "model.mjb"))
+  with np.load(os.path.join(folder, "episodes.npz")) as z:
+    arrays = {k: z[k] for k in z.files}
+  fields = {k[len("field_"):]: v for k, v in arrays.items() if k.startswith("field_")}
+  result = render_videos(spec["directory"], model, arrays["qpos"], spec["episodes"], fps=spec["fps"],
+                         stride=spec["stride"], lengths=arrays["lengths"] if spec["lengths"] else None,
+                         model_fields=fields or None, width=spec["width"], height=spec["height"],
+                         prefix=spec["prefix"])
+  print(json.dumps({"paths": result.paths, "skipped": result.skipped}))
+
+
+if __name__ == "__main__":
+  _render_child(sys.argv[1])

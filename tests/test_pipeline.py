@@ -98,6 +98,26 @@ def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   assert "[evaluation] done" in out and "[report] done" in out
 
 
+def test_videos_stage_renders_or_says_why(uninterrupted):
+  """videos.enabled on the finished workdir (the overrides of the test above, so only the videos
+  and report stages run): a rendered episode per method and outcome in the report, or the reason."""
+  root, _ = uninterrupted
+  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)", "--config.eval.methods=('DP','PPGuide')",
+              "--config.videos.enabled=True")
+  assert "[evaluation] cached" in out and "[videos] done" in out and "[report] done" in out
+  d = json.loads((root / "a" / "videos" / "videos.json").read_text())
+  text = (root / "a" / "report" / "report.md").read_text()
+  assert "## Episodes" in text
+  assert sorted({r["method"] for r in d["videos"]}) == ["DP", "PPGuide"]
+  if d["skipped"]:
+    assert d["skipped"].startswith("videos skipped: ") and f"No video: {d['skipped']}" in text
+    return
+  for r in d["videos"]:
+    assert r["file"] and (root / "a" / "report" / "videos" / r["file"]).stat().st_size > 0
+    assert f"(videos/{r['file']})" in text
+    assert ("success" if r["rerun_success"] else "failure") in r["file"]
+
+
 def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
   root, _ = uninterrupted
   cmd = [sys.executable, "-m", "experiments.probe_guidance", "--config=configs/square.py:ci",

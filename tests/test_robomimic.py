@@ -204,3 +204,40 @@ def test_export_checks_and_atomicity(square, tmp_path):
     rm.export_demos(path, demos.replace(length=jnp.array([0, 5])), square)
   assert path.read_bytes() == before  # a failed export leaves the old file untouched
   assert sorted(os.listdir(tmp_path)) == ["demos.hdf5"]
+
+
+def test_demos_stage_trains_on_an_hdf5_file(square, tmp_path):
+  """config.demos.hdf5_path: the demos stage reads the file (the subset of its successful demos
+  that the seed picks) instead of running the expert; bad keys, sizes and paths are named."""
+  from ppguide_jax.config import base_config, validate_config
+  from ppguide_jax.pipeline.demos import stage_demos
+  from ppguide_jax.data.demos import load_demos
+  demos = _demos(6, 20, square.observation_size, square.action_size, [20, 7, 3, 13, 20, 9],
+                 [True, True, False, True, True, True], seed=3)
+  path = tmp_path / "demos.hdf5"
+  rm.export_demos(path, demos, square)
+  cfg = base_config("square", "ci")
+  cfg.demos.hdf5_path = str(path)
+  cfg.demos.fraction = 1.0
+  validate_config(cfg)
+  out = tmp_path / "stage"
+  out.mkdir()
+  summary = stage_demos(cfg, square, str(out))
+  assert summary["source"] == str(path) and len(summary["source_sha256"]) == 64
+  assert summary["num_successful"] == 5 and summary["num_train_demos"] == 5
+  train = load_demos(str(out / "train.npz"))
+  back = rm.load_robomimic(path)
+  ok = np.flatnonzero(np.asarray(back.success))
+  got = sorted(map(tuple, np.asarray(train.obs)[:, 0, :2].round(5).tolist()))
+  want = sorted(map(tuple, np.asarray(back.obs)[ok, 0, :2].round(5).tolist()))
+  assert got == want
+  # Keys that do not make the env's observation: named, with the sizes.
+  cfg.demos.hdf5_obs_keys = ("eef_pos", "fingers")
+  with pytest.raises(rm.RobomimicFormatError, match="have 5 values per step.*hdf5_obs_keys"):
+    stage_demos(cfg, square, str(out))
+  cfg.demos.hdf5_path = str(tmp_path / "missing.hdf5")
+  with pytest.raises(ValueError, match="demos.hdf5_path.*no such file"):
+    validate_config(cfg)
+  cfg.demos.hdf5_path = ""
+  with pytest.raises(ValueError, match="demos.hdf5_obs_keys"):
+    validate_config(cfg)

@@ -46,6 +46,42 @@ def make_guidance_builder(cfg, policy: DiffusionPolicy) -> Callable:
   return builder
 
 
+def method_policy_args(cfg, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
+                       guide: str = "mil", num_candidates: int = 1) -> dict:
+  """The policy-call arguments of a method (``make_episode``'s and ``lanes.make_policy_refill``'s):
+  stochastic_steps, guidance_builder, score_builder and num_candidates, whose builders take
+  ``guide_args = (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net_params)`` of one item
+  (see ``make_evaluator`` for the arguments)."""
+  gc = guide_config(cfg) if guide == "mil" else value_guide_config(cfg)
+  c = policy.config
+  apply_one = gc.model().apply
+  abar = policy.schedule.alphas_cumprod
+  obs_shape = (c.obs_horizon, c.obs_dim)
+
+  def select(guide_params, z_idx):
+    return lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
+
+  def builder(args):
+    guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net_params = args
+    apply_z = select(guide_params, z_idx)
+    if family == "rerank":
+      return None
+    if family == "x0":
+      eps_fn = lambda x, k, cond: policy.eps(net_params, x, k, cond)
+      return make_x0_guidance(apply_z, guide_params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=abar,
+                              obs_shape=obs_shape, repulsion=rep_alt, shift=shift)
+    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
+                         scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=rep_alt, shift=shift)
+
+  def scorer(args):
+    guide_params, z_idx = args[0], args[1]
+    return classifier_score(select(guide_params, z_idx), guide_params, obs_shape)
+
+  return dict(stochastic_steps=stochastic_steps, guidance_builder=builder,
+              score_builder=scorer if family == "rerank" else None,
+              num_candidates=num_candidates if family == "rerank" else 1)
+
+
 def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
                    guide: str = "mil", num_candidates: int = 1, num_lanes: int = 0,
                    num_groups: int = 1) -> Callable:
@@ -72,34 +108,8 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
       (one per device when the items are sharded, so no lane reads another device's items);
       must divide K and B.
   """
-  gc = guide_config(cfg) if guide == "mil" else value_guide_config(cfg)
-  c = policy.config
-  apply_one = gc.model().apply
-  abar = policy.schedule.alphas_cumprod
-  obs_shape = (c.obs_horizon, c.obs_dim)
-
-  def select(guide_params, z_idx):
-    return lambda p, o, a, k: jax.vmap(apply_one, in_axes=(0, None, None, None))(p, o, a, k)[z_idx]
-
-  def builder(args):
-    guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net_params = args
-    apply_z = select(guide_params, z_idx)
-    if family == "rerank":
-      return None
-    if family == "x0":
-      eps_fn = lambda x, k, cond: policy.eps(net_params, x, k, cond)
-      return make_x0_guidance(apply_z, guide_params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=abar,
-                              obs_shape=obs_shape, repulsion=rep_alt, shift=shift)
-    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
-                         scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=rep_alt, shift=shift)
-
-  def scorer(args):
-    guide_params, z_idx = args[0], args[1]
-    return classifier_score(select(guide_params, z_idx), guide_params, obs_shape)
-
-  policy_args = dict(stochastic_steps=stochastic_steps, guidance_builder=builder,
-                     score_builder=scorer if family == "rerank" else None,
-                     num_candidates=num_candidates if family == "rerank" else 1)
+  policy_args = method_policy_args(cfg, policy, stochastic_steps, family=family, guide=guide,
+                                   num_candidates=num_candidates)
   if num_lanes:
     return _refill_evaluator(env, policy, policy_args, num_lanes, num_groups)
   episode = make_episode(env, policy, horizon=env.episode_length, **policy_args)

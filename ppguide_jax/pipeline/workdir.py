@@ -30,7 +30,8 @@ import ml_collections
 from ppguide_jax import checkpoint
 from ppguide_jax import config as config_lib
 from ppguide_jax.methods import METHODS
-from ppguide_jax.pipeline import branches, classifiers, demos, evaluation, mil, policy, relabel, report, rollouts
+from ppguide_jax.pipeline import (branches, classifiers, demos, evaluation, mil, policy, relabel, report, rollouts,
+                                  videos)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +82,10 @@ def _branches_enabled(cfg) -> bool:
   return "branches" in cfg and bool(cfg.branches.enabled)
 
 
+def _videos_enabled(cfg) -> bool:
+  return "videos" in cfg and bool(cfg.videos.enabled)
+
+
 def _uses_value(cfg) -> bool:
   return any(METHODS[m].guide == "value" for m in cfg.eval.methods if m in METHODS)
 
@@ -110,8 +115,13 @@ STAGE_TABLE: tuple[Stage, ...] = (
           lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
                                                      c.dirs["classifiers"], out, c.dirs.get("branches")),
           about=evaluation.about),
+    Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
+          + (("branches",) if _uses_value(cfg) else ()),
+          lambda c, out: videos.stage_videos(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["classifiers"],
+                                             c.dirs["evaluation"], out, c.dirs.get("branches")),
+          enabled=_videos_enabled, about=videos.about),
     Stage("report", (), lambda cfg: ("rollouts", "mil", "relabel", "evaluation")
-          + (("branches",) if _branches_enabled(cfg) else ()),
+          + (("branches",) if _branches_enabled(cfg) else ()) + (("videos",) if _videos_enabled(cfg) else ()),
           lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about),
 )
 STAGES = tuple(s.name for s in STAGE_TABLE)
@@ -130,6 +140,9 @@ LEGACY_NEUTRAL: dict[str, Any] = {
     "eval.rerank_candidates": 4,
     "eval.baselines_on_val": False,
     "eval.lanes": 0,
+    "demos.hdf5_path": "",
+    "demos.hdf5_obs_keys": (),
+    "demos.hdf5_filter_key": "",
 }
 
 

@@ -1,0 +1,122 @@
+"""Stage videos: a few test episodes of each method, rendered with MuJoCo's renderer.
+
+For each method of ``videos.methods`` (those the evaluation ran), the first ``videos.per_outcome``
+successful and failed test episodes on the first evaluation checkpoint are re-run with the
+method's chosen cell (same episode key, same guidance), replayed in the env to collect MuJoCo
+positions (``data.replay``), and rendered in a child process (``video.render_videos_isolated``:
+the sweep's own mujoco is imported before any GL backend could be chosen) with EGL, else OSMesa,
+or the backend that ``MUJOCO_GL`` names.
+
+The re-run is one episode at a time (batch of the picked episodes), not the evaluation's batch,
+so on an accelerator its last bits can differ and, rarely, its outcome: ``videos.json`` records
+for each video the evaluation's outcome and the re-run's, and the file is named after the
+re-run's (what the video shows). Without a GL backend nothing is rendered and ``videos.json``
+gives the reason, which the report prints.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ppguide_jax import checkpoint
+from ppguide_jax import video as video_lib
+from ppguide_jax.data.replay import executed_actions, replay_episodes
+from ppguide_jax.methods import get_method
+from ppguide_jax.pipeline.adapters import log
+from ppguide_jax.pipeline.classifiers import guide_params_like
+from ppguide_jax.pipeline.evaluation import _evaluator_key, episode_keys, method_cells, method_policy_args
+from ppguide_jax.pipeline.policy import load_policy_series
+from ppguide_jax.rollout import make_episode
+
+VIDEOS_FILE = "videos.json"
+
+
+def _methods(cfg) -> list[str]:
+  return [m for m in cfg.videos.methods if m in tuple(cfg.eval.methods)]
+
+
+def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evaluation_dir: str, out: str,
+                 branches_dir: str | None = None) -> dict:
+  """Renders the picked test episodes of every method into ``out``; writes ``videos.json``.
+
+  videos.json: {"epoch", "skipped" (None or the reason), "videos": [{"method", "file" (None when
+  skipped), "episode" (test index), "eval_success", "rerun_success", "steps"}]}.
+  """
+  v = cfg.videos
+  epoch = int(cfg.eval.epochs[0])
+  params = jax.tree.map(lambda x: x[0], load_policy_series(policy, policy_dir, (epoch,)))
+  guides = {"mil": checkpoint.load_tree(os.path.join(classifiers_dir, "params.msgpack"), guide_params_like(cfg, policy))}
+  test_keys = episode_keys(cfg, 1, cfg.eval.test_episodes)
+  horizon = int(env.episode_length)
+  episodes_fns = {}
+  rows, qpos, lengths, fields = [], [], [], []
+  for name in _methods(cfg):
+    method = get_method(name)
+    if method.guide == "value" and "value" not in guides:
+      from ppguide_jax.pipeline.branches import load_value_guide
+      guides["value"] = load_value_guide(cfg, policy, branches_dir)
+    r = checkpoint.load_arrays(os.path.join(evaluation_dir, f"{name}.npz"))
+    picks = video_lib.pick_episodes(r["test"][0], int(v.per_outcome))
+    if not picks:
+      continue
+    idx = np.asarray(list(picks.values()), np.int32)
+    zi, _, w_sr, w_fr, shift = (float(x) for x in method_cells(cfg, method)[int(r.get("best", 0))])
+    ek = _evaluator_key(cfg, method)
+    if ek not in episodes_fns:
+      episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
+          cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3]))
+      run = lambda p, kd, m, a: episode(p, jax.random.wrap_key_data(kd), m, a + (p.net,))
+      episodes_fns[ek] = jax.jit(jax.vmap(run, in_axes=(None, 0, None, None)))
+    mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
+    args = (guides[method.guide], jnp.int32(zi), jnp.float32(w_sr), jnp.float32(w_fr), jnp.float32(shift),
+            jnp.asarray(method.repulsion == "log_not_p"))
+    res = episodes_fns[ek](params, jnp.asarray(test_keys[idx]), mask, args)
+    actions = executed_actions(policy, params, res.bags.act_chunks, horizon)
+    reset_keys = jax.vmap(lambda kd: jax.random.split(jax.random.wrap_key_data(kd))[0])(jnp.asarray(test_keys[idx]))
+    replay = replay_episodes(env, reset_keys, actions)
+    if replay.qpos is None:
+      return _write(out, epoch, "videos skipped: the task's env has no MuJoCo positions to render", [])
+    success, steps = np.asarray(res.success), np.asarray(res.success_step)
+    for j, i in enumerate(idx):
+      rows.append({"method": name, "episode": int(i), "eval_success": bool(r["test"][0, i]),
+                   "rerun_success": bool(success[j]), "steps": int(min(steps[j], horizon))})
+    qpos.append(np.asarray(replay.qpos))
+    lengths.extend(int(min(s, horizon)) for s in steps)
+    fields.append({k: np.asarray(a) for k, a in (replay.model_fields or {}).items()})
+  if not rows:
+    return _write(out, epoch, None, [])
+  names = {}
+  for n, row in enumerate(rows):
+    label = "success" if row["rerun_success"] else "failure"
+    names[f"{row['method']}_{label}_ep{row['episode']}"] = n
+  merged = {k: np.concatenate([f[k] for f in fields]) for k in fields[0]} if fields and fields[0] else None
+  log(f"[videos] rendering {len(rows)} episodes ({', '.join(_methods(cfg))}) at epoch {epoch}")
+  result = video_lib.render_videos_isolated(out, env.mj_model, np.concatenate(qpos), names, lengths=lengths,
+                                            model_fields=merged, fps=float(v.fps), stride=int(v.stride),
+                                            width=int(v.width), height=int(v.height))
+  for name, n in names.items():
+    path = result.paths.get(name)
+    rows[n]["file"] = os.path.basename(path) if path else None
+  return _write(out, epoch, result.skipped, rows)
+
+
+def _write(out: str, epoch: int, skipped, rows: list) -> dict:
+  checkpoint.save_text(os.path.join(out, VIDEOS_FILE), json.dumps({"epoch": epoch, "skipped": skipped, "videos": rows},
+                                                                 indent=1))
+  if skipped:
+    log(f"[videos] {skipped}")
+  return {"videos": sum(1 for r in rows if r.get("file")), "skipped": skipped or ""}
+
+
+def load_videos(videos_dir: str) -> dict:
+  with open(os.path.join(videos_dir, VIDEOS_FILE)) as f:
+    return json.load(f)
+
+
+def about(cfg, env) -> str:
+  return (f"renders {cfg.videos.per_outcome} successful and failed test episode(s) of "
+          f"{', '.join(_methods(cfg)) or 'no method'} (MuJoCo renderer, EGL or OSMesa)")
