@@ -212,7 +212,8 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.env.episode_length = _CPU_HORIZONS[task][preset]
     if preset == "smoke":
       c.eval.chunk = 16  # divides every item count below: one compiled shape, no padded work
-      c.demos.num_episodes = 100
+      c.demos.num_episodes = 50  # one batch of 50; 0.2 of them: the same 10 training demos as 0.1 of 100
+      c.demos.fraction = 0.2
       # Measured on 2 CPU cores: batch 64 x 11 steps/epoch reaches 19-25% success by epoch 100-200
       # with this tiny network (batch 256 x 3 steps/epoch for 150 epochs stayed at 0%).
       c.train.batch_size = 64
