@@ -200,6 +200,9 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
     c.eval.epochs = (1300, 1400, 1500, 1600)
   elif preset in ("smoke", "ci"):
     c.demos.batch_size = 50
+    # No lane refill on the CPU presets: each compiled call holds all its items at once (nothing to
+    # refill), and the refill loop's compile cost 40 s more than the fixed batch's on 2 cores.
+    c.eval.lanes = 0
     c.policy.down_dims = (32, 64, 128) if preset == "smoke" else (16, 32)
     c.policy.diffusion_step_embed_dim = 32 if preset == "smoke" else 16
     c.policy.num_train_steps = 20 if preset == "smoke" else 10
@@ -212,8 +215,7 @@ def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
       c.env.episode_length = _CPU_HORIZONS[task][preset]
     if preset == "smoke":
       c.eval.chunk = 16  # divides every item count below: one compiled shape, no padded work
-      c.demos.num_episodes = 50  # one batch of 50; 0.2 of them: the same 10 training demos as 0.1 of 100
-      c.demos.fraction = 0.2
+      c.demos.num_episodes = 100
       # Measured on 2 CPU cores: batch 64 x 11 steps/epoch reaches 19-25% success by epoch 100-200
       # with this tiny network (batch 256 x 3 steps/epoch for 150 epochs stayed at 0%).
       c.train.batch_size = 64
@@ -355,8 +357,9 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
   path = str(c.demos.get("hdf5_path", "") or "")
   if path and not os.path.isfile(path):
     fail("demos.hdf5_path", f"no such file: {path}")
-  if (tuple(c.demos.get("hdf5_obs_keys", ())) or c.demos.get("hdf5_filter_key", "")) and not path:
-    fail("demos.hdf5_obs_keys", "set only with demos.hdf5_path (the file to read them from)")
+  for name in ("hdf5_obs_keys", "hdf5_filter_key"):
+    if c.demos.get(name) and not path:
+      fail(f"demos.{name}", "set only with demos.hdf5_path (the file to read from)")
   if int(c.demos.batch_size) < 0:
     fail("demos.batch_size", f"must be >= 0 (0 = all episodes at once), got {c.demos.batch_size}")
   if not 0.0 <= c.mil.val_fraction < 1.0:

@@ -116,6 +116,7 @@ def plan(table_cfg, workdir: str) -> list[TaskRun]:
   """
   from ppguide_jax.envs import list_envs
   known = set(list_envs())
+  workdir = os.path.abspath(workdir)  # the sweeps run with the repository as their folder
   runs = []
   for table, tasks, preset in (("I", tuple(table_cfg.tasks), table_cfg.preset),
                                ("II", tuple(table_cfg.hetero_tasks), table_cfg.hetero_preset)):
@@ -129,7 +130,7 @@ def plan(table_cfg, workdir: str) -> list[TaskRun]:
       try:
         cfg = load_task_config(path, preset, overrides)
         config_lib.validate_config(cfg)
-      except ValueError as e:
+      except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise ValueError(f"table config: task {task!r} (preset {preset!r}): {e}") from None
       runs.append(TaskRun(table=table, task=task, preset=preset, config_path=path,
                           workdir=os.path.join(workdir, f"{task}_{preset}"), overrides=overrides))
@@ -165,14 +166,19 @@ def subprocess_runner(run: TaskRun, log: Callable[[str], None]) -> tuple[int, st
   with open(run.workdir.rstrip("/") + ".log", "a") as logf:
     proc = subprocess.Popen(sweep_command(run), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    for line in proc.stdout:
-      logf.write(line)
-      stripped = line.strip()
-      if stripped and not stripped.startswith("Failed to import"):
-        last = stripped
-      if stripped.startswith(("stage ", "error")) or "] done in " in stripped:
-        log(f"  [{run.name}] {stripped}")
-    proc.wait()
+    try:
+      for line in proc.stdout:
+        logf.write(line)
+        stripped = line.strip()
+        if stripped and not stripped.startswith("Failed to import"):
+          last = stripped
+        if stripped.startswith(("stage ", "error")) or "] done in " in stripped:
+          log(f"  [{run.name}] {stripped}")
+      proc.wait()
+    finally:
+      if proc.poll() is None:  # the table itself was interrupted: stop the sweep (it resumes later)
+        proc.terminate()
+        proc.wait()
   return proc.returncode, last
 
 
@@ -201,11 +207,18 @@ def run_tasks(runs: Sequence[TaskRun], runner=subprocess_runner, log: Callable[[
   return statuses
 
 
-def _evaluation_dir(workdir: str) -> Optional[str]:
-  for name in ("evaluation", "evaluation.partial"):
-    d = os.path.join(workdir, name)
-    if os.path.isdir(d):
-      return d
+def _evaluation_dir(workdir: str, cfg) -> Optional[str]:
+  """The task's evaluation folder for its current config: the finished one, else the partial
+  one (an interrupted evaluation: the methods it finished), each only when its fingerprint is the
+  config's; None when neither is current (results of another config are never shown)."""
+  from ppguide_jax.pipeline.workdir import Workdir, fingerprints
+  if not os.path.isdir(workdir):
+    return None
+  wd = Workdir(workdir, fingerprints(cfg))
+  if wd.record("evaluation") is not None:
+    return wd.done_dir("evaluation")
+  if wd.partial_is_current("evaluation"):
+    return wd.partial_dir("evaluation")
   return None
 
 
@@ -216,7 +229,7 @@ def task_rows(run: TaskRun) -> tuple[list[dict], list[str]]:
   cfg = load_task_config(run.config_path, run.preset, run.overrides)
   epochs = [int(e) for e in cfg.eval.epochs]
   wanted = [m for m in cfg.eval.methods]
-  eval_dir = _evaluation_dir(run.workdir)
+  eval_dir = _evaluation_dir(run.workdir, cfg)
   results = report._load_methods(cfg, eval_dir) if eval_dir else {}
   results = {m: r for m, r in results.items() if "test" in r and r["test"].shape[0] == len(epochs)}
   rows = [r for r in report.table_rows(cfg, results) if r["epoch"] != "all" or len(epochs) == 1] if results else []

@@ -332,7 +332,11 @@ def render_videos_isolated(directory: str | os.PathLike, mj_model: mujoco.MjMode
         detail = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
         reasons.append(_reason(backend, detail))
         continue
-      out = json.loads(lines[-1])
+      try:
+        out = json.loads(lines[-1])
+      except ValueError:
+        reasons.append(_reason(backend, f"unreadable answer from the renderer: {lines[-1][:200]}"))
+        continue
       if out["skipped"] is None:
         return VideoResult(paths=out["paths"], skipped=None)
       reasons.append(out["skipped"])

@@ -55,9 +55,10 @@ def fake_sweep(run, log, fail=("stack_d1",), calls=None):
     checkpoint.save_arrays(os.path.join(ev, f"{m}.npz"), {"test": test, "z": np.float32(2.0), "w_sr": np.float32(0.03),
                                                           "w_fr": np.float32(0.3), "shift": np.float32(np.nan),
                                                           "wall_s": np.float32(1.0), "episodes": np.int64(test.size)})
-  os.makedirs(os.path.join(run.workdir, "report"), exist_ok=True)
-  with open(os.path.join(run.workdir, "report", STAGE_FILE), "w") as f:
-    json.dump({"fingerprint": fingerprints(cfg)["report"]}, f)
+  for stage in ("evaluation", "report"):
+    os.makedirs(os.path.join(run.workdir, stage), exist_ok=True)
+    with open(os.path.join(run.workdir, stage, STAGE_FILE), "w") as f:
+      json.dump({"fingerprint": fingerprints(cfg)[stage]}, f)
   return 0, "done"
 
 
@@ -118,3 +119,23 @@ def test_table_command_on_the_ci_preset(tmp_path):
   assert "| square | 4 | DP |" in md and "| square | 6 | PPGuide |" in md and "stack_d1 4 DP" in md
   proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800)
   assert "square:ci: finished, skipped" in proc.stdout
+
+
+def test_a_changed_config_is_not_finished_and_its_old_results_are_not_shown(tmp_path, monkeypatch):
+  cfg = table_config()
+  cfg.tasks = ("square",)
+  runs = table.plan(cfg, str(tmp_path))
+  table.run_tasks(runs, runner=lambda r, log: fake_sweep(r, log), log=lambda _: None)
+  assert table.is_finished(runs[0]) and table.task_rows(runs[0])[0]
+  cfg.overrides = {"square": ("--config.eval.test_episodes=8",)}
+  changed = table.plan(cfg, str(tmp_path))
+  assert changed[0].workdir == runs[0].workdir and not table.is_finished(changed[0])
+  calls = []
+  statuses = table.run_tasks(changed, runner=lambda r, log: fake_sweep(r, log, fail=("square",), calls=calls),
+                             log=lambda _: None)
+  assert calls == ["square"] and statuses[0].state == "failed"
+  rows, missing = table.task_rows(changed[0])
+  assert rows == [] and len(missing) == 2 * 5  # the old config's evaluation is not this config's
+  # A relative --workdir is made absolute (the sweeps run in the repository folder).
+  monkeypatch.chdir(tmp_path)
+  assert table.plan(cfg, "rel")[0].workdir == str(tmp_path / "rel" / "square_ci")

@@ -69,7 +69,7 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
     if ek not in episodes_fns:
       episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
           cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3]))
-      run = lambda p, kd, m, a: episode(p, jax.random.wrap_key_data(kd), m, a + (p.net,))
+      run = lambda p, kd, m, a, episode=episode: episode(p, jax.random.wrap_key_data(kd), m, a + (p.net,))
       episodes_fns[ek] = jax.jit(jax.vmap(run, in_axes=(None, 0, None, None)))
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
     args = (guides[method.guide], jnp.int32(zi), jnp.float32(w_sr), jnp.float32(w_fr), jnp.float32(shift),
