@@ -184,9 +184,14 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
     over_lanes = jax.vmap(lane_call, in_axes=(None, None, lane_axes, 0, 0, 0))
     lane_ids = jnp.arange(k, dtype=jnp.int32)
 
+    # Every episode's start (env.reset and its observation history), computed once for all E
+    # episodes: a lane that takes an episode gathers its row, so no loop step runs env.reset.
+    carry_all, key_all = fresh(keys)
+
     def load(lanes: _Lanes, take: jax.Array, reset: jax.Array, episode: jax.Array) -> _Lanes:
       """Lanes where ``reset``: a fresh start of ``episode`` (idle where not ``take``)."""
-      carry, key_policy = fresh(keys[jnp.clip(episode, 0, e - 1)])
+      row = jnp.clip(episode, 0, e - 1)
+      carry, key_policy = jax.tree.map(lambda x: x[row], (carry_all, key_all))
       pick = lambda new, old: jax.tree.map(
           lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b), new, old)
       return _Lanes(episode=jnp.where(reset, jnp.where(take, episode, e), lanes.episode),
@@ -194,7 +199,7 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
                     carry=pick(carry, lanes.carry))
 
     # Initial lanes: episodes 0..K-1 (K <= E), idle where beyond num_valid.
-    carry0, key0 = fresh(keys[:k])
+    carry0, key0 = jax.tree.map(lambda x: x[:k], (carry_all, key_all))
     lanes0 = _Lanes(episode=jnp.where(lane_ids < e_valid, lane_ids, e), call=jnp.zeros((k,), jnp.int32),
                     key_policy=key0, carry=carry0)
     bags0 = None
