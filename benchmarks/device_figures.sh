@@ -29,7 +29,7 @@ save() {  # after every benchmark, so a call cut by its limit still brings back 
   cp "$d/figures.md" "$OUT/"
   tar czf "$OUT/figures.tgz" -C workdir figures
 }
-# Measured in session 3 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
+# Measured on 2026-12-14 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
 # digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
 # deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
@@ -41,10 +41,10 @@ if [[ $parts == *" repro "* ]]; then
   save
 fi
 [[ $parts == *" policy256 "* ]] && bench rollout_policy_256 180 rollout --parts=policy --policy_batches=256 --repeats=2 --max_group_s=40
-# DP and PPGuide side by side at 4096 episodes of 100 steps (13 policy calls; session 3 measured
-# PPGuide alone: first call 60 s, 21 s per batch).
+# DP and PPGuide side by side at 4096 episodes of 100 steps (13 policy calls; PPGuide alone was
+# measured on 2026-12-14: first call 60 s, 21 s per batch).
 [[ $parts == *" policy4096 "* ]] && bench rollout_policy_4096 270 rollout --parts=policy --policy_batches=4096 \
   --horizon=100 --policy_variants=dp,ppguide --repeats=2 --max_group_s=100
-# Session 5's 100 s limit printed nothing (start-up, 4 compiles, 2 warm-ups each): 220 s.
+# A 100 s limit printed nothing (start-up, 4 compiles, 2 warm-ups each): 220 s.
 [[ $parts == *" conv "* ]] && bench sampler_conv 220 sampler --parts=conv --repeats=3
 ls -la "$OUT"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sourced by the device scripts: puts the project's Python dependencies (those the device image
 # lacks) on PYTHONPATH from what `carry` brought in .whl/. Either a pruned, pre-installed site
-# packed by benchmarks/pack_device_site.sh (.whl/site312.tar.xz: fits the 64 MiB carry limit) or
+# packed by benchmarks/pack_device_site.sh (.whl/site312.tar.xz: small enough to upload with the project) or
 # plain wheels (.whl/*.whl). Installed once into workdir_site/, kept while the machine stays warm.
 if [ ! -d workdir_site/flax ]; then
   mkdir -p workdir_site

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run here (not on the device): packs the project's dependencies for the device's Python 3.12
-# into .whl/site312.tar.xz (about 42 MB). The plain wheels come to about 77 MiB, over the
-# device tool's 64 MiB carry limit, so they are installed here into a target folder for
+# into .whl/site312.tar.xz (about 42 MB). The plain wheels come to about 77 MiB, more than the
+# 64 MiB of files the GPU machines accept with the project, so they are installed here into a target folder for
 # CPython 3.12 / manylinux x86_64, stripped of what the project never imports (MuJoCo's studio
 # and filament renderer, MJX's test models, matplotlib's sample data and tests), and packed.
 # The device image already has jax, jaxlib, numpy, scipy, ml_dtypes, opt_einsum, typing_extensions
