@@ -57,8 +57,12 @@ def work(tmp_path_factory):
   root = tmp_path_factory.mktemp("errors")
   work, cache = root / "w", root / "cache"
   env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
+  # The child gets SIGINT's default disposition: a test run started in the background of a
+  # non-interactive shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
+  # handler, so the Ctrl-C below would do nothing (seen in a CI run launched with `... &`).
   proc = subprocess.Popen(sweep_cmd(work, "--until=policy"), cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True)
+                          stderr=subprocess.STDOUT, text=True,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
   out, deadline = [], time.time() + 900
   for line in proc.stdout:  # Ctrl-C once the policy's training has begun
     out.append(line)
@@ -67,6 +71,10 @@ def work(tmp_path_factory):
     assert time.time() < deadline, "".join(out)[-3000:]
   time.sleep(3)
   proc.send_signal(signal.SIGINT)
+  try:  # a second Ctrl-C, as a person would press it, if the first was not acted on in 10 s
+    proc.wait(timeout=10)
+  except subprocess.TimeoutExpired:
+    proc.send_signal(signal.SIGINT)
   rest, _ = proc.communicate(timeout=600)
   interrupted = "".join(out) + rest
   resumed = sweep(work, cache, "--until=policy")
