@@ -57,12 +57,13 @@ def work(tmp_path_factory):
   root = tmp_path_factory.mktemp("errors")
   work, cache = root / "w", root / "cache"
   env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
-  # The child gets SIGINT's default disposition: a test run started in the background of a
-  # non-interactive shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt
-  # handler, so the Ctrl-C below would do nothing (seen in a CI run launched with `... &`).
-  proc = subprocess.Popen(sweep_cmd(work, "--until=policy"), cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True,
-                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+  # The sweep installs Python's Ctrl-C handler itself: a process that inherits SIGINT ignored (a
+  # test run started in the background of a non-interactive shell) gets none from Python, and the
+  # Ctrl-C below would do nothing (a CI run launched with `... &` ran on to the end).
+  shim = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+          "sys.argv = ['experiments.sweep'] + sys.argv[1:]; runpy.run_module('experiments.sweep', run_name='__main__')")
+  cmd = [sys.executable, "-c", shim] + sweep_cmd(work, "--until=policy")[3:]
+  proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   out, deadline = [], time.time() + 900
   for line in proc.stdout:  # Ctrl-C once the policy's training has begun
     out.append(line)
