@@ -88,6 +88,16 @@ def random_guides(cfg, policy, n_z):
   return jax.vmap(init)(jax.random.split(jax.random.key(99), n_z))
 
 
+def guided_items(n, seed):
+  """n evaluator items: raw episode keys (n, 2) and random z index, w_sr, w_fr (n,)."""
+  rng = np.random.default_rng(seed)
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
+  z_idx = rng.integers(0, 2, n).astype(np.int32)
+  w_sr = rng.uniform(0, 0.5, n).astype(np.float32)
+  w_fr = rng.uniform(0, 0.5, n).astype(np.float32)
+  return keys, z_idx, w_sr, w_fr
+
+
 def in_chunks(fn, arrays, n, k):
   """fn over items in chunks of k (the last padded with copies of the first item, as
   pipeline.run_items pads), results concatenated along the item axis ``axis`` = 1."""
@@ -112,11 +122,7 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   cfg = config_lib.base_config("square", "ci")
   n, k = 10, 4
   guides = random_guides(cfg, policy, 2)
-  rng = np.random.default_rng(0)
-  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
-  z_idx = rng.integers(0, 2, n).astype(np.int32)
-  w_sr = rng.uniform(0, 0.5, n).astype(np.float32)
-  w_fr = rng.uniform(0, 0.5, n).astype(np.float32)
+  keys, z_idx, w_sr, w_fr = guided_items(n, seed=0)
   mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
   fixed = pipeline.make_evaluator(cfg, env, policy, 1)
   ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
@@ -265,10 +271,7 @@ def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
   cfg = config_lib.base_config("square", "ci")
   n, k = 10, 4
   guides = random_guides(cfg, policy, 2)
-  rng = np.random.default_rng(1)
-  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(5), n)))
-  z_idx = rng.integers(0, 2, n).astype(np.int32)
-  w_sr, w_fr = (rng.uniform(0, 0.5, n).astype(np.float32) for _ in range(2))
+  keys, z_idx, w_sr, w_fr = guided_items(n, seed=1)
   extra = (np.where(np.arange(n) % 2, 0.1, 0.0).astype(np.float32), np.arange(n) % 3 == 0)
   mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
   kw = dict(family=family, num_candidates=2 if family == "rerank" else 1)
