@@ -51,3 +51,39 @@ def test_run_items_fixed_batch_pads_to_one_shape():
                              extra=(np.arange(n) % 3 == 1,), batch=4)
     np.testing.assert_array_equal(out, np.stack([np.arange(n) % 2 == 0, np.arange(n) % 3 == 1]))
   assert set(seen) == {4}
+
+
+def _counting_fn(calls):
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, mask):
+    calls.append(np.asarray(keys)[:, 0].copy())
+    v = np.asarray(keys)[:, 0].astype(np.int64) + 1000 * np.asarray(z_idx)
+    return np.stack([v % 3 == 0, v % 5 == 0])
+  return fn
+
+
+def test_run_items_cache_resumes_at_the_last_finished_chunk(tmp_path):
+  n, chunk = 10, 4  # 3 chunks of 4 (the last padded)
+  keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
+  z = (np.arange(n) % 2).astype(np.int32)
+  w = np.zeros(n, np.float32)
+  mask = np.array([True, False, True])
+  cache = str(tmp_path / "DP.test")
+  calls = []
+  want = pipeline.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
+  assert len(calls) == 3 and len(list(tmp_path.glob("DP.test.*.npz"))) == 3
+  # An interrupted run: chunk 1's file lost, chunk 2's written for other items (another mask).
+  (tmp_path / "DP.test.001.npz").unlink()
+  pipeline.run_items(_counting_fn([]), None, None, ~mask, keys, z, w, w, chunk, "t", batch=chunk,
+                     cache=str(tmp_path / "other"))
+  (tmp_path / "other.002.npz").replace(tmp_path / "DP.test.002.npz")
+  calls = []
+  got = pipeline.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
+  np.testing.assert_array_equal(got, want)
+  assert [c[0] for c in calls] == [4, 8]  # chunk 0 came from its file; 1 (missing) and 2 (stale) re-ran
+  calls = []
+  np.testing.assert_array_equal(
+      pipeline.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache), want)
+  assert calls == []
+  assert pipeline.evaluation.chunk_wall_s(cache) >= 0.0
+  pipeline.evaluation.clear_chunks(cache)
+  assert not list(tmp_path.glob("DP.test.*.npz"))

@@ -11,6 +11,8 @@ DP-SS run on the validation seeds too (``eval.baselines_on_val``), one "cell" ea
 """
 from __future__ import annotations
 
+import glob
+import hashlib
 import os
 import time
 from typing import Callable
@@ -174,7 +176,7 @@ def _mesh_sharding():
 
 
 def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: int, desc: str,
-              extra: tuple = (), batch: int | None = None) -> np.ndarray:
+              extra: tuple = (), batch: int | None = None, cache: str | None = None) -> np.ndarray:
   """Runs items in equal chunks of at most ``chunk`` (one compile), sharded over local devices.
 
   keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr and each array of ``extra`` (further
@@ -185,6 +187,10 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   With ``batch`` every chunk has exactly that size instead (one compiled shape shared by calls
   with different n, e.g. a method's validation and test items). The last chunk is padded with
   copies of the first item, whose results are dropped.
+  With ``cache`` (a path prefix) each finished chunk is written to ``<cache>.<i>.npz`` (atomically,
+  with a digest of its items' arguments) and a rerun takes a chunk from there when the digest
+  matches, so an interrupted method resumes at its last finished chunk; ``clear_chunks`` removes
+  the files once the method's result is written.
   """
   sharding, ndev = _mesh_sharding()
   n = keys.shape[0]
@@ -202,11 +208,22 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   num_ckpt = int(leaves[0].shape[0]) if leaves and getattr(leaves[0], "ndim", 0) else None
   bar = tqdm(total=n * num_ckpt if num_ckpt else None, desc=desc, unit="episode", leave=False)
   outs = []
-  for s in range(0, n_pad, chunk):
-    args = [jax.device_put(x[s:s + chunk], sharding) for x in arrays]
-    # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
-    kw = {"num_valid": min(chunk, n - s)} if getattr(fn, "num_lanes", 0) else {}
-    outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
+  for i, s in enumerate(range(0, n_pad, chunk)):
+    host = [x[s:s + chunk] for x in arrays]
+    path = f"{cache}.{i:03d}.npz" if cache else None
+    digest = _chunk_digest(host, mask, min(chunk, n - s)) if cache else ""
+    cached = _load_chunk(path, digest) if cache else None
+    if cached is not None:
+      outs.append(cached)
+    else:
+      start = time.time()
+      args = [jax.device_put(x, sharding) for x in host]
+      # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
+      kw = {"num_valid": min(chunk, n - s)} if getattr(fn, "num_lanes", 0) else {}
+      outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
+      if cache:
+        checkpoint.save_arrays(path, {"success": outs[-1], "digest": np.asarray(digest),
+                                      "wall_s": np.float32(time.time() - start)})
     if bar.total is None:
       bar.total = n * outs[-1].shape[0]
     bar.update(max(0, min(chunk, n - s)) * outs[-1].shape[0])
@@ -214,8 +231,51 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
   return np.concatenate(outs, axis=1)[:, :n]
 
 
+def _chunk_digest(host: list, mask, num_valid: int) -> str:
+  """sha256 of a chunk's per-item arguments, the guided-step mask and the count of real items."""
+  h = hashlib.sha256()
+  for x in host + ([] if mask is None else [np.asarray(mask)]):
+    x = np.ascontiguousarray(x)
+    h.update(f"{x.dtype}{x.shape}".encode())
+    h.update(x.tobytes())
+  h.update(str(num_valid).encode())
+  return h.hexdigest()
+
+
+def _load_chunk(path: str, digest: str) -> np.ndarray | None:
+  """A cached chunk's (C, chunk) success if the file exists, reads and has this digest, else None."""
+  if not os.path.exists(path):
+    return None
+  try:
+    r = checkpoint.load_arrays(path)
+  except checkpoint.CheckpointError as e:
+    log(f"[evaluation] ignoring unreadable chunk file: {e}")
+    return None
+  if str(r.get("digest", "")) != digest:
+    log(f"[evaluation] ignoring {os.path.basename(path)}: written for other items")
+    return None
+  return r["success"]
+
+
+def chunk_wall_s(cache: str) -> float:
+  """Seconds the cached chunks of ``cache`` took when they ran (0 if none)."""
+  total = 0.0
+  for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
+    try:
+      total += float(checkpoint.load_arrays(path).get("wall_s", 0.0))
+    except checkpoint.CheckpointError:
+      pass
+  return total
+
+
+def clear_chunks(cache: str) -> None:
+  for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
+    os.remove(path)
+
+
 def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, chunk: int,
-             desc: str, shift: float = 0.0, rep_alt: bool = False, batch: int | None = None) -> np.ndarray:
+             desc: str, shift: float = 0.0, rep_alt: bool = False, batch: int | None = None,
+             cache: str | None = None) -> np.ndarray:
   """One grid cell (z index, w_sr, w_fr[, shift, repulsion]) on every episode key, as the test split runs it.
 
   keys: (n, 2) uint32 raw episode keys. Returns (C, n) bool success.
@@ -224,7 +284,7 @@ def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: 
   full = lambda v, dt: np.full((n,), v, dt)
   return run_items(fn, params, guide_params, mask, keys, full(z_i, np.int32), full(w_sr, np.float32),
                    full(w_fr, np.float32), chunk, desc, extra=(full(shift, np.float32), full(rep_alt, bool)),
-                   batch=batch)
+                   batch=batch, cache=cache)
 
 
 def episode_keys(cfg, split: int, n: int) -> np.ndarray:
@@ -304,6 +364,11 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
     cells = method_cells(cfg, method)
     log(f"[evaluation] method {cfg.eval.methods.index(name) + 1}/{len(cfg.eval.methods)} {name}: "
         f"{_method_episodes(cfg, method)} episodes")
+    # Each finished chunk of items is kept until the method's file is written, so a method cut
+    # mid-way (a time limit, Ctrl-C) resumes at its last finished chunk; its wall time counts the
+    # earlier runs' chunks.
+    caches = [os.path.join(out, f"{name}.{phase}") for phase in ("val", "test")]
+    earlier_s = sum(chunk_wall_s(c) for c in caches)
     start = time.time()
     result = {}
     if method.guided or baselines_on_val:
@@ -313,21 +378,23 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
       val = run_items(fn, params, guide_params, mask, keys, col(0, np.int32), col(2, np.float32), col(3, np.float32),
                       cfg.eval.chunk, f"{name} val",
                       extra=(col(4, np.float32), np.full((g * n_val,), rep_alt, bool)),
-                      batch=batch).reshape(len(epochs), g, n_val)
+                      batch=batch, cache=caches[0]).reshape(len(epochs), g, n_val)
       best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
       result.update(val=val, cell_values=cells[:, 1:], best=np.int32(best))
     else:
       best = 0
     zi, z, w_sr, w_fr, shift = (float(v) for v in cells[best])
     test = run_cell(fn, params, guide_params, mask, test_keys, int(zi), w_sr, w_fr, cfg.eval.chunk, f"{name} test",
-                    shift=shift, rep_alt=rep_alt, batch=batch)
+                    shift=shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
     n_items = test.size + (result["val"].size if "val" in result else 0)
-    wall = time.time() - start
+    wall = earlier_s + time.time() - start
     guided, weighted = method.guided, method.guided and method.family != "rerank"
     result.update(test=test, z=np.float32(z if guided else np.nan), w_sr=np.float32(w_sr if weighted else np.nan),
                   w_fr=np.float32(w_fr if weighted else np.nan), shift=np.float32(shift if weighted and shift > 0 else np.nan),
                   wall_s=np.float32(wall), episodes=np.int64(n_items))
     checkpoint.save_arrays(path, result)
+    for c in caches:
+      clear_chunks(c)
     log(f"[evaluation] {name}: test success {test.mean():.3f} over {test.size} episodes "
         f"({n_items / wall:.1f} episodes/s incl. compile)")
   for name in cfg.eval.methods:
