@@ -16,6 +16,10 @@ timeout "$limit" python3 -m experiments.sweep --config=configs/square.py --workd
   >>"$wd/sweep.log" 2>&1
 echo "sweep rc=$? after $(( $(date +%s) - start )) s"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60
+# A sweep cut by the limit: a report from the finished stages and methods (the real one comes when
+# a later call finishes the evaluation).
+[ -f "$wd/report/report.md" ] || python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+  --partial_report 2>&1 | tail -n 3
 mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
 python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
@@ -26,6 +30,7 @@ python3 -m benchmarks.sweep --workdir="$wd" --out="$OUT/sweep_figure.json" 2>&1 
 pack=$(mktemp -d)/sweep
 mkdir -p "$pack"
 [ -d "$wd/report" ] && cp -r "$wd/report" "$pack/"
+[ -d "$wd/report" ] || { [ -d "$wd/report_partial" ] && cp -r "$wd/report_partial" "$pack/"; }
 for d in "$wd"/*/ "$wd"/*.partial/; do
   [ -d "$d" ] || continue
   n=$(basename "$d")

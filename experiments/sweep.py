@@ -16,6 +16,9 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for the stages' outputs (resumable).")
 _UNTIL = flags.DEFINE_enum("until", None, list(pipeline.STAGES),
                            "Stop after this stage (e.g. classifiers, for experiments.probe_guidance).")
+_PARTIAL = flags.DEFINE_bool("partial_report", False,
+                             "Run nothing: write <workdir>/report_partial/ from the finished stages and the "
+                             "methods the evaluation has finished so far (a sweep cut short).")
 flags.DEFINE_bool("traceback", False, "On an error, print the traceback too (as --verbosity=1 does).")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -27,6 +30,9 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   if _CONFIG.value.deterministic:
     runtime.request_deterministic_gpu()  # before the first JAX computation
+  if _PARTIAL.value:
+    pipeline.partial_report(_CONFIG.value, _WORKDIR.value)
+    return
   pipeline.run(_CONFIG.value, _WORKDIR.value, until=_UNTIL.value)
 
 

@@ -64,6 +64,34 @@ def test_rerun_skips_everything(uninterrupted):
   assert "done in" not in out and out.count("cached") >= 9
 
 
+def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
+  import shutil
+  root, _ = uninterrupted
+  work = root / "partial"
+  shutil.copytree(root / "a", work, ignore=shutil.ignore_patterns(".jax_cache"))
+  # The evaluation as a time limit leaves it: its partial folder, PPGuide-SS not finished.
+  fp = json.loads((work / "evaluation" / "stage.json").read_text())["fingerprint"]
+  shutil.rmtree(work / "report")
+  (work / "evaluation").rename(work / "evaluation.partial")
+  (work / "evaluation.partial" / "stage.json").unlink()
+  (work / "evaluation.partial" / "PPGuide-SS.npz").unlink()
+  (work / "evaluation.partial" / "fingerprint").write_text(fp)
+  out = sweep(work, root / "cache", "--partial_report")
+  assert "done in" not in out  # nothing ran
+  text = (work / "report_partial" / "report.md").read_text()
+  assert "Not evaluated yet" in text and "PPGuide-SS" in text.split("Not evaluated yet")[1].splitlines()[0]
+  assert "| DP |" in text and "| PPGuide |" in text and "| PPGuide-SS |" not in text
+  assert not (work / "report").exists() and not (work / "evaluation").exists()
+  # Nothing evaluated: a named error, no folder.
+  for f in (work / "evaluation.partial").glob("*.npz"):
+    f.unlink()
+  shutil.rmtree(work / "report_partial")
+  proc = sweep(work, root / "cache", "--partial_report", wait=False)
+  msg, _ = proc.communicate(timeout=300)
+  assert proc.returncode != 0 and "no evaluated method" in msg, msg[-2000:]
+  assert not (work / "report_partial").exists()
+
+
 def test_kill_and_resume_gives_identical_numbers(uninterrupted):
   root, _ = uninterrupted
   work = root / "b"

@@ -12,7 +12,7 @@ it reads and the fingerprints of the stages before it), its wall time and a summ
 every stage whose fingerprint matches; a changed config field re-runs the stages that read it and
 those after them. A process killed at any moment loses at most the stage in progress, and less for
 the long ones: training resumes from its last orbax save and evaluation from its last finished
-method.
+chunk of a method's items. ``partial_report`` writes a report from what is finished so far.
 """
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.pipeline.adapters import guide_config, log, make_task_env, mil_config, policy_config, train_config
@@ -28,12 +28,13 @@ from ppguide_jax.pipeline.report import stage_report
 from ppguide_jax.pipeline.rollouts import load_bags, stage_rollouts
 from ppguide_jax.pipeline.workdir import (LEGACY_NEUTRAL, STAGE_TABLE, STAGES, Context, Stage, Workdir, fingerprints,
                                           open_workdir, save_config)
+from ppguide_jax.pipeline.run import partial_report  # noqa: E402
 from ppguide_jax.pipeline.run import run  # after the submodules: `pipeline.run` is the function
 
 __all__ = [
     "Context", "DiffusionPolicy", "LEGACY_NEUTRAL", "PipelineError", "STAGES", "STAGE_TABLE", "Stage", "Workdir", "episode_keys",
     "fingerprints", "guard", "guide_config", "guide_params_like", "load_bags", "load_policy_series", "log",
-    "make_evaluator", "make_guidance_builder", "make_task_env", "mil_config", "mil_split", "open_workdir", "policy_config", "run",
+    "make_evaluator", "make_guidance_builder", "make_task_env", "mil_config", "mil_split", "open_workdir", "partial_report", "policy_config", "run",
     "run_cell", "run_items", "save_config", "stage_classifiers", "stage_demos", "stage_evaluation", "stage_mil",
     "stage_policy", "stage_relabel", "stage_report", "stage_rollouts", "train_config",
 ]

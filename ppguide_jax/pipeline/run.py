@@ -72,6 +72,45 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) 
   return {"timings": timings, "dirs": d}
 
 
+def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
+  """Writes ``<workdir>/report_partial/`` from what is finished, running nothing; returns its path.
+
+  For a sweep cut short (a GPU stint's time limit): the finished stages and the methods the
+  evaluation has finished so far (its partial folder, if begun with the current config). The
+  report lists the methods still missing. Raises PipelineError if the evaluation has not finished
+  a single method. The real report stage is untouched: rerunning the sweep resumes and writes it.
+  """
+  from ppguide_jax import report as report_lib
+  root = _check_workdir_path(workdir)
+  config_lib.validate_config(cfg)
+  wd = Workdir(root, fingerprints(cfg))
+  dirs: dict[str, str] = {}
+  timings: dict[str, float] = {}
+  for stage in _plan(cfg, None):
+    if stage.name in ("report", "videos"):
+      continue
+    rec = wd.record(stage.name)
+    if rec is not None:
+      dirs[stage.name], timings[stage.name] = wd.done_dir(stage.name), rec["wall_s"]
+    elif stage.name == "evaluation" and wd.partial_is_current("evaluation"):
+      dirs["evaluation"] = wd.partial_dir("evaluation")
+      timings["evaluation"] = sum(r["wall_s"] for r in wd.earlier_runs("evaluation"))
+  ev = dirs.get("evaluation")
+  if ev is None or not any(os.path.exists(os.path.join(ev, f"{m}.npz")) for m in cfg.eval.methods):
+    raise PipelineError(f"no evaluated method in {workdir} for this config yet: run the sweep (it resumes) until "
+                        f"the evaluation has finished at least one method")
+  out = os.path.join(root, "report_partial")
+  tmp = out + ".tmp"
+  import shutil
+  shutil.rmtree(tmp, ignore_errors=True)
+  os.makedirs(tmp)
+  report_lib.write_report(cfg, root, dirs, timings, tmp)
+  shutil.rmtree(out, ignore_errors=True)
+  os.replace(tmp, out)
+  log(f"partial report: {os.path.join(out, 'report.md')}")
+  return out
+
+
 def _build(section: str, make):
   try:
     return make()
