@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import io
 import math
 import os
@@ -86,26 +85,22 @@ def task_config_path(task: str) -> str:
 
 
 def load_task_config(path: str, preset: str, overrides: Sequence[str] = ()):
-  """``configs/<task>.py``'s get_config(preset), with ``--config.a.b=value`` overrides applied."""
-  spec = importlib.util.spec_from_file_location(f"_table_cfg_{abs(hash(path))}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  cfg = module.get_config(preset)
-  for item in overrides:
-    key, _, value = item.removeprefix("--config.").partition("=")
-    section, _, field = key.rpartition(".")
-    target = cfg
-    for part in filter(None, section.split(".")):
-      target = target[part]
-    if field not in target:
-      raise ValueError(f"override {item!r}: config has no field {key!r}")
-    import ast
-    try:
-      parsed = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      parsed = value
-    target[field] = parsed
-  return cfg
+  """``configs/<task>.py``'s get_config(preset) with ``--config.a.b=value`` overrides applied.
+
+  Parsed by ml_collections' config flags on a private flag registry, exactly as the sweep's own
+  command line parses them, so the table's fingerprint checks see the config the sweep runs.
+  Raises ValueError naming the override that does not parse or names no field.
+  """
+  from absl import flags
+  from ml_collections import config_flags
+  argv = ["table", f"--config={path}:{preset}", *overrides]
+  fv = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "task config", flag_values=fv, lock_config=True, sys_argv=argv)
+  try:
+    fv(argv)
+  except (flags.Error, AttributeError, KeyError) as e:
+    raise ValueError(f"overrides {list(overrides)}: {e}") from None
+  return fv.config
 
 
 def plan(table_cfg, workdir: str) -> list[TaskRun]:

@@ -139,3 +139,13 @@ def test_a_changed_config_is_not_finished_and_its_old_results_are_not_shown(tmp_
   # A relative --workdir is made absolute (the sweeps run in the repository folder).
   monkeypatch.chdir(tmp_path)
   assert table.plan(cfg, "rel")[0].workdir == str(tmp_path / "rel" / "square_ci")
+
+
+def test_task_overrides_parse_as_the_sweep_parses_them():
+  path = table.task_config_path("square")
+  cfg = table.load_task_config(path, "ci", ("--config.eval.methods=('DP','PPGuide')", "--config.eval.lanes=8",
+                                            "--config.videos.enabled=True"))
+  assert tuple(cfg.eval.methods) == ("DP", "PPGuide") and cfg.eval.lanes == 8 and cfg.videos.enabled is True
+  for bad, named in (("--config.eval.nope=1", "nope"), ("--config.eval.lanes=abc", "lanes")):
+    with pytest.raises(ValueError, match=named):
+      table.load_task_config(path, "ci", (bad,))

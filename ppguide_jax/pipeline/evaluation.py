@@ -316,7 +316,8 @@ def method_cells(cfg, method: Method) -> np.ndarray:
   return np.asarray([(zi, z, a, b, s) for zi, z in zs for a, b, s in pairs], np.float32)
 
 
-def _evaluator_key(cfg, method: Method) -> tuple:
+def evaluator_key(cfg, method: Method) -> tuple:
+  """(stochastic steps, family, guide, candidates): methods with the same key share one compiled evaluator."""
   n = int(cfg.eval.get("rerank_candidates", 1)) if method.family == "rerank" else 1
   family = "gradient" if method.family == "none" else method.family
   return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n)
@@ -353,7 +354,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
       log(f"[evaluation] {name}: cached")
       continue
     method = get_method(name)
-    ek = _evaluator_key(cfg, method)
+    ek = evaluator_key(cfg, method)
     if ek not in evaluators:
       evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3],
                                       num_lanes=lanes, num_groups=ndev if lanes else 1)

@@ -28,7 +28,7 @@ from ppguide_jax.data.replay import executed_actions, replay_episodes
 from ppguide_jax.methods import get_method
 from ppguide_jax.pipeline.adapters import log
 from ppguide_jax.pipeline.classifiers import guide_params_like
-from ppguide_jax.pipeline.evaluation import _evaluator_key, episode_keys, method_cells, method_policy_args
+from ppguide_jax.pipeline.evaluation import evaluator_key, episode_keys, method_cells, method_policy_args
 from ppguide_jax.pipeline.policy import load_policy_series
 from ppguide_jax.rollout import make_episode
 
@@ -65,7 +65,7 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
       continue
     idx = np.asarray(list(picks.values()), np.int32)
     zi, _, w_sr, w_fr, shift = (float(x) for x in method_cells(cfg, method)[int(r.get("best", 0))])
-    ek = _evaluator_key(cfg, method)
+    ek = evaluator_key(cfg, method)
     if ek not in episodes_fns:
       episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
           cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3]))
