@@ -206,8 +206,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for v in success:
       if v != "fixed":
         result["rows"][v]["same_outcome_as_fixed"] = int((success[v] == success["fixed"]).sum())
+  if args.workdir and "refill" in success and "refill_bf16" in success:
+    result["bf16_gate"] = bf16_gate(success["refill"], success["refill_bf16"])
   print()
   return common.finish(args.out, result, report(result, args))
+
+
+GATE_POINTS = 3.0  # issue 19: bf16 becomes the GPU default only if the paired interval lies within +-3 points
+
+
+def bf16_gate(f32: np.ndarray, bf16: np.ndarray) -> dict:
+  """The bf16 gate on trained checkpoints: paired difference bf16 - float32 over the same episodes.
+
+  f32, bf16: (C, n) bool success of the same test seeds on each checkpoint (flattened: C * n pairs).
+  """
+  from ppguide_jax import stats
+  d = stats.paired_difference(np.asarray(f32).ravel(), np.asarray(bf16).ravel())
+  inside = -GATE_POINTS / 100 <= d["ci_low"] and d["ci_high"] <= GATE_POINTS / 100
+  return {**{k: (float(v) if isinstance(v, (float, np.floating)) else int(v)) for k, v in d.items()},
+          "points": GATE_POINTS, "passed": bool(inside)}
 
 
 def report(result: dict, args: argparse.Namespace) -> str:
@@ -238,6 +255,12 @@ def report(result: dict, args: argparse.Namespace) -> str:
     r = common.ratio_stats(res["times_s"][base], res["times_s"]["refill_bf16"])["of_medians"]
     verdict = "ok" if r >= TARGET else f"MISS ({TARGET - r:.2f}x short, {r / TARGET:.0%} of the target)"
     out += ["", f"Target (b)+(c) >= {TARGET}x (a): {r:.2f}x, {verdict}."]
+  g = result.get("bf16_gate")
+  if g:
+    out += ["", f"bf16 gate (trained checkpoints, {g['n']} paired test episodes, refill float32 vs refill bf16): "
+                f"bf16 - float32 = {100 * g['diff']:+.1f} points [{100 * g['ci_low']:+.1f}, {100 * g['ci_high']:+.1f}] "
+                f"({g['n_better']} episodes better, {g['n_worse']} worse): "
+                f"{'PASS' if g['passed'] else 'FAIL'} (interval within +-{g['points']:g} points)."]
   out += common.group_notes({"evaluation": res})
   return "\n".join(out)
 

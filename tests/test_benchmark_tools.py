@@ -88,3 +88,15 @@ def test_sweep_figure_rejects_a_folder_that_is_not_a_workdir(tmp_path):
     sweep.collect(str(tmp_path))
   with pytest.raises(SystemExit):
     sweep.parse_args(["--workdir", str(tmp_path), "--run"])  # --run without the sweep's --config
+
+
+def test_bf16_gate_passes_only_inside_three_points():
+  from benchmarks.evaluation import bf16_gate
+  rng = np.random.default_rng(0)
+  f32 = rng.random((2, 1000)) < 0.55
+  same = bf16_gate(f32, f32)
+  assert same["passed"] and same["diff"] == 0.0 and same["n"] == 2000
+  worse = f32.copy()
+  worse[:, :200] = False  # ~90 successes of 2000 lost: -4.5 points
+  g = bf16_gate(f32, worse)
+  assert not g["passed"] and g["ci_high"] < 0 and g["n_worse"] > 0 and g["n_better"] == 0
