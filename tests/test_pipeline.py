@@ -82,13 +82,17 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
   assert "Not evaluated yet" in text and "PPGuide-SS" in text.split("Not evaluated yet")[1].splitlines()[0]
   assert "| DP |" in text and "| PPGuide |" in text and "| PPGuide-SS |" not in text
   assert not (work / "report").exists() and not (work / "evaluation").exists()
-  # Nothing evaluated: a named error, no folder.
+  # No method evaluated yet: the branch diagnostics alone; without them, a named error and no folder.
   for f in (work / "evaluation.partial").glob("*.npz"):
     f.unlink()
+  sweep(work, root / "cache", "--partial_report")
+  text = (work / "report_partial" / "report.md").read_text()
+  assert "## Does the guide rank actions?" in text and "| DP |" not in text
   shutil.rmtree(work / "report_partial")
+  shutil.rmtree(work / "branches")
   proc = sweep(work, root / "cache", "--partial_report", wait=False)
   msg, _ = proc.communicate(timeout=300)
-  assert proc.returncode != 0 and "no evaluated method" in msg, msg[-2000:]
+  assert proc.returncode != 0 and "nothing to report" in msg, msg[-2000:]
   assert not (work / "report_partial").exists()
 
 

@@ -77,8 +77,8 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
 
   For a sweep cut short (a GPU stint's time limit): the finished stages and the methods the
   evaluation has finished so far (its partial folder, if begun with the current config). The
-  report lists the methods still missing. Raises PipelineError if the evaluation has not finished
-  a single method. The real report stage is untouched: rerunning the sweep resumes and writes it.
+  report lists the methods still missing (all of them if only the branch diagnostics are done).
+  Raises PipelineError if neither the branches stage nor any method of the evaluation is finished. The real report stage is untouched: rerunning the sweep resumes and writes it.
   """
   from ppguide_jax import report as report_lib
   root = _check_workdir_path(workdir)
@@ -96,9 +96,10 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
       dirs["evaluation"] = wd.partial_dir("evaluation")
       timings["evaluation"] = sum(r["wall_s"] for r in wd.earlier_runs("evaluation"))
   ev = dirs.get("evaluation")
-  if ev is None or not any(os.path.exists(os.path.join(ev, f"{m}.npz")) for m in cfg.eval.methods):
-    raise PipelineError(f"no evaluated method in {workdir} for this config yet: run the sweep (it resumes) until "
-                        f"the evaluation has finished at least one method")
+  evaluated = ev is not None and any(os.path.exists(os.path.join(ev, f"{m}.npz")) for m in cfg.eval.methods)
+  if not evaluated and "branches" not in dirs:
+    raise PipelineError(f"nothing to report in {workdir} for this config yet: run the sweep (it resumes) until the "
+                        f"branches stage or the first evaluated method has finished")
   out = os.path.join(root, "report_partial")
   tmp = out + ".tmp"
   import shutil
