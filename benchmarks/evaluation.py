@@ -213,18 +213,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 GATE_POINTS = 3.0  # issue 19: bf16 becomes the GPU default only if the paired interval lies within +-3 points
+GATE_MIN_SEEDS = 1000  # ... on at least this many test seeds (per checkpoint)
 
 
 def bf16_gate(f32: np.ndarray, bf16: np.ndarray) -> dict:
   """The bf16 gate on trained checkpoints: paired difference bf16 - float32 over the same episodes.
 
-  f32, bf16: (C, n) bool success of the same test seeds on each checkpoint (flattened: C * n pairs).
+  f32, bf16: (C, n) bool success of the same n test seeds on each checkpoint (C * n pairs).
+  ``passed`` needs n >= GATE_MIN_SEEDS and the 95% interval within +-GATE_POINTS points;
+  ``enough_seeds`` says whether n was large enough to be a gate at all.
   """
   from ppguide_jax import stats
-  d = stats.paired_difference(np.asarray(f32).ravel(), np.asarray(bf16).ravel())
+  f32, bf16 = np.asarray(f32), np.asarray(bf16)
+  d = stats.paired_difference(f32.ravel(), bf16.ravel())
   inside = -GATE_POINTS / 100 <= d["ci_low"] and d["ci_high"] <= GATE_POINTS / 100
+  enough = f32.shape[-1] >= GATE_MIN_SEEDS
   return {**{k: (float(v) if isinstance(v, (float, np.floating)) else int(v)) for k, v in d.items()},
-          "points": GATE_POINTS, "passed": bool(inside)}
+          "seeds": int(f32.shape[-1]), "points": GATE_POINTS, "enough_seeds": bool(enough),
+          "passed": bool(inside and enough)}
 
 
 def report(result: dict, args: argparse.Namespace) -> str:
@@ -260,7 +266,9 @@ def report(result: dict, args: argparse.Namespace) -> str:
     out += ["", f"bf16 gate (trained checkpoints, {g['n']} paired test episodes, refill float32 vs refill bf16): "
                 f"bf16 - float32 = {100 * g['diff']:+.1f} points [{100 * g['ci_low']:+.1f}, {100 * g['ci_high']:+.1f}] "
                 f"({g['n_better']} episodes better, {g['n_worse']} worse): "
-                f"{'PASS' if g['passed'] else 'FAIL'} (interval within +-{g['points']:g} points)."]
+                + (f"{'PASS' if g['passed'] else 'FAIL'} (interval within +-{g['points']:g} points)."
+                   if g["enough_seeds"] else
+                   f"no verdict: {g['seeds']} test seeds per checkpoint, the gate needs {GATE_MIN_SEEDS}.")]
   out += common.group_notes({"evaluation": res})
   return "\n".join(out)
 

@@ -100,3 +100,5 @@ def test_bf16_gate_passes_only_inside_three_points():
   worse[:, :200] = False  # ~90 successes of 2000 lost: -4.5 points
   g = bf16_gate(f32, worse)
   assert not g["passed"] and g["ci_high"] < 0 and g["n_worse"] > 0 and g["n_better"] == 0
+  few = bf16_gate(f32[:, :100], f32[:, :100])  # identical but too few seeds: no pass
+  assert not few["passed"] and not few["enough_seeds"]
