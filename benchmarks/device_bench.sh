@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # One device call for issue 19's GPU figures, each benchmark under its own time limit:
+#   gate      DP with a bf16 U-Net against the sweep's float32 DP outcomes on its test seeds
+#             (benchmarks/bf16_gate.py; needs the sweep in $WD trained, and its DP evaluated)
 #   bf16      the sampler in bfloat16 vs float32 at batch 256 / 1024 / 4096 (benchmarks/bf16.py)
-#   eval      evaluation episodes/s (a) fixed, (b) lane refill, (c) refill + bf16 on the trained
-#             square checkpoints of $WD (the sweep's test seeds, 1000 per checkpoint), which also
-#             prints the bf16 gate (paired bf16 - float32 success with its 95% interval); random
-#             weights with synthetic success when $WD has no trained policy
+#   eval      evaluation episodes/s (a) fixed, (b) lane refill, (c) refill + bf16, random weights
+#             with synthetic success, square's horizon 200, 1024 episodes on 512 lanes
 # Everything lands in $OUT/bench.tgz (JSON + logs) and $OUT/bench.md (the printed tables),
 # rewritten after every benchmark so a call cut by its limit still brings back what finished.
-#   bash benchmarks/device_bench.sh [parts...]   parts: bf16 eval (default: both)
-#   limits: BENCH_LIMITS="bf16_s eval_s" (default "150 330")
+#   bash benchmarks/device_bench.sh [parts...]   parts: gate bf16 eval (default: all three)
+#   limits: BENCH_LIMITS="gate_s bf16_s eval_s" (default "150 150 260")
 set -u
-parts=" ${*:-bf16 eval} "
-read -r lim_bf16 lim_eval <<<"${BENCH_LIMITS:-150 330}"
+parts=" ${*:-gate bf16 eval} "
+read -r lim_gate lim_bf16 lim_eval <<<"${BENCH_LIMITS:-150 150 260}"
 wd=${WD:-workdir/square_full}
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
@@ -29,13 +29,8 @@ bench() {  # name limit_s module args...
   grep -v -E '^flags:' "$d/$name.log" | tail -n 30 | tee -a "$d/bench.md"
   save
 }
+[[ $parts == *" gate "* ]] && bench bf16_gate "$lim_gate" bf16_gate --workdir="$wd"
 [[ $parts == *" bf16 "* ]] && bench bf16 "$lim_bf16" bf16 --repeats=3 --warmup=1
-if [[ $parts == *" eval "* ]]; then
-  if [ -f "$wd/policy/stage.json" ]; then
-    bench evaluation_trained "$lim_eval" evaluation --workdir="$wd" --episodes=1000 --lanes=512 --chunk=1000 \
-      --repeats=2 --warmup=1
-  else
-    bench evaluation_random "$lim_eval" evaluation --episodes=1024 --lanes=512 --chunk=1024 --repeats=2 --warmup=1
-  fi
-fi
+[[ $parts == *" eval "* ]] && bench evaluation "$lim_eval" evaluation --episodes=1024 --lanes=512 --chunk=1024 \
+  --horizon=200 --repeats=2 --warmup=1
 ls -la "$OUT"

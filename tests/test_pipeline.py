@@ -164,3 +164,14 @@ def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
   cmd[4] = f"--workdir={tmp_path}"
   proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
   assert proc.returncode != 0 and "stage 'policy' is not done" in proc.stderr
+
+
+@pytest.mark.slow
+def test_bf16_gate_on_the_finished_workdir(uninterrupted, tmp_path):
+  root, _ = uninterrupted
+  out = subprocess.run([sys.executable, "-m", "benchmarks.bf16_gate", f"--workdir={root / 'a'}",
+                        f"--out={tmp_path / 'gate.json'}"], cwd=ROOT, capture_output=True, text=True, timeout=900)
+  assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+  res = json.loads((tmp_path / "gate.json").read_text())
+  assert res["runs"]["float32"]["source"].endswith("DP.npz")  # the sweep's own outcomes, not re-run
+  assert res["gate"]["n"] == 2 * res["seeds"] and not res["gate"]["enough_seeds"] and "no verdict" in out.stdout
