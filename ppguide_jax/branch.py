@@ -7,8 +7,10 @@ storing MJX data, in one of two ways:
 - re-sampling each prefix chunk with the episode's own keys, exactly as ``make_episode`` did;
 - executing the bag's recorded ``act_chunks`` (``prefix_chunks``): no sampler in the prefix.
 Both replay the same arithmetic as the rollout with the same keys; whether XLA compiles it to
-the same bits depends on the program around it. On CPU (tests/test_branch.py): on a toy env the
-branch program reproduces the rollout bags' ``obs_chunks[c]`` bit for bit; on square, a program
+the same bits depends on the program around it and on the CPU. On CPU (tests/test_branch.py): on
+a toy env the branch program reproduces the rollout bags' ``obs_chunks[c]`` bit for bit from the
+recorded chunks; re-sampling the prefix did too on the CI machine of 2026-12-15, and was within
+2.3e-6 on an AMD EPYC (2026-12-17); on square, a program
 of the prefix replay alone did too (at batch 2 and 7), but the branch program (and a replay
 program that also returns the MJX state) differs from the bags in the last bits: ~1e-7 in
 normalised observations, ~1e-7 still after 23 calls of an untrained policy with recorded chunks,

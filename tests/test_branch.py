@@ -85,8 +85,10 @@ def test_replayed_state_equals_the_rollout_bag(drift):
   assert out.success.shape == (S, N, R) and out.success_step.shape == (S, N, R)
   assert out.cand_chunks.shape == (S, N, c.pred_horizon, c.act_dim)
   assert out.obs.shape == (S, c.obs_horizon, c.obs_dim) and out.final_obs.shape == (S, N, R, c.obs_dim)
-  # Bit for bit: the prefix replay is the rollout's own computation with its own keys.
-  np.testing.assert_array_equal(out.obs, res.bags.obs_chunks[ci, ei, calls])
+  # The prefix replay is the rollout's own computation with its own keys: the same state up to
+  # XLA:CPU's batch-shape rounding (bit for bit on the CI machine of 2026-12-15; up to 2.3e-6 on an
+  # AMD EPYC on 2026-12-17, whose dots round by row count differently).
+  np.testing.assert_allclose(out.obs, res.bags.obs_chunks[ci, ei, calls], rtol=0, atol=1e-5)
   np.testing.assert_array_equal(out.valid, res.bags.mask[ci, ei, calls])
   assert np.all(np.isfinite(out.cand_chunks)) and np.all(np.isfinite(out.final_obs))
   # Branches of a call after the episode's success keep its success (and its step).
@@ -105,7 +107,8 @@ def test_replayed_state_equals_the_rollout_bag(drift):
   # Executing the bags' recorded chunks replays the same states.
   stored = run_branches(drift["fn"], drift["stacked"], drift["episode_keys"], calls, drift["branch_key"],
                         ckpt_index=ci, prefix_chunks=res.bags.act_chunks[ci, ei], chunk=5)
-  np.testing.assert_array_equal(stored.obs, out.obs)
+  np.testing.assert_allclose(stored.obs, out.obs, rtol=0, atol=1e-5)  # (re-sampling is what rounds)
+  np.testing.assert_array_equal(stored.obs, res.bags.obs_chunks[ci, ei, calls])
   np.testing.assert_array_equal(stored.success_step, out.success_step)
   # Shared params give the same branches as the checkpoint's slot of the stacked ones.
   first = ci == 0
