@@ -19,12 +19,12 @@ TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 30
 # Tasks whose 32-episode expert rollout is too slow for the default suite (~40-60 s each, mostly
 # the compile): the wider-randomisation variants, stack_three (stack's code with a third cube)
 # and coffee_prep (coffee's and mug_cleanup's phases plus lifting the lid); and, to keep the default
-# suite well under 20 minutes on 2 cores, stack and coffee (square, the pipeline's task,
-# and mug_cleanup, articulated and long, stay); kitchen and kitchen_d1 and transport (the longest
+# suite under about 20 minutes on 2 cores, stack, coffee and mug_cleanup (~70 s on an AMD EPYC CI
+# machine, 2026-12-17; square, the pipeline's task, stays); kitchen and kitchen_d1 and transport (the longest
 # experts, ~270 steps: ~60 s each for kitchen; transport, three subtasks and 35 contact pairs,
 # ~100 s). Run them with `pytest -m slow`; their "trace" case always runs.
 SLOW = {"stack", "stack_d1", "stack_three", "stack_three_d1", "transport", "coffee", "coffee_d2", "coffee_prep",
-        "coffee_prep_d1", "mug_cleanup_d1", "kitchen", "kitchen_d1"}
+        "coffee_prep_d1", "mug_cleanup", "mug_cleanup_d1", "kitchen", "kitchen_d1"}
 NUM_EPISODES = 32
 
 
