@@ -27,7 +27,7 @@ from ppguide_jax import checkpoint
 from ppguide_jax import pipeline
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.methods import get_method
-from ppguide_jax.rollout import even_batches
+from ppguide_jax.pipeline.evaluation import call_shape
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -43,13 +43,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def _sweep_dp(wd, cfg, n: int):
   """The sweep's DP test outcomes (C, n) if its evaluation (finished, else partial) has them for n seeds."""
-  for folder, current in ((wd.done_dir("evaluation"), wd.record("evaluation") is not None),
-                          (wd.partial_dir("evaluation"), wd.partial_is_current("evaluation"))):
-    path = os.path.join(folder, "DP.npz")
-    if current and os.path.exists(path):
-      test = checkpoint.load_arrays(path)["test"]
-      if test.shape == (len(tuple(cfg.eval.epochs)), n):
-        return np.asarray(test, bool), path
+  folder = wd.current_dir("evaluation")
+  path = os.path.join(folder, "DP.npz") if folder else ""
+  if path and os.path.exists(path):
+    test = checkpoint.load_arrays(path)["test"]
+    if test.shape == (len(tuple(cfg.eval.epochs)), n):
+      return np.asarray(test, bool), path
   return None, ""
 
 
@@ -62,8 +61,7 @@ def run(args: argparse.Namespace) -> dict:
   base = pipeline.policy_config(cfg, env)
   method = get_method("DP")
   ndev = len(jax.local_devices())
-  batch, _ = even_batches(n, cfg.eval.chunk, ndev)
-  lanes = min(-(-int(cfg.eval.get("lanes", 0)) // ndev) * ndev, batch)
+  batch, lanes = call_shape(cfg, n, ndev)
   keys = pipeline.episode_keys(cfg, 1, n)
   outcomes, runs = {}, {}
   f32, source = (None, "") if args.rerun_float32 else _sweep_dp(wd, cfg, n)

@@ -17,18 +17,7 @@ source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 d=workdir/bench
 mkdir -p "$d" "$OUT"
-save() {
-  cp "$d/bench.md" "$OUT/"
-  tar czf "$OUT/bench.tgz" -C workdir bench
-}
-bench() {  # name limit_s module args...
-  local name=$1 limit=$2; shift 2
-  echo "== $name: python3 -m benchmarks.$* (limit ${limit} s)" | tee -a "$d/bench.md"
-  timeout "$limit" python3 -m benchmarks."$@" --out="$d/$name.json" 2>&1 | grep -v -i "warp" >"$d/$name.log"
-  echo "rc=${PIPESTATUS[0]}" >>"$d/$name.log"
-  grep -v -E '^flags:' "$d/$name.log" | tail -n 30 | tee -a "$d/bench.md"
-  save
-}
+source benchmarks/device_bench_lib.sh  # bench, save
 [[ $parts == *" gate "* ]] && bench bf16_gate "$lim_gate" bf16_gate --workdir="$wd"
 [[ $parts == *" bf16 "* ]] && bench bf16 "$lim_bf16" bf16 --repeats=3 --warmup=1
 [[ $parts == *" eval "* ]] && bench evaluation "$lim_eval" evaluation --episodes=1024 --lanes=512 --chunk=1024 \

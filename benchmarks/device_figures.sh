@@ -17,18 +17,7 @@ source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 d=workdir/figures
 mkdir -p "$d" "$OUT"
-bench() {  # name limit_s module args...
-  local name=$1 limit=$2; shift 2
-  echo "== $name: python3 -m benchmarks.$* (limit ${limit} s)" | tee -a "$d/figures.md"
-  timeout "$limit" python3 -m benchmarks."$@" --out="$d/$name.json" 2>&1 | grep -v -i "warp" >"$d/$name.log"
-  echo "rc=${PIPESTATUS[0]}" >>"$d/$name.log"
-  grep -v -E '^flags:' "$d/$name.log" | tail -n 30 | tee -a "$d/figures.md"
-  save
-}
-save() {  # after every benchmark, so a call cut by its limit still brings back what finished
-  cp "$d/figures.md" "$OUT/"
-  tar czf "$OUT/figures.tgz" -C workdir figures
-}
+source benchmarks/device_bench_lib.sh  # bench, save
 # Measured on 2026-12-14 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
 # digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
 # the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more

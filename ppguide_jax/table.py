@@ -209,12 +209,7 @@ def _evaluation_dir(workdir: str, cfg) -> Optional[str]:
   from ppguide_jax.pipeline.workdir import Workdir, fingerprints
   if not os.path.isdir(workdir):
     return None
-  wd = Workdir(workdir, fingerprints(cfg))
-  if wd.record("evaluation") is not None:
-    return wd.done_dir("evaluation")
-  if wd.partial_is_current("evaluation"):
-    return wd.partial_dir("evaluation")
-  return None
+  return Workdir(workdir, fingerprints(cfg)).current_dir("evaluation")
 
 
 def task_rows(run: TaskRun) -> tuple[list[dict], list[str]]:

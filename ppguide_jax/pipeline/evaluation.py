@@ -323,6 +323,17 @@ def evaluator_key(cfg, method: Method) -> tuple:
   return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n)
 
 
+def call_shape(cfg, n_test: int, ndev: int) -> tuple[int, int]:
+  """(items per compiled call, lanes per checkpoint and call) of the sweep's evaluation.
+
+  Validation and test items of a method share the batch size of the n_test test items (one
+  compile each); lanes are at most the call's items and a multiple of the devices (one lane pool
+  per device).
+  """
+  batch, _ = even_batches(n_test, cfg.eval.chunk, ndev)
+  return batch, min(-(-int(cfg.eval.get("lanes", 0)) // ndev) * ndev, batch)
+
+
 def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, out: str,
                      branches_dir: str | None = None) -> dict:
   """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
@@ -340,12 +351,8 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
   val_keys, test_keys = episode_keys(cfg, 0, n_val), episode_keys(cfg, 1, n_test)
   baselines_on_val = bool(cfg.eval.get("baselines_on_val", False))
-  # Validation and test items of a method share the test split's batch size: one compile each.
   ndev = len(jax.local_devices())
-  batch, _ = even_batches(n_test, cfg.eval.chunk, ndev)
-  # Lanes per checkpoint and call: at most the call's items, a multiple of the devices (one lane
-  # pool per device).
-  lanes = min(-(-int(cfg.eval.get("lanes", 0)) // ndev) * ndev, batch)
+  batch, lanes = call_shape(cfg, n_test, ndev)
   evaluators = {}
   summary, timing = {}, {}
   for name in cfg.eval.methods:

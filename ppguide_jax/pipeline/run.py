@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import socket
 import time
 
@@ -78,7 +79,8 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   For a sweep cut short (a GPU stint's time limit): the finished stages and the methods the
   evaluation has finished so far (its partial folder, if begun with the current config). The
   report lists the methods still missing (all of them if only the branch diagnostics are done).
-  Raises PipelineError if neither the branches stage nor any method of the evaluation is finished. The real report stage is untouched: rerunning the sweep resumes and writes it.
+  Raises PipelineError if neither the branches stage nor any method of the evaluation is finished.
+  The real report stage is untouched: rerunning the sweep resumes and writes it.
   """
   from ppguide_jax import report as report_lib
   root = _check_workdir_path(workdir)
@@ -102,7 +104,6 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
                         f"branches stage or the first evaluated method has finished")
   out = os.path.join(root, "report_partial")
   tmp = out + ".tmp"
-  import shutil
   shutil.rmtree(tmp, ignore_errors=True)
   os.makedirs(tmp)
   report_lib.write_report(cfg, root, dirs, timings, tmp)

@@ -266,6 +266,15 @@ class Workdir:
     with open(marker) as f:
       return f.read().strip() == self.fps[stage]
 
+  def current_dir(self, stage: str) -> str | None:
+    """The stage's folder for the current config: the finished one, else the partial one (an
+    interrupted run's work so far), each only when its fingerprint is current; else None."""
+    if self.record(stage) is not None:
+      return self.done_dir(stage)
+    if self.partial_is_current(stage):
+      return self.partial_dir(stage)
+    return None
+
   def begin(self, stage: str) -> str:
     """The partial folder to work in; kept from an interrupted run of the same fingerprint."""
     part = self.partial_dir(stage)
