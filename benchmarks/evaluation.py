@@ -8,7 +8,8 @@ of --episodes items per checkpoint (the sweep's test seeds, ``pipeline.episode_k
   fixed        (a) today's evaluator: ``pipeline.make_evaluator`` through ``pipeline.run_items``
                in chunks of at most --chunk items (the sweep's ``eval.chunk``), every episode
                scanned to the full horizon;
-  refill       (b) ``lanes.make_refill_evaluator`` with --lanes lanes: one call for all items,
+  refill       (b) the same evaluator with lane refill (``pipeline.make_evaluator(num_lanes=
+               --lanes)``, as the sweep builds it for ``eval.lanes``): one call for all items,
                a lane whose episode ended takes the next one;
   refill_bf16  (c) (b) with ``policy.inference_dtype = "bfloat16"``;
   fixed_bf16   (a) with bf16 (not in the default set).
@@ -163,16 +164,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           "(the random policy itself never succeeds; see --synthetic).", flush=True)
   print(f"fixed: chunks of at most {args.chunk} items; refill: {args.lanes} lanes, one call.\n", flush=True)
 
-  builder = {d: pipeline.make_guidance_builder(cfg, p) for d, p in policies.items()}
+  # Both kinds are the sweep's own evaluator (``pipeline.make_evaluator`` with the method's
+  # evaluator key), the refill one with ``num_lanes`` as the sweep builds it for ``eval.lanes``.
+  _, family, guide, cands = pipeline.evaluator_key(cfg, method)
+  make = lambda dtype, **kw: pipeline.make_evaluator(cfg, env, policies[dtype], m_steps, family=family, guide=guide,
+                                                     num_candidates=cands, **kw)
   fns, outs = {}, {}
   for v in args.variants:
     dtype = "bfloat16" if v.endswith("bf16") else "float32"
     if v.startswith("fixed"):
-      fn = pipeline.make_evaluator(cfg, env, policies[dtype], m_steps)
+      fn = make(dtype)
       call = lambda fn=fn, v=v: pipeline.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, args.chunk, v)
     else:
-      fn = lanes.make_refill_evaluator(env, policies[dtype], horizon=horizon, num_lanes=min(args.lanes, n),
-                                       stochastic_steps=m_steps, guidance_builder=builder[dtype], return_result=True)
+      fn = make(dtype, num_lanes=min(args.lanes, n), return_result=True)
       call = lambda fn=fn: fn(params, guides, keys, z_idx, w_sr, w_fr, mask)
     fns[v] = fn
 

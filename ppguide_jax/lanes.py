@@ -278,52 +278,69 @@ def make_policy_refill(env: Env, policy: DiffusionPolicy, *, horizon: int, num_l
 
 def make_refill_evaluator(env: Env, policy: DiffusionPolicy, *, horizon: int, num_lanes: int,
                           stochastic_steps: int = 1, guidance_builder: Optional[GuidanceBuilder] = None,
-                          num_groups: int = 1, return_result: bool = False) -> Callable:
-  """The sweep evaluator's interface with lane refill.
+                          score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
+                          num_groups: int = 1, num_item_args: int = 3, with_net: bool = False,
+                          return_result: bool = False) -> Callable:
+  """The sweep evaluator's interface with lane refill (``pipeline.make_evaluator(num_lanes=K)`` is
+  this function with the sweep's guidance arguments).
 
   Args:
-    env, policy, horizon, stochastic_steps: as ``rollout.make_episode``.
+    env, policy, horizon, stochastic_steps, score_builder, num_candidates: as ``rollout.make_episode``.
     num_lanes: K, lanes per checkpoint (all groups together); capped at the item count.
-    guidance_builder: ``builder((guide_params, z_idx, w_sr, w_fr)) -> guidance`` with the
-      item's scalars, as the pipeline's ``make_evaluator`` builds it.
+    guidance_builder: ``builder(guide_args) -> guidance`` of one item, with ``guide_args =
+      (guide_params, *item_args[, net_params])``: by default (guide_params, z_idx, w_sr, w_fr),
+      as ``pipeline.make_guidance_builder`` builds it.
     num_groups: independent lane pools, each running n / num_groups consecutive items on K /
       num_groups lanes (both must divide): one per device when the items are sharded over
       devices, so no lane reads another device's items.
+    num_item_args: how many per-item (n,) arguments follow the keys (3: z_idx, w_sr, w_fr).
+    with_net: append the checkpoint's U-Net parameters ``params.net`` to ``guide_args`` (x0
+      guidance differentiates through the denoiser).
     return_result: return the whole ``RefillResult`` (leaves (C, n); ``steps`` (C, num_groups))
       instead of only the success array.
 
   Returns:
     jitted ``fn(params (C, ...), guide_params (N_z, ...), keys (n, 2) uint32 raw key data,
-    z_idx (n,), w_sr (n,), w_fr (n,), mask (S,)) -> success (C, n) bool``, item i's outcome
-    being that of ``make_episode`` with key i and guide args (guide_params, z_idx[i], w_sr[i],
-    w_fr[i]) (see the module docstring).
+    *item_args (n,) each, mask (S,), num_valid=None) -> success (C, n) bool``, item i's outcome
+    being that of ``make_episode`` with key i and guide args (guide_params, item_args[:][i]...)
+    (see the module docstring). ``num_valid`` (a () int, default n): items from it on (the
+    padding of a fixed-shape call) are never run and read as not successful.
   """
   if num_groups < 1 or num_lanes % num_groups:
     raise ValueError(f"num_lanes={num_lanes} must be a positive multiple of num_groups={num_groups}")
+  axes = (None,) + (0,) * num_item_args + ((None,) if with_net else ())
   run = make_policy_refill(env, policy, horizon=horizon, num_lanes=num_lanes // num_groups,
                            stochastic_steps=stochastic_steps, guidance_builder=guidance_builder,
-                           guide_axes=(None, 0, 0, 0))
+                           score_builder=score_builder, num_candidates=num_candidates, guide_axes=axes)
 
-  def one_checkpoint(params, guide_params, key_data, z_idx, w_sr, w_fr, mask):
+  def one_checkpoint(params, guide_params, key_data, item_args, mask, num_valid):
     n = key_data.shape[0]
+    net = (params.net,) if with_net else ()
     if num_groups == 1:  # no group axis at all: the same batched ops as the fixed-batch evaluator
-      res = run(params, jax.random.wrap_key_data(key_data), mask, (guide_params, z_idx, w_sr, w_fr))
+      res = run(params, jax.random.wrap_key_data(key_data), mask, (guide_params, *item_args, *net), num_valid)
       return res.replace(steps=res.steps[None])
     if n % num_groups:
       raise ValueError(f"{n} items do not split into num_groups={num_groups} equal groups")
-    group = lambda x: x.reshape((num_groups, n // num_groups) + x.shape[1:])
-    res = jax.vmap(run, in_axes=(None, 0, None, (None, 0, 0, 0)))(
+    per = n // num_groups
+    group = lambda x: x.reshape((num_groups, per) + x.shape[1:])
+    valid = jnp.clip(jnp.asarray(n if num_valid is None else num_valid, jnp.int32) - per * jnp.arange(num_groups),
+                     0, per)
+    res = jax.vmap(run, in_axes=(None, 0, None, axes, 0))(
         params, jax.random.wrap_key_data(group(key_data)), mask,
-        (guide_params, group(z_idx), group(w_sr), group(w_fr)))
+        (guide_params, *(group(x) for x in item_args), *net), valid)
     return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]) if x.ndim >= 2 else x, res)
 
-  over_ckpts = jax.vmap(one_checkpoint, in_axes=(0, None, None, None, None, None, None))
+  over_ckpts = jax.vmap(one_checkpoint, in_axes=(0, None, None, None, None, None))
 
-  def fn(params, guide_params, key_data, z_idx, w_sr, w_fr, mask):
-    res = over_ckpts(params, guide_params, key_data, z_idx, w_sr, w_fr, mask)
+  @jax.jit
+  def fn(params, guide_params, key_data, *rest, num_valid=None):
+    if len(rest) != num_item_args + 1:
+      raise TypeError(f"expected {num_item_args} per-item arguments and the mask after the keys, got {len(rest)} "
+                      "arguments")
+    res = over_ckpts(params, guide_params, key_data, tuple(rest[:-1]), rest[-1], num_valid)
     return res if return_result else res.success
 
-  return jax.jit(fn)
+  return fn
 
 
 def refill_rollout(env: Env, policy: DiffusionPolicy, params, key: jax.Array, num_episodes: int, *,

@@ -19,8 +19,8 @@ from ppguide_jax.pipeline.adapters import guide_config, log, make_task_env, mil_
 from ppguide_jax.pipeline.classifiers import guide_params_like, stage_classifiers
 from ppguide_jax.pipeline.demos import stage_demos
 from ppguide_jax.pipeline.errors import PipelineError, guard
-from ppguide_jax.pipeline.evaluation import (episode_keys, make_evaluator, make_guidance_builder, run_cell, run_items,
-                                            stage_evaluation)
+from ppguide_jax.pipeline.evaluation import (call_shape, episode_keys, evaluator_key, make_evaluator,
+                                            make_guidance_builder, run_cell, run_items, stage_evaluation)
 from ppguide_jax.pipeline.mil import mil_split, stage_mil
 from ppguide_jax.pipeline.policy import load_policy_series, stage_policy
 from ppguide_jax.pipeline.relabel import stage_relabel
@@ -32,7 +32,7 @@ from ppguide_jax.pipeline.run import partial_report  # noqa: E402
 from ppguide_jax.pipeline.run import run  # after the submodules: `pipeline.run` is the function
 
 __all__ = [
-    "Context", "DiffusionPolicy", "LEGACY_NEUTRAL", "PipelineError", "STAGES", "STAGE_TABLE", "Stage", "Workdir", "episode_keys",
+    "Context", "DiffusionPolicy", "LEGACY_NEUTRAL", "PipelineError", "STAGES", "STAGE_TABLE", "Stage", "Workdir", "call_shape", "episode_keys", "evaluator_key",
     "fingerprints", "guard", "guide_config", "guide_params_like", "load_bags", "load_policy_series", "log",
     "make_evaluator", "make_guidance_builder", "make_task_env", "mil_config", "mil_split", "open_workdir", "partial_report", "policy_config", "run",
     "run_cell", "run_items", "save_config", "stage_classifiers", "stage_demos", "stage_evaluation", "stage_mil",

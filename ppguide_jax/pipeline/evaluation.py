@@ -86,7 +86,7 @@ def method_policy_args(cfg, policy: DiffusionPolicy, stochastic_steps: int, *, f
 
 def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
                    guide: str = "mil", num_candidates: int = 1, num_lanes: int = 0,
-                   num_groups: int = 1) -> Callable:
+                   num_groups: int = 1, return_result: bool = False) -> Callable:
   """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
   [, shift (B,), rep_alt (B,)], mask (S,)[, num_valid=()]) -> success (C, B)``: one rollout per item
   and checkpoint.
@@ -109,11 +109,15 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
     num_groups: with lanes, independent lane pools over consecutive equal slices of the B items
       (one per device when the items are sharded, so no lane reads another device's items);
       must divide K and B.
+    return_result: with lanes, return the whole ``lanes.RefillResult`` (leaves (C, B); calls,
+      lanes and loop steps for a benchmark's utilisation) instead of the success array.
   """
   policy_args = method_policy_args(cfg, policy, stochastic_steps, family=family, guide=guide,
                                    num_candidates=num_candidates)
   if num_lanes:
-    return _refill_evaluator(env, policy, policy_args, num_lanes, num_groups)
+    return _refill_evaluator(env, policy, policy_args, num_lanes, num_groups, return_result)
+  if return_result:
+    raise ValueError("return_result needs lane refill (num_lanes > 0)")
   episode = make_episode(env, policy, horizon=env.episode_length, **policy_args)
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
@@ -138,32 +142,19 @@ def _full_form(w_sr, rest: tuple) -> tuple:
   return tuple(rest)
 
 
-def _refill_evaluator(env, policy: DiffusionPolicy, policy_args: dict, num_lanes: int, num_groups: int) -> Callable:
-  """``make_evaluator``'s fn with lane refill (same arguments; see its docstring)."""
-  from ppguide_jax.lanes import make_policy_refill
+def _refill_evaluator(env, policy: DiffusionPolicy, policy_args: dict, num_lanes: int, num_groups: int,
+                      return_result: bool) -> Callable:
+  """``make_evaluator``'s fn with lane refill: ``lanes.make_refill_evaluator`` with the sweep's
+  five per-item arguments (z_idx, w_sr, w_fr, shift, rep_alt) and the checkpoint's U-Net."""
+  from ppguide_jax.lanes import make_refill_evaluator
   if num_groups < 1 or num_lanes % num_groups:
     raise ValueError(f"eval.lanes={num_lanes} must be a positive multiple of the {num_groups} lane groups (devices)")
-  axes = (None, 0, 0, 0, 0, 0, None)  # (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net params)
-  run = make_policy_refill(env, policy, horizon=env.episode_length, num_lanes=num_lanes // num_groups,
-                           guide_axes=axes, record_bags=False, **policy_args)
-
-  def one_checkpoint(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask, num_valid):
-    n = key_data.shape[0]
-    if n % num_groups:
-      raise ValueError(f"{n} items do not split into {num_groups} equal lane groups")
-    per = n // num_groups
-    group = lambda x: x.reshape((num_groups, per) + x.shape[1:])
-    valid = jnp.clip(num_valid - per * jnp.arange(num_groups), 0, per)
-    res = jax.vmap(run, in_axes=(None, 0, None, (None, 0, 0, 0, 0, 0, None), 0))(
-        params, jax.random.wrap_key_data(group(key_data)), mask,
-        (guide_params, group(z_idx), group(w_sr), group(w_fr), group(shift), group(rep_alt), params.net), valid)
-    return res.success.reshape(n)
-
-  jitted = jax.jit(jax.vmap(one_checkpoint, in_axes=(0,) + (None,) * 9))
+  run = make_refill_evaluator(env, policy, horizon=env.episode_length, num_lanes=num_lanes, num_groups=num_groups,
+                              num_item_args=5, with_net=True, return_result=return_result, **policy_args)
 
   def fn(params, guide_params, keys, z_idx, w_sr, w_fr, *rest, num_valid=None):
     n = jnp.shape(keys)[0] if num_valid is None else num_valid
-    return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, *_full_form(w_sr, rest), jnp.int32(n))
+    return run(params, guide_params, keys, z_idx, w_sr, w_fr, *_full_form(w_sr, rest), num_valid=jnp.int32(n))
 
   fn.num_lanes = num_lanes
   return fn
