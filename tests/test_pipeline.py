@@ -1,7 +1,7 @@
 """End to end: the whole pipeline on `square` (ci preset), killed mid-run and resumed.
 
 The uninterrupted run goes first and fills a shared XLA compilation cache, so the killed run and
-its resumption mostly reuse compiled code. The final numbers of the resumed run must equal those
+its resumption mostly reuse compiled code (and they start from its demos and policy). The final numbers of the resumed run must equal those
 of the uninterrupted one (same config, same seed).
 """
 import json
@@ -97,8 +97,15 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
 
 
 def test_kill_and_resume_gives_identical_numbers(uninterrupted):
+  """The demos and policy stages are copied from the uninterrupted run (a finished stage's folder
+  is self-contained: its files, checksums and fingerprint); the rollouts stage and everything
+  after it run here, killed once the rollouts are committed, then resumed."""
+  import shutil
   root, _ = uninterrupted
   work = root / "b"
+  work.mkdir()
+  for stage in ("demos", "policy"):
+    shutil.copytree(root / "a" / stage, work / stage)
   proc = sweep(work, root / "cache", wait=False)
   deadline = time.time() + 900
   # Kill as soon as the rollouts stage has committed, i.e. in the middle of the run.

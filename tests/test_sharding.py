@@ -1,17 +1,22 @@
-"""The evaluation's item axis sharded over 4 (forced host) devices gives the numbers of 1 device."""
+"""The evaluation's item axis sharded over 4 (forced host) devices gives the numbers of 1 device.
+
+The default test runs the sweep's evaluator (fixed batch and lane refill, one lane pool per
+device) on a physics-free env; the slow one runs MJX's square task, whose compile for 1 and 4
+devices takes most of 3 minutes on 2 cores."""
 import os
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def start(tmp_path, devices):
-  out = tmp_path / f"items_{devices}.npy"
+def start(tmp_path, devices, mode):
+  out = tmp_path / f"items_{mode}_{devices}.npz"
   env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
-  proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "helpers", "sharded_rollout.py"), str(out)],
+  proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "helpers", "sharded_rollout.py"), str(out), mode],
                           cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   return proc, out
 
@@ -20,13 +25,33 @@ def finish(proc, out, devices):
   text, _ = proc.communicate(timeout=900)
   assert proc.returncode == 0, text[-6000:]
   assert f"devices {devices}" in text
-  return np.load(out)
+  return dict(np.load(out))
 
 
-def test_four_devices_match_one(tmp_path):
-  # Both processes at once: each is mostly one compile of the MJX rollout, which uses one core.
-  runs = {d: start(tmp_path, d) for d in (1, 4)}
-  one, four = (finish(*runs[d], d) for d in (1, 4))
-  assert one.shape == (2, 8) and np.all(np.isfinite(one))
-  assert np.unique(one[0]).size == 8  # items differ, so a permutation would be caught
-  np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-5)
+def both(tmp_path, mode):
+  # Both processes at once: each is mostly one compile, which uses one core.
+  runs = {d: start(tmp_path, d, mode) for d in (1, 4)}
+  return [finish(*runs[d], d) for d in (1, 4)]
+
+
+def check_sums(one, four, tol):
+  assert one["sums"].shape == (2, 8) and np.all(np.isfinite(one["sums"]))
+  assert np.unique(one["sums"][0]).size == 8  # items differ, so a permutation would be caught
+  np.testing.assert_allclose(four["sums"], one["sums"], rtol=tol, atol=tol)
+
+
+def test_four_devices_match_one_with_the_sweep_evaluator(tmp_path):
+  one, four = both(tmp_path, "toy")
+  # The toy feeds the running sum of the actions back into the observation, so the last-bit
+  # differences of dots over 8 rows (one device) and 2 rows (four) grow over its 6 calls: 1.6e-4
+  # at most here (2-core AMD EPYC); a wrong or permuted item differs by O(1).
+  check_sums(one, four, tol=1e-3)
+  assert one["fixed"].shape == (2, 8) and 0 < one["fixed"].sum() < one["fixed"].size  # both outcomes occur
+  for name in ("fixed", "refill"):  # four lane pools of two lanes each against one pool of eight
+    np.testing.assert_array_equal(four[name], one[name], err_msg=name)
+  np.testing.assert_array_equal(one["refill"], one["fixed"])
+
+
+@pytest.mark.slow
+def test_four_devices_match_one_on_square(tmp_path):
+  check_sums(*both(tmp_path, "square"), tol=1e-5)
