@@ -293,12 +293,8 @@ def main_of(parse_args: Callable, run: Callable) -> Callable:
 
 def write_json(path: str, obj: Any) -> None:
   """Writes ``obj`` as indented JSON (numpy scalars converted), creating folders; atomic rename."""
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=1, default=_json_default)
-  os.replace(tmp, path)
+  from ppguide_jax.checkpoint import save_text
+  save_text(path, json.dumps(obj, indent=1, default=_json_default))
 
 
 def _json_default(x):

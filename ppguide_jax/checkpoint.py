@@ -9,9 +9,10 @@ never leaves a half-written checkpoint that looks finished.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -71,20 +72,34 @@ def restore_stacked(directory: str, steps: Sequence[int], like: Any) -> Any:
   return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def _atomic_write(path: str, write: Callable[[Any], None]) -> None:
+@contextlib.contextmanager
+def atomic_path(path: str, suffix: str = "") -> Iterator[str]:
+  """A temporary path beside ``path`` for a writer that needs a file name (h5py, a video
+  encoder): on leaving the block without an error the file is synced and renamed onto ``path``;
+  on an error (Ctrl-C included) it is removed and ``path`` is left as it was.
+
+  ``suffix`` keeps the extension a writer reads the format from (e.g. ".mp4").
+  """
   directory = os.path.dirname(os.path.abspath(path))
   os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".")
+  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=suffix)
+  os.close(fd)
   try:
-    with os.fdopen(fd, "wb") as f:
-      write(f)
-      f.flush()
+    yield tmp
+    with open(tmp, "rb+") as f:
       os.fsync(f.fileno())
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+def _atomic_write(path: str, write: Callable[[Any], None]) -> None:
+  """``write(file object)`` into ``path`` atomically (``atomic_path``)."""
+  with atomic_path(path) as tmp:
+    with open(tmp, "wb") as f:
+      write(f)
 
 
 def save_arrays(path: str, arrays: Mapping[str, Any]) -> None:

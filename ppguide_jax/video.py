@@ -188,12 +188,8 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> str:
   writer = _mp4_writer()
   stem = os.path.splitext(os.fspath(path))[0]
   out = stem + (".mp4" if writer else ".gif")
-  directory = os.path.dirname(os.path.abspath(out))
-  os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(out) + ".",
-                             suffix=os.path.splitext(out)[1])
-  os.close(fd)
-  try:
+  from ppguide_jax.checkpoint import atomic_path  # jax and orbax only when a video is written
+  with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
     if writer == "imageio":
       import imageio.v2 as imageio
       imageio.mimwrite(tmp, list(frames), fps=fps, macro_block_size=1)
@@ -204,11 +200,6 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> str:
       images = [Image.fromarray(f) for f in frames]
       images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                      duration=max(1, int(round(1000.0 / fps))), loop=0)
-    os.replace(tmp, out)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
   return out
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import tempfile
 from typing import Any, Mapping, Optional, Sequence
 
 import h5py
@@ -37,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env
 
+from ppguide_jax import checkpoint
 from ppguide_jax.data.demos import Demos
 from ppguide_jax.data.replay import Replay
 
@@ -226,11 +226,7 @@ def _write(path: str, episodes: list[dict], layout: Mapping[str, tuple[int, int]
     if np.any(idx < 0) or np.any(idx >= len(episodes)) or len(np.unique(idx)) != idx.size:
       raise ValueError(f"export: split {split!r} must hold distinct indices in [0, {len(episodes)}), got {idx.tolist()}")
     split_names[str(split)] = np.array([names[i].encode() for i in idx], dtype="S")
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-  os.close(fd)
-  try:
+  with checkpoint.atomic_path(path, suffix=".tmp") as tmp:
     with h5py.File(tmp, "w") as f:
       data = f.create_group("data")
       total = 0
@@ -254,13 +250,6 @@ def _write(path: str, episodes: list[dict], layout: Mapping[str, tuple[int, int]
         mask = f.create_group("mask")
         for split, arr in split_names.items():
           mask.create_dataset(split, data=arr)
-    with open(tmp, "rb+") as fh:
-      os.fsync(fh.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
 
 
 # --- import ---------------------------------------------------------------------------------------
