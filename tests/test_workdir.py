@@ -156,3 +156,19 @@ def test_branches_section_switched_off_keeps_fingerprints():
   cfg.branches = base_config("square", "ci").branches
   cfg.branches.enabled = False
   assert fingerprints(cfg) == LEGACY["ci"]
+
+
+def test_atomic_path_replaces_on_success_and_leaves_the_target_on_error(tmp_path):
+  from ppguide_jax import checkpoint
+  target = tmp_path / "sub" / "out.txt"
+  with checkpoint.atomic_path(str(target), suffix=".txt") as tmp:
+    assert tmp.endswith(".txt") and os.path.dirname(tmp) == str(target.parent)
+    with open(tmp, "w") as f:
+      f.write("first")
+  assert target.read_text() == "first"
+  with pytest.raises(KeyboardInterrupt):
+    with checkpoint.atomic_path(str(target)) as tmp:
+      with open(tmp, "w") as f:
+        f.write("half")
+      raise KeyboardInterrupt
+  assert target.read_text() == "first" and os.listdir(target.parent) == ["out.txt"]
