@@ -309,6 +309,23 @@ def videos_section(videos_dir: str, out: str) -> list[str]:
   return lines
 
 
+def _replay_lines(r) -> list[str]:
+  """What the replay error means (work directories from before 2026-12-17 lack the summary)."""
+  if not r:
+    return []
+  pos = ", ".join(f"{q}: {v['beyond_tol']}/{v['states']}" for q, v in r["by_position"].items())
+  lines = ["", f"Replay: median difference {r['median']:.2g}; {r['states_beyond_tol']} states beyond {r['tol']:g} "
+           f"(by position: {pos}). Where the replay diverged (the rollout and the replay are different compiled "
+           "programs, and contact can amplify their last-bit differences), a branch starts from the state the same "
+           "recorded actions reach in the replay, not the recorded one: the candidates of a state still share its replayed state, so relevance and the "
+           "within-state AUC are unaffected, but the state's bag outcome (the \"by bag\" rows) is the recorded "
+           "episode's. Branch success of the states:", "", "| states | count | branch success |", "| --- | --- | --- |"]
+  for name, v in r["branch_success"].items():
+    rate = "-" if v["states"] == 0 else f"{100 * v['success']:.1f}%"
+    lines.append(f"| {name} | {v['states']} | {rate} |")
+  return lines
+
+
 def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
   """The report's "Does the guide rank actions?" section (and its plot) from the branches stage."""
   with open(os.path.join(branches_dir, "diagnostics.json")) as f:
@@ -321,7 +338,8 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"continued with the unguided policy under {d['num_continuations']} seeds (common to the candidates); "
            f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
            f"{100 * d['base_success']:.1f}%. States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
-           f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).", "",
+           f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).",
+           *_replay_lines(d.get("replay")), "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
            "beyond the continuation noise (within-state permutation test at 5%; about 5% under no effect of the "
            f"action); mean spread (best - worst candidate) {rel['spread_mean']:.2f}.", "",

@@ -51,3 +51,25 @@ def test_paired_difference_and_holm():
   np.testing.assert_allclose([adj[1], adj[3], adj[0]], [0.03, 0.04, 0.04])
   with pytest.raises(ValueError, match="paired"):
     stats.paired_difference(base, other[:10])
+
+
+def test_replay_summary_counts_diverged_states_by_position_and_bag():
+  from ppguide_jax.pipeline.branches import _replay_summary
+  from ppguide_jax.report import _replay_lines
+  err = np.array([0.0, 1e-7, 0.5, 30.0])
+  positions = np.array([0.1, 0.1, 0.9, 0.9])
+  success = np.zeros((4, 2, 2), bool)
+  success[0] = True  # a matched state of a successful bag: branch success 1
+  success[2, 0] = True  # a diverged state of a successful bag: 0.5
+  bag = np.array([True, False, True, False])
+  r = _replay_summary(err, positions, success, bag)
+  assert r["states_beyond_tol"] == 2 and r["median"] == pytest.approx(0.25)
+  assert r["by_position"]["0.1"] == {"states": 2, "beyond_tol": 0, "median": pytest.approx(5e-8)}
+  assert r["by_position"]["0.9"]["beyond_tol"] == 2
+  bs = r["branch_success"]
+  assert bs["successful bags, replay matched"] == {"states": 1, "success": 1.0}
+  assert bs["successful bags, replay diverged"] == {"states": 1, "success": 0.5}
+  assert bs["failed bags, replay diverged"] == {"states": 1, "success": 0.0}
+  text = "\n".join(_replay_lines(r))
+  assert "2 states beyond 0.001" in text and "| successful bags, replay diverged | 1 | 50.0% |" in text
+  assert _replay_lines(None) == []  # a work directory from before the summary

@@ -63,6 +63,30 @@ def _value_rows(obs, cands, rate):
           cands.reshape((s * n,) + cands.shape[2:]), rate.reshape(-1))
 
 
+REPLAY_TOL = 1e-3  # normalised units: a replayed state this close to the rollout's counts as the same
+
+
+def _replay_summary(state_err, positions, success, bag_success) -> dict:
+  """How closely the replayed states match the rollouts' (per-state max abs difference of the
+  normalised observation history), by position, and the branch success of the states whose
+  replay matched or diverged, split by their bag's outcome."""
+  close = state_err <= REPLAY_TOL
+  rate = success.reshape(success.shape[0], -1).mean(1)
+
+  def mean_or_nan(m):
+    return float(rate[m].mean()) if m.any() else float("nan")
+
+  return {"tol": REPLAY_TOL, "median": float(np.median(state_err)), "states_beyond_tol": int((~close).sum()),
+          "by_position": {f"{q:g}": {"states": int(np.isclose(positions, q).sum()),
+                                     "beyond_tol": int((~close & np.isclose(positions, q)).sum()),
+                                     "median": float(np.median(state_err[np.isclose(positions, q)]))}
+                          for q in np.unique(positions)},
+          "branch_success": {f"{bag} bags, replay {kind}": {"states": int((m & sel).sum()),
+                                                            "success": mean_or_nan(m & sel)}
+                             for bag, m in (("successful", bag_success), ("failed", ~bag_success))
+                             for kind, sel in (("matched", close), ("diverged", ~close))}}
+
+
 def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir: str, relabel_dir: str,
                    classifiers_dir: str, out: str) -> dict:
   b = cfg.branches
@@ -88,7 +112,11 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
                                 prefix_chunks=a["act_chunks"][rows][sel.bag], valid_length=mask.sum(1)[sel.bag],
                                 chunk=int(b.chunk), desc="branches")
   stored_obs = a["obs_chunks"][rows][sel.bag, sel.call]
-  replay_err = float(np.max(np.abs(np.asarray(res.obs) - stored_obs)))
+  # Per state: how far the replayed condition is from the rollout's. Contact (a grasp) can amplify
+  # the physics' last-bit differences into a different state; its candidates still all start from
+  # the same replayed state, so the within-state comparisons hold either way.
+  state_err = np.max(np.abs(np.asarray(res.obs) - stored_obs), axis=(1, 2))
+  replay_err = float(np.max(state_err))
   succ = np.asarray(res.success, bool)
   obs, cands = np.asarray(res.obs, np.float32), np.asarray(res.cand_chunks, np.float32)
   key_stats = jax.random.fold_in(key, _KEY_STATS)
@@ -103,6 +131,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   positions = np.asarray(sel.position)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
+          "replay": _replay_summary(state_err, positions, succ, np.asarray(sel.success)),
           "relevance": {"share": float(rel.share), "spread_mean": float(np.mean(rel.spread)),
                         "excess_variance_mean": float(np.mean(rel.excess_variance)),
                         "by_position": relevance_by((f"{q:g}", np.isclose(positions, q)) for q in np.unique(positions)),
@@ -168,6 +197,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   checkpoint.save_arrays(os.path.join(out, "branches.npz"),
                          {"success": succ, "success_step": np.asarray(res.success_step), "cand_chunks": cands, "obs": obs,
                           "bag": rows[sel.bag], "call": np.asarray(sel.call), "position": positions,
+                          "replay_err": state_err.astype(np.float32),
                           "bag_success": np.asarray(sel.success), "p_value": p_val, "classifier_scores": cls_scores,
                           "mil_attention": mil_att, "value_oof": value_oof, "value_loss": np.asarray(value_losses)})
   checkpoint.save_tree(os.path.join(out, "value_guide.msgpack"), value_params)
