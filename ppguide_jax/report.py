@@ -36,6 +36,8 @@ def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _load_methods(cfg, eval_dir):
+  if eval_dir is None:  # a partial report before the evaluation began: the branch section alone
+    return {}
   return {m: checkpoint.load_arrays(os.path.join(eval_dir, f"{m}.npz")) for m in cfg.eval.methods
           if os.path.exists(os.path.join(eval_dir, f"{m}.npz"))}
 
@@ -194,7 +196,7 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
 
 def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   """Writes report.md, results.csv and PNG plots into ``out``."""
-  results = _load_methods(cfg, dirs["evaluation"])
+  results = _load_methods(cfg, dirs.get("evaluation"))
   rows = table_rows(cfg, results)
   fields = ["task", "epoch", "method", "success", "ci_low", "ci_high", "diff_vs_dp", "diff_low", "diff_high",
             "p_vs_dp", "p_holm", "mde", "episodes", "val_success", "z", "w_sr", "w_fr", "shift"]

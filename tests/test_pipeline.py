@@ -88,6 +88,11 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
   sweep(work, root / "cache", "--partial_report")
   text = (work / "report_partial" / "report.md").read_text()
   assert "## Does the guide rank actions?" in text and "| DP |" not in text
+  # A time limit during the branches' successors, before the evaluation wrote anything: the same.
+  shutil.rmtree(work / "evaluation.partial")
+  sweep(work, root / "cache", "--partial_report")
+  text = (work / "report_partial" / "report.md").read_text()
+  assert "## Does the guide rank actions?" in text and "Replay: median difference" in text
   shutil.rmtree(work / "report_partial")
   shutil.rmtree(work / "branches")
   proc = sweep(work, root / "cache", "--partial_report", wait=False)
