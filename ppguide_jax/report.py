@@ -224,7 +224,8 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
            "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints.", ""]
   missing = [m for m in cfg.eval.methods if m not in results]
   if missing:
-    lines += [f"Not evaluated yet (the evaluation stage was cut short; rerun to resume): {', '.join(missing)}.", ""]
+    why = "the evaluation stage was cut short" if results else "the evaluation has not begun"
+    lines += [f"Not evaluated yet ({why}; rerun to resume): {', '.join(missing)}.", ""]
   lines.append("| epoch | method | success | 95% CI | vs DP [95% CI] | p (Holm) | MDE | episodes | val | cell |")
   lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
   for r in rows:
@@ -273,11 +274,13 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     lines += branches_section(dirs["branches"], out, plots)
   if "videos" in dirs:
     lines += videos_section(dirs["videos"], out)
-  ev = stage_summaries.get("evaluation", {}).get("wall_s_by_method", {})
-  total_eps = sum(int(r["episodes"]) for r in results.values())
-  total_s = sum(float(r["wall_s"]) for r in results.values())
-  lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
-            "episodes/s, compile included); per method: " + ", ".join(f"{k} {v:.1f} s" for k, v in ev.items()), ""]
+  if results:  # each method's own time (a partial evaluation has no stage summary yet)
+    total_eps = sum(int(r["episodes"]) for r in results.values())
+    total_s = sum(float(r["wall_s"]) for r in results.values())
+    lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
+              "episodes/s, compile included); per method: "
+              + ", ".join(f"{m} {float(r['wall_s']):.1f} s" for m, r in results.items())]
+  lines += [""]
   lines += [f"![{p}]({p})" for p in plots]
   lines += ["", f"JAX {jax.__version__}, backend {jax.default_backend()}, devices: "
             f"{', '.join(d.device_kind for d in jax.local_devices())}."]
