@@ -66,6 +66,11 @@ def _value_rows(obs, cands, rate):
 REPLAY_TOL = 1e-3  # normalised units: a replayed state this close to the rollout's counts as the same
 
 
+def _position_groups(positions) -> list:
+  """[(label, mask over states)] for each distinct call position, in increasing order."""
+  return [(f"{q:g}", np.isclose(positions, q)) for q in np.unique(positions)]
+
+
 def _replay_summary(state_err, positions, success, bag_success) -> dict:
   """How closely the replayed states match the rollouts' (per-state max abs difference of the
   normalised observation history), by position, and the branch success of the states whose
@@ -77,10 +82,8 @@ def _replay_summary(state_err, positions, success, bag_success) -> dict:
     return float(rate[m].mean()) if m.any() else float("nan")
 
   return {"tol": REPLAY_TOL, "median": float(np.median(state_err)), "states_beyond_tol": int((~close).sum()),
-          "by_position": {f"{q:g}": {"states": int(np.isclose(positions, q).sum()),
-                                     "beyond_tol": int((~close & np.isclose(positions, q)).sum()),
-                                     "median": float(np.median(state_err[np.isclose(positions, q)]))}
-                          for q in np.unique(positions)},
+          "by_position": {q: {"states": int(m.sum()), "beyond_tol": int((~close & m).sum()),
+                              "median": float(np.median(state_err[m]))} for q, m in _position_groups(positions)},
           "branch_success": {f"{bag} bags, replay {kind}": {"states": int((m & sel).sum()),
                                                             "success": mean_or_nan(m & sel)}
                              for bag, m in (("successful", bag_success), ("failed", ~bag_success))
@@ -134,7 +137,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
           "replay": _replay_summary(state_err, positions, succ, np.asarray(sel.success)),
           "relevance": {"share": float(rel.share), "spread_mean": float(np.mean(rel.spread)),
                         "excess_variance_mean": float(np.mean(rel.excess_variance)),
-                        "by_position": relevance_by((f"{q:g}", np.isclose(positions, q)) for q in np.unique(positions)),
+                        "by_position": relevance_by(_position_groups(positions)),
                         "by_bag": relevance_by((("successful", sel.success), ("failed", ~sel.success)))}}
 
   # Does the guide rank actions?
