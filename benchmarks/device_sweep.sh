@@ -4,6 +4,11 @@
 # a time limit, and copies the small results to $OUT. A call cut by the limit is resumed by the
 # next call on the same warm machine (the pipeline resumes from its finished stages).
 #   bash benchmarks/device_sweep.sh <limit_s> [extra sweep flags...]
+# The sweep gets SIGTERM at <limit_s> and SIGKILL 30 s later; packing takes about 20 s more, so give
+# the device call a limit of at least <limit_s> + 60 (a call cut before the packing returns nothing).
+# RESTORE=<dir> (a fresh machine, e.g. RESTORE=results/square/h100_2026-12-17/workdir_files):
+# rebuild the stages up to `branches`, check them against <dir>/digests.json and, if they match,
+# resume the evaluation from <dir>/evaluation.partial (benchmarks/restore_eval.py).
 set -u
 limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}
@@ -12,7 +17,12 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 mkdir -p "$wd"
 start=$(date +%s)
-timeout "$limit" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+if [ -n "${RESTORE:-}" ] && [ ! -d "$wd/evaluation" ] && [ ! -d "$wd/evaluation.partial" ]; then
+  timeout --kill-after=30 "$limit" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+    --until=branches >>"$wd/sweep.log" 2>&1 && python3 -m benchmarks.restore_eval restore --workdir="$wd" --source="$RESTORE"
+fi
+left=$(( limit - ($(date +%s) - start) )); [ "$left" -gt 10 ] || left=10
+timeout --kill-after=30 "$left" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
   >>"$wd/sweep.log" 2>&1
 echo "sweep rc=$? after $(( $(date +%s) - start )) s"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60

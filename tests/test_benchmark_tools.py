@@ -102,3 +102,36 @@ def test_bf16_gate_passes_only_inside_three_points():
   assert not g["passed"] and g["ci_high"] < 0 and g["n_worse"] > 0 and g["n_better"] == 0
   few = bf16_gate(f32[:, :100], f32[:, :100])  # identical but too few seeds: no pass
   assert not few["passed"] and not few["enough_seeds"]
+
+
+def test_restore_eval_checks_rebuilt_stages_before_putting_files_back(tmp_path):
+  from benchmarks import restore_eval
+  from ppguide_jax import checkpoint
+
+  def stages(root, attention):
+    checkpoint.save_arrays(str(root / "mil" / "attention.npz"), {"attention": attention})
+    (root / "mil" / "params.msgpack").write_bytes(b"\x01\x02")
+    (root / "mil" / "fingerprint").write_text("abc")
+    (root / "mil" / "stage.json").write_text("{}")  # wall times: not compared
+
+  for d in ("returned/mil", "source/evaluation.partial", "fresh/mil", "other/mil"):
+    (tmp_path / d).mkdir(parents=True)
+  att = np.arange(6, dtype=np.float32)
+  stages(tmp_path / "returned", att)
+  (tmp_path / "source" / "evaluation.partial" / "DP.npz").write_bytes(b"dp")
+  restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={tmp_path / 'source' / 'digests.json'}"])
+  assert sorted(json.loads((tmp_path / "source" / "digests.json").read_text())) == [
+      "mil/attention.npz", "mil/fingerprint", "mil/params.msgpack"]
+  # A rebuild with the same arrays (an .npz written at another time) matches: the files come back.
+  stages(tmp_path / "fresh", att.copy())
+  msg = restore_eval.restore(str(tmp_path / "fresh"), str(tmp_path / "source"))
+  assert "restored ['DP.npz']" in msg
+  assert (tmp_path / "fresh" / "evaluation.partial" / "DP.npz").read_bytes() == b"dp"
+  assert "already has an evaluation" in restore_eval.restore(str(tmp_path / "fresh"), str(tmp_path / "source"))
+  # One array that differs in its last bit: named, and nothing is copied.
+  flipped = att.copy().view(np.uint32)
+  flipped[3] ^= 1
+  stages(tmp_path / "other", flipped.view(np.float32))
+  with pytest.raises(SystemExit, match=r"different: \['mil/attention.npz'\]"):
+    restore_eval.restore(str(tmp_path / "other"), str(tmp_path / "source"))
+  assert not (tmp_path / "other" / "evaluation.partial").exists()
