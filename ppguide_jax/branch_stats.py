@@ -7,6 +7,7 @@ and R continuation seeds. All functions are pure (NumPy / JAX) and take their PR
 from __future__ import annotations
 
 import functools
+import itertools
 from typing import Callable
 
 import jax
@@ -162,6 +163,70 @@ def within_state_auc(scores, success, key: jax.Array, num_bootstrap: int = 2000)
   return WithinStateAUC(auc=np.float64(wins.sum() / total), lo=np.float64(lo), hi=np.float64(hi),
                         num_states=np.int64(informative.size), num_pairs=np.int64(total),
                         state_pairs=pairs, state_wins=wins)
+
+
+@struct.dataclass
+class SelectionHeadroom:
+  """How much choosing among a state's candidates could add, and where the outcome's variance is.
+
+  Attributes:
+    gain: () split-half oracle gain: per state, the candidate with the highest success on one half
+      of the continuation seeds, scored on the other half, minus the mean candidate on that half;
+      averaged over the splits and the states. About the most a perfect re-ranker of these N
+      samples adds (optimism-free: picked and scored on different seeds); 0 when the action does
+      not matter.
+    lo, hi: () bootstrap 95% interval of ``gain`` (states resampled).
+    state_gain: (S,) the per-state gain.
+    var_total, var_states, var_candidates, var_noise: () variance of the 0/1 outcome, of the
+      state means, of the candidate means around their state's, and of the outcomes around their
+      candidate's (population variances; var_total = the sum of the three).
+    var_candidates_null: () the between-candidate variance continuation noise alone gives
+      (var_noise / (R - 1)): var_candidates near it means the action adds nothing detectable.
+  """
+  gain: np.ndarray
+  lo: np.ndarray
+  hi: np.ndarray
+  state_gain: np.ndarray
+  var_total: np.ndarray
+  var_states: np.ndarray
+  var_candidates: np.ndarray
+  var_noise: np.ndarray
+  var_candidates_null: np.ndarray
+
+
+def selection_headroom(success, key: jax.Array, num_bootstrap: int = 2000) -> SelectionHeadroom:
+  """The ceiling of re-ranking a state's candidates, from their branch outcomes.
+
+  Args:
+    success: (S, N, R) bool branch outcomes, R >= 2 (the split needs two halves).
+    key: PRNG key of the bootstrap (candidates tied on the picking half count by their mean).
+    num_bootstrap: bootstrap resamples of the states.
+
+  Returns:
+    SelectionHeadroom (see there), NumPy values.
+  """
+  success = _check_success(success)
+  _check_count("num_bootstrap", num_bootstrap)
+  S, N, R = success.shape
+  if R < 2:
+    raise ValueError(f"selection_headroom needs at least 2 continuations, got R={R}")
+  y = success.astype(np.float64)
+  gains = []
+  for pick in itertools.combinations(range(R), R // 2):
+    rest = [r for r in range(R) if r not in pick]
+    picked = y[:, :, list(pick)].mean(-1)
+    best = picked == picked.max(1, keepdims=True)  # ties: the mean over the tied (a uniform tie break's expectation)
+    scored = y[:, :, rest].mean(-1)
+    gains.append((scored * best).sum(1) / best.sum(1) - scored.mean(1))
+  state_gain = np.mean(gains, 0)
+  idx = np.asarray(jax.random.randint(key, (num_bootstrap, S), 0, S))
+  lo, hi = np.percentile(state_gain[idx].mean(1), [2.5, 97.5])
+  m_state, m_cand = y.mean((1, 2)), y.mean(2)
+  var_noise = (y - m_cand[..., None]).var()
+  return SelectionHeadroom(gain=np.float64(state_gain.mean()), lo=np.float64(lo), hi=np.float64(hi),
+                           state_gain=state_gain, var_total=np.float64(y.var()), var_states=np.float64(m_state.var()),
+                           var_candidates=np.float64((m_cand - m_state[:, None]).var()),
+                           var_noise=np.float64(var_noise), var_candidates_null=np.float64(var_noise / (R - 1)))
 
 
 def gradient_anatomy(logit_fn: Callable[[jax.Array, jax.Array], jax.Array], obs, act, labels) -> dict:

@@ -331,6 +331,20 @@ def _replay_lines(r) -> list[str]:
   return lines
 
 
+def _headroom_lines(h) -> list[str]:
+  """The headroom paragraph of the branches section; nothing for a work directory from before it."""
+  if not h:
+    return []
+  by_pos = ", ".join(f"{q}: {100 * v['gain']:+.1f}" for q, v in h["by_position"].items())
+  return ["", f"**Headroom of choosing among the policy's chunks**: a split-half oracle (each state's best "
+          f"candidate on half the continuation seeds, scored on the other half) adds {100 * h['gain']:+.1f} points "
+          f"[95% CI {100 * h['lo']:+.1f}, {100 * h['hi']:+.1f}] over the mean candidate (by position: {by_pos}); "
+          "about the most a perfect re-ranker of these samples could add. Variance of the outcome "
+          f"{h['var_total']:.4f}: between states {h['var_states']:.4f} ({100 * h['var_states'] / max(h['var_total'], 1e-12):.0f}%), "
+          f"between candidates {h['var_candidates']:.4f} (continuation noise alone gives {h['var_candidates_null']:.4f}), "
+          f"continuation noise {h['var_noise']:.4f}."]
+
+
 def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
   """The report's "Does the guide rank actions?" section (and its plot) from the branches stage."""
   with open(os.path.join(branches_dir, "diagnostics.json")) as f:
@@ -353,6 +367,7 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
     for g, v in rel[group].items():
       label = f"{g} bags" if group == "by_bag" else f"position {g}"
       lines.append(f"| {label} ({v['states']}) | {100 * v['share']:.1f}% | {v['spread']:.2f} |")
+  lines += _headroom_lines(d.get("headroom"))
   lines += ["", "**Within-state AUC** of each scorer against the candidates' branch success (pooled over the "
             "pairs of candidates of one state whose success differs; 0.5 = no ranking; bootstrap 95% interval "
             "over states; the classifiers score log P(SR) - log P(FR) of the clean chunk):", "",

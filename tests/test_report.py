@@ -73,3 +73,42 @@ def test_replay_summary_counts_diverged_states_by_position_and_bag():
   text = "\n".join(_replay_lines(r))
   assert "2 states beyond 0.001" in text and "| successful bags, replay diverged | 1 | 50.0% |" in text
   assert _replay_lines(None) == []  # a work directory from before the summary
+
+
+def test_selection_headroom_of_a_decisive_and_an_irrelevant_action():
+  import jax
+  import pytest
+  from ppguide_jax import branch_stats
+  from ppguide_jax.pipeline.branches import _headroom_summary
+  from ppguide_jax.report import _headroom_lines
+  key = jax.random.key(0)
+  # Candidate 2 of every state always succeeds, the other three never: a perfect pick adds 1 - 1/4.
+  decisive = np.zeros((6, 4, 4), bool)
+  decisive[:, 2] = True
+  h = branch_stats.selection_headroom(decisive, key)
+  assert h.gain == pytest.approx(0.75) and h.lo == pytest.approx(0.75) and h.hi == pytest.approx(0.75)
+  assert h.var_noise == 0 and h.var_candidates == pytest.approx(0.1875)
+  # The outcome depends on the state and the continuation seed only: nothing to gain, no candidate variance.
+  rng = np.random.default_rng(0)
+  irrelevant = np.repeat(rng.random((50, 1, 4)) < 0.5, 8, axis=1)
+  h = branch_stats.selection_headroom(irrelevant, key)
+  assert h.gain == 0 and h.var_candidates == 0
+  # Independent coin flips: the oracle's pick does not carry over to the other seeds, so the gain
+  # is unbiased around 0 (sd about 0.013 per draw of 400 states; a 95% CI misses 0 in 1 draw of 20).
+  gains = [float(branch_stats.selection_headroom(rng.random((400, 8, 4)) < 0.5, jax.random.key(i),
+                                                 num_bootstrap=10).gain) for i in range(20)]
+  assert abs(np.mean(gains)) < 0.01 and max(abs(g) for g in gains) < 0.06
+  coins = rng.random((400, 8, 4)) < 0.5
+  h = branch_stats.selection_headroom(coins, key)
+  assert h.lo < h.gain < h.hi
+  assert h.var_total == pytest.approx(h.var_states + h.var_candidates + h.var_noise)
+  assert h.var_candidates == pytest.approx(h.var_candidates_null, rel=0.2)
+  with pytest.raises(ValueError, match="at least 2 continuations"):
+    branch_stats.selection_headroom(coins[..., :1], key)
+  positions = np.repeat([0.1, 0.5], 3)
+  summary = _headroom_summary(decisive, positions, key)
+  assert summary["by_position"]["0.1"] == {"states": 3, "gain": pytest.approx(0.75)}
+  assert _headroom_summary(decisive[..., :1], positions, key) is None
+  text = "\n".join(_headroom_lines(summary))
+  assert "adds +75.0 points [95% CI +75.0, +75.0]" in text and "0.1: +75.0, 0.5: +75.0" in text
+  assert _headroom_lines(None) == []

@@ -90,6 +90,19 @@ def _replay_summary(state_err, positions, success, bag_success) -> dict:
                              for kind, sel in (("matched", close), ("diverged", ~close))}}
 
 
+def _headroom_summary(success, positions, key) -> dict | None:
+  """branch_stats.selection_headroom as JSON, with the gain by call position; None when R < 2."""
+  if success.shape[-1] < 2:
+    return None
+  h = branch_stats.selection_headroom(success, key)
+  return {"gain": float(h.gain), "lo": float(h.lo), "hi": float(h.hi),
+          "var_total": float(h.var_total), "var_states": float(h.var_states),
+          "var_candidates": float(h.var_candidates), "var_noise": float(h.var_noise),
+          "var_candidates_null": float(h.var_candidates_null),
+          "by_position": {q: {"states": int(m.sum()), "gain": float(h.state_gain[m].mean())}
+                          for q, m in _position_groups(positions)}}
+
+
 def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir: str, relabel_dir: str,
                    classifiers_dir: str, out: str) -> dict:
   b = cfg.branches
@@ -138,7 +151,8 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
           "relevance": {"share": float(rel.share), "spread_mean": float(np.mean(rel.spread)),
                         "excess_variance_mean": float(np.mean(rel.excess_variance)),
                         "by_position": relevance_by(_position_groups(positions)),
-                        "by_bag": relevance_by((("successful", sel.success), ("failed", ~sel.success)))}}
+                        "by_bag": relevance_by((("successful", sel.success), ("failed", ~sel.success)))},
+          "headroom": _headroom_summary(succ, positions, jax.random.fold_in(key_stats, 4))}
 
   # Does the guide rank actions?
   gc = guide_config(cfg)

@@ -19,16 +19,17 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def split_half_gain(s, rng):
+def split_half_gain(s):
   """s: (S, N, R) 0/1. Per state: success of the candidate best on half the seeds, scored on the
   other half, minus the mean candidate's success on that half; averaged over the splits."""
-  S, _, R = s.shape
+  R = s.shape[2]
   gains = []
   for pick_seeds in itertools.combinations(range(R), R // 2):
     eval_seeds = [r for r in range(R) if r not in pick_seeds]
-    pick = s[:, :, list(pick_seeds)].mean(-1) + 1e-6 * rng.random(s.shape[:2])  # random tie break
+    picked = s[:, :, list(pick_seeds)].mean(-1)
+    best = picked == picked.max(1, keepdims=True)  # ties: the mean over the tied candidates
     ev = s[:, :, eval_seeds].mean(-1)
-    gains.append(ev[np.arange(S), pick.argmax(1)] - ev.mean(1))
+    gains.append((ev * best).sum(1) / best.sum(1) - ev.mean(1))
   return np.mean(gains, 0)  # (S,)
 
 
@@ -44,10 +45,10 @@ def main():
   print(f"variance of the outcome {s.var():.4f}: between states {between_states:.4f} "
         f"({between_states / s.var():.0%}), between candidates {between_cands:.4f}, continuation noise {noise:.4f}")
   print(f"between-candidate variance from continuation noise alone (no effect of the action): {noise / (R - 1):.4f}")
-  gain = split_half_gain(s, rng)
+  gain = split_half_gain(s)
   boot = np.array([gain[rng.integers(0, S, S)].mean() for _ in range(4000)])
   lo, hi = np.percentile(boot, [2.5, 97.5])
-  print(f"split-half oracle: +{100 * gain.mean():.1f} points over the mean candidate [95% CI {100 * lo:+.1f}, {100 * hi:+.1f}]")
+  print(f"split-half oracle (same as ppguide_jax.branch_stats.selection_headroom): +{100 * gain.mean():.1f} points over the mean candidate [95% CI {100 * lo:+.1f}, {100 * hi:+.1f}]")
   pos = b["position"]
   for q in np.unique(pos):
     m = np.isclose(pos, q)
