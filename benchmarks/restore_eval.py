@@ -11,7 +11,7 @@ really are the same. This tool checks that by content digests and only then puts
   python -m benchmarks.restore_eval restore --workdir=<workdir> --source=<dir>
 
 <dir> holds digests.json and evaluation.partial/ (the returned per-method files and fingerprint).
-Digests are of the contents (arrays of an .npz, bytes of anything else): an .npz's bytes carry
+Digests are of the contents (an .npz's arrays in name order, bytes of anything else): an .npz's bytes carry
 zip timestamps, its arrays do not.
 """
 import argparse
@@ -33,7 +33,7 @@ SUFFIXES = (".npz", ".msgpack", "fingerprint")
 
 
 def content_digest(path: str) -> str:
-  """SHA-256 of an .npz's arrays (names, shapes, dtypes, bytes) or of another file's bytes."""
+  """SHA-256 of an .npz's arrays in name order (shapes, dtypes, bytes) or of another file's bytes."""
   if path.endswith(".npz"):
     with np.load(path, allow_pickle=False) as z:
       return repro.digest({k: z[k] for k in z.files})
