@@ -8,7 +8,9 @@
 # the device call a limit of at least <limit_s> + 60 (a call cut before the packing returns nothing).
 # RESTORE=<dir> (a fresh machine, e.g. RESTORE=results/square/h100_2026-12-17/workdir_files):
 # rebuild the stages up to `branches`, check them against <dir>/digests.json and, if they match,
-# resume the evaluation from <dir>/evaluation.partial (benchmarks/restore_eval.py).
+# resume the evaluation from <dir>/evaluation.partial (benchmarks/restore_eval.py). When <dir> holds
+# the branches stage whole (branches/stage.json and its files), the rebuild stops at classifiers
+# and the branches stage is taken from <dir> after its files and the rebuilt stages check out.
 set -u
 limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}
@@ -18,8 +20,9 @@ python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 mkdir -p "$wd"
 start=$(date +%s)
 if [ -n "${RESTORE:-}" ] && [ ! -d "$wd/evaluation" ] && [ ! -d "$wd/evaluation.partial" ]; then
+  until=branches; [ -f "$RESTORE/branches/stage.json" ] && until=classifiers
   timeout --kill-after=30 "$limit" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
-    --until=branches >>"$wd/sweep.log" 2>&1 && python3 -m benchmarks.restore_eval restore --workdir="$wd" --source="$RESTORE"
+    --until=$until >>"$wd/sweep.log" 2>&1 && python3 -m benchmarks.restore_eval restore --workdir="$wd" --source="$RESTORE"
 fi
 left=$(( limit - ($(date +%s) - start) )); [ "$left" -gt 10 ] || left=10
 timeout --kill-after=30 "$left" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \

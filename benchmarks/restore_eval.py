@@ -11,6 +11,11 @@ really are the same. This tool checks that by content digests and only then puts
   python -m benchmarks.restore_eval restore --workdir=<workdir> --source=<dir>
 
 <dir> holds digests.json and evaluation.partial/ (the returned per-method files and fingerprint).
+A finished stage of STAGES that came back whole (``<dir>/<stage>/stage.json`` and every file it
+lists, e.g. the branches stage, 200 s on an H100) need not be rebuilt: stop the rebuild before it
+(``--until=classifiers``) and ``restore`` copies it in, after checking its files against the
+sizes and sha256 in its stage.json and against digests.json, and after the stages before it
+matched. The pipeline then takes it as done (its fingerprint is the config's).
 Digests are of the contents (an .npz's arrays in name order, bytes of anything else): an .npz's bytes carry
 zip timestamps, its arrays do not.
 """
@@ -24,6 +29,7 @@ import sys
 import numpy as np
 
 from benchmarks import repro
+from ppguide_jax.pipeline.workdir import file_checksums
 
 # The stages whose outputs the evaluation reads (demos / policy / rollouts are too large to come
 # back; the classifiers, the MIL and the branches' value guide are computed from them, so a
@@ -41,26 +47,48 @@ def content_digest(path: str) -> str:
     return hashlib.sha256(f.read()).hexdigest()
 
 
+def stage_digests_of(d: str) -> dict[str, str]:
+  """{file: digest} of one stage folder's outputs."""
+  return {name: content_digest(os.path.join(d, name)) for name in sorted(os.listdir(d)) if name.endswith(SUFFIXES)}
+
+
 def stage_digests(workdir: str) -> dict[str, str]:
   """{"<stage>/<file>": digest} for the outputs of STAGES found in ``workdir``."""
   out = {}
   for stage in STAGES:
     d = os.path.join(workdir, stage)
-    if not os.path.isdir(d):
-      continue
-    for name in sorted(os.listdir(d)):
-      if name.endswith(SUFFIXES):
-        out[f"{stage}/{name}"] = content_digest(os.path.join(d, name))
+    if os.path.isdir(d):
+      out.update({f"{stage}/{k}": v for k, v in stage_digests_of(d).items()})
   return out
 
 
+def whole_stage(source: str, stage: str) -> str | None:
+  """``source``/<stage> if it holds a finished stage whose files all match its stage.json (sizes
+  and sha256); else None."""
+  d = os.path.join(source, stage)
+  try:
+    with open(os.path.join(d, "stage.json")) as f:
+      listed = json.load(f)["files"]
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
+  return d if listed and file_checksums(d) == {k: list(v) for k, v in listed.items()} else None
+
+
 def restore(workdir: str, source: str) -> str:
-  """Checks ``workdir``'s rebuilt stages against ``source``/digests.json and copies
-  ``source``/evaluation.partial into ``workdir``. Returns what it did; raises SystemExit naming
-  the files that differ or are missing (then nothing is copied)."""
+  """Checks ``workdir``'s rebuilt stages against ``source``/digests.json, copies in the stages
+  that were not rebuilt from ``source`` (whole, checked; only after the rebuilt ones) and
+  ``source``/evaluation.partial. Returns what it did; raises SystemExit naming the files that
+  differ or are missing (then nothing is copied)."""
   with open(os.path.join(source, "digests.json")) as f:
     want = json.load(f)
   have = stage_digests(workdir)
+  wanted = [s for s in STAGES if any(k.startswith(s + "/") for k in want)]
+  rebuilt = [s for s in wanted if os.path.isdir(os.path.join(workdir, s))]
+  # Stages missing from the rebuild may come from `source` when they follow every rebuilt one.
+  taken = {s: whole_stage(source, s) for s in wanted[len(rebuilt):]} if wanted[:len(rebuilt)] == rebuilt else {}
+  for s, d in taken.items():
+    if d is not None:
+      have.update({f"{s}/{k}": v for k, v in stage_digests_of(d).items()})
   missing = sorted(k for k in want if k not in have)
   differ = sorted(k for k in want if k in have and have[k] != want[k])
   if missing or differ:
@@ -70,12 +98,18 @@ def restore(workdir: str, source: str) -> str:
   dst = os.path.join(workdir, "evaluation.partial")
   if os.path.exists(os.path.join(workdir, "evaluation")) or os.path.exists(dst):
     return f"restore_eval: {workdir} already has an evaluation; nothing restored"
+  for s, d in taken.items():
+    tmp = os.path.join(workdir, s + ".restore_tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(d, tmp)
+    os.replace(tmp, os.path.join(workdir, s))
   src = os.path.join(source, "evaluation.partial")
   tmp = dst + ".restore_tmp"
   shutil.rmtree(tmp, ignore_errors=True)
   shutil.copytree(src, tmp)
   os.replace(tmp, dst)
-  return f"restore_eval: {len(want)} stage files match; restored {sorted(os.listdir(dst))}"
+  whole = f"; stages taken whole: {sorted(taken)}" if taken else ""
+  return f"restore_eval: {len(want)} stage files match{whole}; restored {sorted(os.listdir(dst))}"
 
 
 def main(argv=None) -> None:

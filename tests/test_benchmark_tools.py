@@ -135,3 +135,41 @@ def test_restore_eval_checks_rebuilt_stages_before_putting_files_back(tmp_path):
   with pytest.raises(SystemExit, match=r"different: \['mil/attention.npz'\]"):
     restore_eval.restore(str(tmp_path / "other"), str(tmp_path / "source"))
   assert not (tmp_path / "other" / "evaluation.partial").exists()
+
+
+def test_restore_eval_takes_a_whole_returned_stage_only_when_its_files_check_out(tmp_path):
+  from benchmarks import restore_eval
+  from ppguide_jax import checkpoint
+  from ppguide_jax.pipeline.workdir import file_checksums
+
+  def mil(root):
+    (root / "mil").mkdir(parents=True)
+    checkpoint.save_arrays(str(root / "mil" / "attention.npz"), {"attention": np.arange(4.0)})
+
+  def branches(root):
+    d = root / "branches"
+    d.mkdir(parents=True)
+    checkpoint.save_arrays(str(d / "branches.npz"), {"success": np.array([1, 0, 1], np.int8)})
+    (d / "value_guide.msgpack").write_bytes(b"\x07\x08")
+    (d / "stage.json").write_text(json.dumps({"fingerprint": "f", "files": file_checksums(str(d))}))
+
+  mil(tmp_path / "returned")
+  branches(tmp_path / "returned")
+  src = tmp_path / "source"
+  (src / "evaluation.partial").mkdir(parents=True)
+  (src / "evaluation.partial" / "DP.npz").write_bytes(b"dp")
+  restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={src / 'digests.json'}"])
+  import shutil
+  shutil.copytree(tmp_path / "returned" / "branches", src / "branches")
+  # A rebuild that stopped before branches: the returned stage comes in whole, stage.json too.
+  mil(tmp_path / "fresh")
+  msg = restore_eval.restore(str(tmp_path / "fresh"), str(src))
+  assert "stages taken whole: ['branches']" in msg and "restored ['DP.npz']" in msg
+  assert (tmp_path / "fresh" / "branches" / "stage.json").exists()
+  assert (tmp_path / "fresh" / "branches" / "value_guide.msgpack").read_bytes() == b"\x07\x08"
+  # A returned stage whose file no longer matches its stage.json is not taken: nothing is copied.
+  (src / "branches" / "value_guide.msgpack").write_bytes(b"\x07\x09")
+  mil(tmp_path / "other")
+  with pytest.raises(SystemExit, match=r"missing: \['branches/branches.npz', 'branches/value_guide.msgpack'\]"):
+    restore_eval.restore(str(tmp_path / "other"), str(src))
+  assert not (tmp_path / "other" / "branches").exists() and not (tmp_path / "other" / "evaluation.partial").exists()
