@@ -19,6 +19,9 @@ _UNTIL = flags.DEFINE_enum("until", None, list(pipeline.STAGES),
 _PARTIAL = flags.DEFINE_bool("partial_report", False,
                              "Run nothing: write <workdir>/report_partial/ from the finished stages and the "
                              "methods the evaluation has finished so far (a sweep cut short).")
+_EVAL_ORDER = flags.DEFINE_list("eval_order", [],
+                                "Methods of eval.methods the evaluation runs first, in this order (e.g. the "
+                                "cheap ones before a time limit); changes no number and no fingerprint.")
 flags.DEFINE_bool("traceback", False, "On an error, print the traceback too (as --verbosity=1 does).")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -33,7 +36,7 @@ def main(argv):
   if _PARTIAL.value:
     pipeline.partial_report(_CONFIG.value, _WORKDIR.value)
     return
-  pipeline.run(_CONFIG.value, _WORKDIR.value, until=_UNTIL.value)
+  pipeline.run(_CONFIG.value, _WORKDIR.value, until=_UNTIL.value, eval_order=tuple(_EVAL_ORDER.value))
 
 
 if __name__ == "__main__":

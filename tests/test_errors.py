@@ -219,3 +219,11 @@ def test_gpu_preset_on_a_cpu_warns_with_the_time():
   assert " h on 2 CPU cores" in line and "--config=configs/square.py:smoke" in line
   smoke = load_task_config("square", "smoke")
   assert run_module.gpu_preset_on_cpu_warning(smoke, adapters.make_task_env(smoke)) is None
+
+
+def test_eval_order_naming_no_method_of_the_config_is_refused_before_anything_is_written(tmp_path):
+  work = tmp_path / "w"
+  line = one_error(sweep(work, tmp_path / "cache", "--eval_order=PPGuide,PPGuid", ok=False))
+  assert line == ("error: --eval_order: 'PPGuid' is not one of eval.methods "
+                  "('DP', 'DP-SS', 'PPGuide-SS', 'PPGuide-CG', 'PPGuide')")
+  assert not (work / "config.json").exists()

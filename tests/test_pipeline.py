@@ -102,41 +102,46 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
 
 
 def test_kill_and_resume_gives_identical_numbers(uninterrupted):
-  """The demos and policy stages are copied from the uninterrupted run (a finished stage's folder
-  is self-contained: its files, checksums and fingerprint); the rollouts stage and everything
-  after it run here, killed once the rollouts are committed, then resumed."""
+  """A run killed (SIGKILL) in the middle of the evaluation, once its first method's file is
+  written, and resumed with another method order (--eval_order): the finished method is not run
+  again and every number equals the uninterrupted run's. The stages before the evaluation are copied from that run (a finished
+  stage's folder is self-contained: its files, checksums and fingerprint), so only the evaluation
+  and the report run here; resuming inside the stages before it is tested in test_errors.py and
+  test_train.py, their determinism across processes by the GPU resume's digests
+  (benchmarks/restore_eval.py) and test_branch.py."""
   import shutil
   root, _ = uninterrupted
   work = root / "b"
   work.mkdir()
-  for stage in ("demos", "policy"):
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     shutil.copytree(root / "a" / stage, work / stage)
   proc = sweep(work, root / "cache", wait=False)
   deadline = time.time() + 900
-  # Kill as soon as the rollouts stage has committed, i.e. in the middle of the run.
-  while not (work / "rollouts" / "stage.json").exists():
+  first = work / "evaluation.partial" / "DP.npz"
+  while not first.exists():
     assert proc.poll() is None, proc.stdout.read()[-4000:]
     assert time.time() < deadline
-    time.sleep(0.2)
+    time.sleep(0.1)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
-  assert not (work / "report").exists()
-  out = sweep(work, root / "cache")
-  assert "[demos] cached" in out and "[policy] cached" in out and "[rollouts] cached" in out
-  assert "[branches] done" in out  # the new stage ran after the resume and matches the uninterrupted run
+  assert not (work / "evaluation").exists() and not (work / "report").exists()
+  out = sweep(work, root / "cache", "--eval_order=PPGuide,DP-SS")
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
+    assert f"[{stage}] cached" in out
+  assert "[evaluation] DP: cached" in out and "[evaluation] done" in out
+  assert out.index("method 1/5 PPGuide:") < out.index("method 2/5 DP-SS:") < out.index("method 4/5 PPGuide-SS:")
   assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
-  a, b = (np.load(d / "branches" / "branches.npz") for d in (root / "a", work))
-  for name in ("success", "cand_chunks", "obs", "call"):
-    np.testing.assert_array_equal(a[name], b[name])
-  a = np.load(root / "a" / "mil" / "attention.npz")["attention"]
-  b = np.load(work / "mil" / "attention.npz")["attention"]
-  np.testing.assert_array_equal(a, b)
+  for f in sorted((root / "a" / "evaluation").glob("*.npz")):
+    a, b = np.load(f), np.load(work / "evaluation" / f.name)
+    for name in a.files:
+      if name != "wall_s":
+        np.testing.assert_array_equal(a[name], b[name], err_msg=f"{f.name}:{name}")
 
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   root, _ = uninterrupted
-  # Two methods (one guided, so the grid matters) keep the rerun short; both are eval fields.
-  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)", "--config.eval.methods=('DP','PPGuide')")
+  # One method (one compiled evaluator) keeps the rerun short; the methods are an eval field.
+  out = sweep(root / "a", root / "cache", "--config.eval.methods=('DP',)", "--config.videos.methods=('DP',)")
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] done" in out and "[report] done" in out
@@ -146,13 +151,13 @@ def test_videos_stage_renders_or_says_why(uninterrupted):
   """videos.enabled on the finished workdir (the overrides of the test above, so only the videos
   and report stages run): a rendered episode per method and outcome in the report, or the reason."""
   root, _ = uninterrupted
-  out = sweep(root / "a", root / "cache", "--config.eval.w_fr_grid=(0.2,)", "--config.eval.methods=('DP','PPGuide')",
+  out = sweep(root / "a", root / "cache", "--config.eval.methods=('DP',)", "--config.videos.methods=('DP',)",
               "--config.videos.enabled=True")
   assert "[evaluation] cached" in out and "[videos] done" in out and "[report] done" in out
   d = json.loads((root / "a" / "videos" / "videos.json").read_text())
   text = (root / "a" / "report" / "report.md").read_text()
   assert "## Episodes" in text
-  assert sorted({r["method"] for r in d["videos"]}) == ["DP", "PPGuide"]
+  assert sorted({r["method"] for r in d["videos"]}) == ["DP"]
   if d["skipped"]:
     assert d["skipped"].startswith("videos skipped: ") and f"No video: {d['skipped']}" in text
     return

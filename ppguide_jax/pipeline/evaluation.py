@@ -326,8 +326,12 @@ def call_shape(cfg, n_test: int, ndev: int) -> tuple[int, int]:
 
 
 def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, out: str,
-                     branches_dir: str | None = None) -> dict:
+                     branches_dir: str | None = None, order: tuple[str, ...] = ()) -> dict:
   """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
+
+  The methods run in ``eval.methods`` order, those named in ``order`` first. Each method's
+  episodes use the same seeds whatever runs before it (the pairing with DP), so the order changes
+  no number.
 
   Writes ``<method>.npz`` per method (resumable): ``val`` (C, G, E_val) success over the grid
   cells (guided methods; DP and DP-SS with G = 1 when ``eval.baselines_on_val``), ``cell_values``
@@ -346,7 +350,8 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   batch, lanes = call_shape(cfg, n_test, ndev)
   evaluators = {}
   summary, timing = {}, {}
-  for name in cfg.eval.methods:
+  names = tuple(order) + tuple(m for m in cfg.eval.methods if m not in tuple(order))
+  for name in names:
     path = os.path.join(out, f"{name}.npz")
     if os.path.exists(path):
       log(f"[evaluation] {name}: cached")
@@ -361,7 +366,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
     rep_alt = method.repulsion == "log_not_p"
     cells = method_cells(cfg, method)
-    log(f"[evaluation] method {cfg.eval.methods.index(name) + 1}/{len(cfg.eval.methods)} {name}: "
+    log(f"[evaluation] method {names.index(name) + 1}/{len(names)} {name}: "
         f"{_method_episodes(cfg, method)} episodes")
     # Each finished chunk of items is kept until the method's file is written, so a method cut
     # mid-way (a time limit, Ctrl-C) resumes at its last finished chunk; its wall time counts the

@@ -33,11 +33,14 @@ _H100_CHUNKS_PER_S = 2982.0  # the same sampler at batch >= 1024 on one H100 (DE
 _GPU_PRESETS = ("full", "hetero")
 
 
-def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) -> dict:
+def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
+        eval_order: tuple[str, ...] = ()) -> dict:
   """Runs (or resumes) the pipeline; returns the stage timings and the stage folders.
 
   ``until`` names the last stage to run (e.g. "classifiers" for a probe of the guidance); None
-  runs all of STAGES and writes the report. Raises PipelineError (one line: the problem and the
+  runs all of STAGES and writes the report. ``eval_order`` names methods of ``eval.methods`` the
+  evaluation runs first, in that order (for a run that a time limit may cut: the methods wanted
+  most finish first); it changes no number and no fingerprint. Raises PipelineError (one line: the problem and the
   fix) for a work directory that cannot be used: a regular file, or one another process holds.
   """
   if until is not None and until not in STAGES:
@@ -45,6 +48,12 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) 
   root = _check_workdir_path(workdir)
   # Everything that can reject the config, before the work directory is touched.
   config_lib.validate_config(cfg)
+  eval_order = tuple(eval_order)
+  for m in eval_order:
+    if m not in tuple(cfg.eval.methods):
+      raise PipelineError(f"--eval_order: {m!r} is not one of eval.methods {tuple(cfg.eval.methods)}")
+  if len(set(eval_order)) != len(eval_order):
+    raise PipelineError(f"--eval_order names a method twice: {eval_order}")
   env = _build("env", lambda: make_task_env(cfg))
   policy = _build("policy", lambda: DiffusionPolicy(policy_config(cfg, env)))
   plan = _plan(cfg, until)
@@ -57,7 +66,7 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None) 
     save_config(wd.root, cfg)
     timings: dict[str, float] = {}
     d: dict[str, str] = {}
-    ctx = Context(cfg=cfg, env=env, policy=policy, root=wd.root, dirs=d, timings=timings)
+    ctx = Context(cfg=cfg, env=env, policy=policy, root=wd.root, dirs=d, timings=timings, eval_order=eval_order)
     start = time.time()
     for i, stage in enumerate(plan, 1):
       d[stage.name] = _run_stage(wd, stage, ctx, i, len(plan))

@@ -43,6 +43,9 @@ class Context:
   root: str                         # the work directory
   dirs: dict[str, str]              # finished stage -> its folder (every stage read is in it)
   timings: dict[str, float]         # finished stage -> wall seconds
+  # Methods the evaluation runs first, in this order (then the rest of eval.methods in theirs): a
+  # schedule for a run cut short, not a config field (a method's numbers do not depend on it).
+  eval_order: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +116,8 @@ STAGE_TABLE: tuple[Stage, ...] = (
           enabled=_branches_enabled),
     Stage("evaluation", ("eval",), lambda cfg: ("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ()),
           lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
-                                                     c.dirs["classifiers"], out, c.dirs.get("branches")),
+                                                     c.dirs["classifiers"], out, c.dirs.get("branches"),
+                                                     order=c.eval_order),
           about=evaluation.about),
     Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
           + (("branches",) if _uses_value(cfg) else ()),
