@@ -74,6 +74,14 @@ def whole_stage(source: str, stage: str) -> str | None:
   return d if listed and file_checksums(d) == {k: list(v) for k, v in listed.items()} else None
 
 
+def _copy_in(src: str, dst: str) -> None:
+  """Copies the folder ``src`` to ``dst`` atomically (a temporary folder, then a rename)."""
+  tmp = dst + ".restore_tmp"
+  shutil.rmtree(tmp, ignore_errors=True)
+  shutil.copytree(src, tmp)
+  os.replace(tmp, dst)
+
+
 def restore(workdir: str, source: str) -> str:
   """Checks ``workdir``'s rebuilt stages against ``source``/digests.json, copies in the stages
   that were not rebuilt from ``source`` (whole, checked; only after the rebuilt ones) and
@@ -85,10 +93,10 @@ def restore(workdir: str, source: str) -> str:
   wanted = [s for s in STAGES if any(k.startswith(s + "/") for k in want)]
   rebuilt = [s for s in wanted if os.path.isdir(os.path.join(workdir, s))]
   # Stages missing from the rebuild may come from `source` when they follow every rebuilt one.
-  taken = {s: whole_stage(source, s) for s in wanted[len(rebuilt):]} if wanted[:len(rebuilt)] == rebuilt else {}
+  later = wanted[len(rebuilt):] if wanted[:len(rebuilt)] == rebuilt else []
+  taken = {s: d for s in later if (d := whole_stage(source, s)) is not None}
   for s, d in taken.items():
-    if d is not None:
-      have.update({f"{s}/{k}": v for k, v in stage_digests_of(d).items()})
+    have.update({f"{s}/{k}": v for k, v in stage_digests_of(d).items()})
   missing = sorted(k for k in want if k not in have)
   differ = sorted(k for k in want if k in have and have[k] != want[k])
   if missing or differ:
@@ -99,15 +107,8 @@ def restore(workdir: str, source: str) -> str:
   if os.path.exists(os.path.join(workdir, "evaluation")) or os.path.exists(dst):
     return f"restore_eval: {workdir} already has an evaluation; nothing restored"
   for s, d in taken.items():
-    tmp = os.path.join(workdir, s + ".restore_tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(d, tmp)
-    os.replace(tmp, os.path.join(workdir, s))
-  src = os.path.join(source, "evaluation.partial")
-  tmp = dst + ".restore_tmp"
-  shutil.rmtree(tmp, ignore_errors=True)
-  shutil.copytree(src, tmp)
-  os.replace(tmp, dst)
+    _copy_in(d, os.path.join(workdir, s))
+  _copy_in(os.path.join(source, "evaluation.partial"), dst)
   whole = f"; stages taken whole: {sorted(taken)}" if taken else ""
   return f"restore_eval: {len(want)} stage files match{whole}; restored {sorted(os.listdir(dst))}"
 

@@ -350,7 +350,8 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   batch, lanes = call_shape(cfg, n_test, ndev)
   evaluators = {}
   summary, timing = {}, {}
-  names = tuple(order) + tuple(m for m in cfg.eval.methods if m not in tuple(order))
+  order = tuple(order)
+  names = order + tuple(m for m in cfg.eval.methods if m not in order)
   for name in names:
     path = os.path.join(out, f"{name}.npz")
     if os.path.exists(path):
