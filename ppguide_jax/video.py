@@ -77,16 +77,16 @@ def _reason(backend: str, detail: str) -> str:
   return f"videos skipped: no OpenGL backend (MUJOCO_GL={backend or '<unset, glfw>'}): {detail}"
 
 
-def gl_status(timeout_s: float = 120.0) -> Optional[str]:
-  """None when MuJoCo can render in this process's GL backend, else the skip reason.
+def gl_status(timeout_s: float = 120.0, backend: Optional[str] = None) -> Optional[str]:
+  """None when MuJoCo can render with a GL backend, else the skip reason.
 
-  The probe renders one tiny frame in a child process with this process's MUJOCO_GL; its
-  result is cached per backend.
+  The probe renders one tiny frame in a child process with ``backend`` (default: this process's
+  MUJOCO_GL); its result is cached per backend.
   """
-  backend = gl_backend()
+  backend = gl_backend() if backend is None else backend
   if backend in _STATUS:
     return _STATUS[backend]
-  env = dict(os.environ, MUJOCO_GL=backend)
+  env = dict(os.environ, MUJOCO_GL=backend, JAX_PLATFORMS="cpu")
   try:
     proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True,
                           timeout=timeout_s)
@@ -98,6 +98,29 @@ def gl_status(timeout_s: float = 120.0) -> Optional[str]:
     ok, detail = False, f"cannot start the probe: {e}"
   _STATUS[backend] = None if ok else _reason(backend, detail)
   return _STATUS[backend]
+
+
+def default_backends() -> tuple:
+  """The GL backends ``render_videos_isolated`` tries by default: this process's MUJOCO_GL if it
+  is set, else "egl" then "osmesa"."""
+  return (os.environ["MUJOCO_GL"],) if os.environ.get("MUJOCO_GL") else ("egl", "osmesa")
+
+
+def usable_backends(backends: Optional[Sequence[str]] = None) -> tuple[tuple, Optional[str]]:
+  """The backends of ``backends`` (default ``default_backends()``) that render a tiny frame, each
+  probed once in a child process (``gl_status``), and, when none does, the reasons of all.
+
+  Returns:
+    (usable backends in the given order, None) or ((), "videos skipped: ... | ...").
+  """
+  backends = default_backends() if backends is None else tuple(backends)
+  usable, reasons = [], []
+  for b in backends:
+    reason = gl_status(backend=b)
+    (reasons if reason else usable).append(reason or b)
+  if usable:
+    return tuple(usable), None
+  return (), " | ".join(reasons) or "videos skipped: no backend to try"
 
 
 def _model_with(mj_model: mujoco.MjModel, model_fields: Optional[Mapping[str, Any]]) -> mujoco.MjModel:
@@ -294,7 +317,7 @@ def render_videos_isolated(directory: str | os.PathLike, mj_model: mujoco.MjMode
   temporary folder; it never touches an accelerator (JAX_PLATFORMS=cpu).
   """
   if backends is None:
-    backends = (os.environ["MUJOCO_GL"],) if os.environ.get("MUJOCO_GL") else ("egl", "osmesa")
+    backends = default_backends()
   qpos = np.asarray(qpos)
   if qpos.ndim != 3:
     raise ValueError(f"qpos must be (E, T + 1, nq), got shape {qpos.shape}")

@@ -108,14 +108,19 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
   stage's folder is self-contained: its files, checksums and fingerprint), so only the evaluation
   and the report run here; resuming inside the stages before it is tested in test_errors.py and
   test_train.py, their determinism across processes by the GPU resume's digests
-  (benchmarks/restore_eval.py) and test_branch.py."""
+  (benchmarks/restore_eval.py) and test_branch.py. Three of the five methods (one compiled
+  evaluator; a method's numbers do not depend on which others run), so the rows equal the
+  uninterrupted run's except the Holm-adjusted p, which depends on the number of methods."""
+  import csv
   import shutil
   root, _ = uninterrupted
   work = root / "b"
   work.mkdir()
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     shutil.copytree(root / "a" / stage, work / stage)
-  proc = sweep(work, root / "cache", wait=False)
+  methods = ("DP", "PPGuide-CG", "PPGuide")
+  only = f"--config.eval.methods={methods}"
+  proc = sweep(work, root / "cache", only, wait=False)
   deadline = time.time() + 900
   first = work / "evaluation.partial" / "DP.npz"
   while not first.exists():
@@ -125,17 +130,25 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (work / "evaluation").exists() and not (work / "report").exists()
-  out = sweep(work, root / "cache", "--eval_order=PPGuide,DP-SS")
+  out = sweep(work, root / "cache", only, "--eval_order=PPGuide")
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] DP: cached" in out and "[evaluation] done" in out
-  assert out.index("method 1/5 PPGuide:") < out.index("method 2/5 DP-SS:") < out.index("method 4/5 PPGuide-SS:")
-  assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
-  for f in sorted((root / "a" / "evaluation").glob("*.npz")):
-    a, b = np.load(f), np.load(work / "evaluation" / f.name)
+  assert out.index("method 1/3 PPGuide:") < out.index("[evaluation] DP: cached") < out.index("method 3/3 PPGuide-CG:")
+
+  def rows(path):
+    with open(path) as f:
+      return [{k: v for k, v in r.items() if k != "p_holm"} for r in csv.DictReader(f) if r["method"] in methods]
+
+  a_rows = rows(root / "a" / "report" / "results.csv")
+  assert len(a_rows) == 3 * 3 and rows(work / "report" / "results.csv") == a_rows
+  assert sorted(f.name for f in (work / "evaluation").glob("*.npz")) == sorted(f"{m}.npz" for m in methods)
+  for m in methods:
+    a, b = np.load(root / "a" / "evaluation" / f"{m}.npz"), np.load(work / "evaluation" / f"{m}.npz")
+    assert a.files == b.files
     for name in a.files:
       if name != "wall_s":
-        np.testing.assert_array_equal(a[name], b[name], err_msg=f"{f.name}:{name}")
+        np.testing.assert_array_equal(a[name], b[name], err_msg=f"{m}:{name}")
 
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
@@ -147,6 +160,7 @@ def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   assert "[evaluation] done" in out and "[report] done" in out
 
 
+@pytest.mark.slow  # a re-run, a replay and the rendering: ~100 s alone, ~140 s in the suite (2 cores)
 def test_videos_stage_renders_or_says_why(uninterrupted):
   """videos.enabled on the finished workdir (the overrides of the test above, so only the videos
   and report stages run): a rendered episode per method and outcome in the report, or the reason."""
@@ -160,6 +174,9 @@ def test_videos_stage_renders_or_says_why(uninterrupted):
   assert sorted({r["method"] for r in d["videos"]}) == ["DP"]
   if d["skipped"]:
     assert d["skipped"].startswith("videos skipped: ") and f"No video: {d['skipped']}" in text
+    # No backend renders: found by the probe, before any episode is re-run.
+    assert all(r["rerun_success"] is None and r["file"] is None for r in d["videos"])
+    assert "[videos] rendering" not in out
     return
   for r in d["videos"]:
     assert r["file"] and (root / "a" / "report" / "videos" / r["file"]).stat().st_size > 0

@@ -97,6 +97,14 @@ def test_status_in_this_process_is_a_reason_or_none():
   assert video.gl_status() is status  # cached per backend
 
 
+def test_usable_backends_lists_the_ones_that_render_or_every_reason():
+  usable, reason = video.usable_backends(("disable", "no-such-backend"))
+  assert usable == () and reason.count("videos skipped: no OpenGL backend (MUJOCO_GL=") == 2
+  assert "MUJOCO_GL=disable" in reason and "MUJOCO_GL=no-such-backend" in reason
+  usable, reason = video.usable_backends(("disable",) + video.default_backends())
+  assert (reason is None) == bool(usable) and "disable" not in usable
+
+
 def test_model_fields_move_fixtures_in_a_copy():
   from ppguide_jax import make_env
   env = make_env("coffee_d2")

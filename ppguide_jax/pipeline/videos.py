@@ -11,7 +11,9 @@ The re-run is one episode at a time (batch of the picked episodes), not the eval
 so on an accelerator its last bits can differ and, rarely, its outcome: ``videos.json`` records
 for each video the evaluation's outcome and the re-run's, and the file is named after the
 re-run's (what the video shows). Without a GL backend nothing is rendered and ``videos.json``
-gives the reason, which the report prints.
+gives the reason, which the report prints; the backends are probed first (a tiny frame each, in a
+child process), so without one the re-runs are not computed and the rows list the picked episodes
+with ``file``, ``rerun_success`` and ``steps`` None.
 """
 from __future__ import annotations
 
@@ -44,10 +46,20 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
   """Renders the picked test episodes of every method into ``out``; writes ``videos.json``.
 
   videos.json: {"epoch", "skipped" (None or the reason), "videos": [{"method", "file" (None when
-  skipped), "episode" (test index), "eval_success", "rerun_success", "steps"}]}.
+  skipped), "episode" (test index), "eval_success", "rerun_success", "steps" (both None when no
+  GL backend could render, so nothing was re-run)}]}.
   """
   v = cfg.videos
   epoch = int(cfg.eval.epochs[0])
+  backends, no_gl = video_lib.usable_backends()
+  if no_gl:
+    rows = []
+    for name in _methods(cfg):
+      r = checkpoint.load_arrays(os.path.join(evaluation_dir, f"{name}.npz"))
+      for i in video_lib.pick_episodes(r["test"][0], int(v.per_outcome)).values():
+        rows.append({"method": name, "episode": int(i), "eval_success": bool(r["test"][0, i]),
+                     "rerun_success": None, "steps": None, "file": None})
+    return _write(out, epoch, no_gl, rows)
   params = jax.tree.map(lambda x: x[0], load_policy_series(policy, policy_dir, (epoch,)))
   guides = {"mil": checkpoint.load_tree(os.path.join(classifiers_dir, "params.msgpack"), guide_params_like(cfg, policy))}
   test_keys = episode_keys(cfg, 1, cfg.eval.test_episodes)
@@ -95,7 +107,8 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
     names[f"{row['method']}_{label}_ep{row['episode']}"] = n
   merged = {k: np.concatenate([f[k] for f in fields]) for k in fields[0]} if fields and fields[0] else None
   log(f"[videos] rendering {len(rows)} episodes ({', '.join(_methods(cfg))}) at epoch {epoch}")
-  result = video_lib.render_videos_isolated(out, env.mj_model, np.concatenate(qpos), names, lengths=lengths,
+  result = video_lib.render_videos_isolated(out, env.mj_model, np.concatenate(qpos), names, backends=backends,
+                                            lengths=lengths,
                                             model_fields=merged, fps=float(v.fps), stride=int(v.stride),
                                             width=int(v.width), height=int(v.height))
   for name, n in names.items():
