@@ -86,7 +86,7 @@ def gl_status(timeout_s: float = 120.0, backend: Optional[str] = None) -> Option
   backend = gl_backend() if backend is None else backend
   if backend in _STATUS:
     return _STATUS[backend]
-  env = dict(os.environ, MUJOCO_GL=backend, JAX_PLATFORMS="cpu")
+  env = dict(os.environ, MUJOCO_GL=backend)
   try:
     proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True,
                           timeout=timeout_s)
@@ -117,7 +117,10 @@ def usable_backends(backends: Optional[Sequence[str]] = None) -> tuple[tuple, Op
   usable, reasons = [], []
   for b in backends:
     reason = gl_status(backend=b)
-    (reasons if reason else usable).append(reason or b)
+    if reason is None:
+      usable.append(b)
+    else:
+      reasons.append(reason)
   if usable:
     return tuple(usable), None
   return (), " | ".join(reasons) or "videos skipped: no backend to try"

@@ -41,6 +41,14 @@ def _methods(cfg) -> list[str]:
   return [m for m in cfg.videos.methods if m in tuple(cfg.eval.methods)]
 
 
+def _picked(cfg, evaluation_dir: str, name: str) -> tuple[dict, np.ndarray]:
+  """A method's evaluation arrays and the test indices (int32) of the episodes to show on the
+  first evaluation checkpoint (``video.pick_episodes``)."""
+  r = checkpoint.load_arrays(os.path.join(evaluation_dir, f"{name}.npz"))
+  picks = video_lib.pick_episodes(r["test"][0], int(cfg.videos.per_outcome))
+  return r, np.asarray(list(picks.values()), np.int32)
+
+
 def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evaluation_dir: str, out: str,
                  branches_dir: str | None = None) -> dict:
   """Renders the picked test episodes of every method into ``out``; writes ``videos.json``.
@@ -55,10 +63,9 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
   if no_gl:
     rows = []
     for name in _methods(cfg):
-      r = checkpoint.load_arrays(os.path.join(evaluation_dir, f"{name}.npz"))
-      for i in video_lib.pick_episodes(r["test"][0], int(v.per_outcome)).values():
-        rows.append({"method": name, "episode": int(i), "eval_success": bool(r["test"][0, i]),
-                     "rerun_success": None, "steps": None, "file": None})
+      r, idx = _picked(cfg, evaluation_dir, name)
+      rows.extend({"method": name, "episode": int(i), "eval_success": bool(r["test"][0, i]), "rerun_success": None,
+                   "steps": None, "file": None} for i in idx)
     return _write(out, epoch, no_gl, rows)
   params = jax.tree.map(lambda x: x[0], load_policy_series(policy, policy_dir, (epoch,)))
   guides = {"mil": checkpoint.load_tree(os.path.join(classifiers_dir, "params.msgpack"), guide_params_like(cfg, policy))}
@@ -71,11 +78,9 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
     if method.guide == "value" and "value" not in guides:
       from ppguide_jax.pipeline.branches import load_value_guide
       guides["value"] = load_value_guide(cfg, policy, branches_dir)
-    r = checkpoint.load_arrays(os.path.join(evaluation_dir, f"{name}.npz"))
-    picks = video_lib.pick_episodes(r["test"][0], int(v.per_outcome))
-    if not picks:
+    r, idx = _picked(cfg, evaluation_dir, name)
+    if not idx.size:
       continue
-    idx = np.asarray(list(picks.values()), np.int32)
     zi, _, w_sr, w_fr, shift = (float(x) for x in method_cells(cfg, method)[int(r.get("best", 0))])
     ek = evaluator_key(cfg, method)
     if ek not in episodes_fns:
