@@ -33,7 +33,9 @@ def setup():
   f32, bf16 = make("float32"), make("bfloat16")
   rng = np.random.default_rng(0)
   norm = fit_normalizer(rng.normal(size=(64, 5)), rng.uniform(-1, 1, size=(64, 3)))
-  params = PolicyParams(net=f32.init(jax.random.key(0)), normalizer=norm)
+  # Jitted: eager (op-by-op) init, apply and sampling cost ~1.5 min of dispatch and per-op compiles
+  # on 2 cores, against seconds for one compile each.
+  params = PolicyParams(net=jax.jit(f32.init)(jax.random.key(0)), normalizer=norm)
   cond = jax.random.normal(jax.random.key(1), (16, f32.config.cond_dim))
   return f32, bf16, params, cond
 
@@ -66,8 +68,9 @@ def test_bf16_network_dtypes(setup):
   assert reductions and all(v.aval.dtype == jnp.float32 for e in reductions for v in e.invars)
   assert jaxpr.out_avals[0].dtype == jnp.float32
   # The module casts float32 parameters itself: pre-casting (once per sampler call) is only faster.
-  np.testing.assert_array_equal(np.asarray(bf16.inference_network.apply(net_params, x, t, cond[:4])),
-                                np.asarray(bf16.inference_network.apply(params.net, x, t, cond[:4])))
+  apply16 = jax.jit(bf16.inference_network.apply)
+  np.testing.assert_array_equal(np.asarray(apply16(net_params, x, t, cond[:4])),
+                                np.asarray(apply16(params.net, x, t, cond[:4])))
   # The float32 network has no bf16 anywhere.
   jaxpr32 = jax.make_jaxpr(bf16.network.apply)(params.net, x, t, cond[:4])
   assert all(v.aval.dtype != jnp.bfloat16 for e in _eqns(jaxpr32.jaxpr) for v in e.outvars)
@@ -95,8 +98,8 @@ def test_bf16_sampler_close_to_float32(setup):
   for kw in (dict(), dict(sampler="ddim", num_inference_steps=5)):
     p32 = DiffusionPolicy(dataclasses.replace(f32.config, **kw))
     p16 = DiffusionPolicy(dataclasses.replace(bf16.config, **kw))
-    a = np.asarray(p32.sample_chunk(params, cond, key))
-    b = p16.sample_chunk(params, cond, key)
+    a = np.asarray(jax.jit(p32.sample_chunk)(params, cond, key))
+    b = jax.jit(p16.sample_chunk)(params, cond, key)
     assert b.dtype == jnp.float32 and b.shape == a.shape
     diff = float(np.max(np.abs(np.asarray(b) - a)))
     rms = float(np.sqrt(np.mean((np.asarray(b) - a) ** 2)))
@@ -104,8 +107,8 @@ def test_bf16_sampler_close_to_float32(setup):
           f"chunk rms {float(np.sqrt(np.mean(a ** 2))):.3f}")
     assert 0 < diff < CHUNK_MAX_ABS and rms < CHUNK_RMS
   # The float32 option is the float32 computation, bitwise.
-  np.testing.assert_array_equal(np.asarray(make("float32").sample_chunk(params, cond, key)),
-                                np.asarray(f32.sample_chunk(params, cond, key)))
+  np.testing.assert_array_equal(np.asarray(jax.jit(make("float32").sample_chunk)(params, cond, key)),
+                                np.asarray(jax.jit(f32.sample_chunk)(params, cond, key)))
 
 
 def test_training_is_float32_whatever_the_inference_dtype(setup):
@@ -113,8 +116,8 @@ def test_training_is_float32_whatever_the_inference_dtype(setup):
   c = f32.config
   actions = jax.random.uniform(jax.random.key(3), (16, c.pred_horizon, c.act_dim), minval=-1, maxval=1)
   key = jax.random.key(4)
-  loss = lambda pol: jax.value_and_grad(
-      lambda p: diffusion_loss(pol, p, pol.schedule, cond, actions, key))(params.net)
+  loss = lambda pol: jax.jit(jax.value_and_grad(
+      lambda p: diffusion_loss(pol, p, pol.schedule, cond, actions, key)))(params.net)
   (l32, g32), (l16, g16) = loss(f32), loss(bf16)
   assert float(l32) == float(l16)
   jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), g32, g16)
