@@ -322,7 +322,9 @@ class GripperEnv(Env):
   @property
   def observation_size(self) -> int:
     if self._obs_size is None:
-      shape = jax.eval_shape(self.reset, jax.random.key(0)).obs.shape
+      # The observation's shape from the features of a bare mjx.Data: tracing ``reset`` for it
+      # (an mjx.forward) cost 1-2.5 s per env and process, this 0.01 s (square, 2-core CPU).
+      shape = jax.eval_shape(lambda: self._obs(self._features(mjx.make_data(self.mjx_model)))).shape
       self._obs_size = int(shape[-1])
     return self._obs_size
 
