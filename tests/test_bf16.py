@@ -33,8 +33,7 @@ def setup():
   f32, bf16 = make("float32"), make("bfloat16")
   rng = np.random.default_rng(0)
   norm = fit_normalizer(rng.normal(size=(64, 5)), rng.uniform(-1, 1, size=(64, 3)))
-  # Jitted: eager (op-by-op) init, apply and sampling cost ~1.5 min of dispatch and per-op compiles
-  # on 2 cores, against seconds for one compile each.
+  # Jitted here and below: run eagerly (op by op), this file took 124 s on 2 CPU cores, jitted 84 s.
   params = PolicyParams(net=jax.jit(f32.init)(jax.random.key(0)), normalizer=norm)
   cond = jax.random.normal(jax.random.key(1), (16, f32.config.cond_dim))
   return f32, bf16, params, cond
