@@ -133,6 +133,7 @@ def warm_up(variants: Sequence[Variant], calls: int) -> dict[str, list[float]]:
   out = {}
   for v in variants:
     out[v.name] = [timed_call(v.call) for _ in range(max(1, calls))]
+    print(f"  warm-up {v.name}: " + ", ".join(f"{t:.2f}" for t in out[v.name]) + " s", flush=True)
   return out
 
 
@@ -159,6 +160,7 @@ def time_interleaved(variants: Sequence[Variant], repeats: int,
     for i in range(n):
       v = variants[(i + r) % n]
       times[v.name].append(timed_call(v.call))
+      print(f"  round {r + 1} {v.name}: {times[v.name][-1]:.3f} s", flush=True)  # survives a kill
     slowest = max(slowest, time.perf_counter() - round_start)
     rounds += 1
   recompiled = [v.name for v in variants
