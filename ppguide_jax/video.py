@@ -70,11 +70,14 @@ def gl_backend() -> str:
     return os.environ.get("MUJOCO_GL", "").lower().strip()
 
 
+NO_GL = "videos skipped: no OpenGL backend"  # how every reason for want of a GL backend begins
+
+
 def _reason(backend: str, detail: str) -> str:
   detail = " ".join(detail.strip().split())
   if len(detail) > 300:
     detail = "..." + detail[-300:]
-  return f"videos skipped: no OpenGL backend (MUJOCO_GL={backend or '<unset, glfw>'}): {detail}"
+  return f"{NO_GL} (MUJOCO_GL={backend or '<unset, glfw>'}): {detail}"
 
 
 def gl_status(timeout_s: float = 120.0, backend: Optional[str] = None) -> Optional[str]:

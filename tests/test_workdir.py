@@ -172,3 +172,87 @@ def test_atomic_path_replaces_on_success_and_leaves_the_target_on_error(tmp_path
         f.write("half")
       raise KeyboardInterrupt
   assert target.read_text() == "first" and os.listdir(target.parent) == ["out.txt"]
+
+
+# --- stale finished stages: re-run although their files check out ------------------------------
+
+def _stage_runner(tmp_path, stale=None):
+  """A one-stage table entry that counts its runs, its Workdir and a fresh-Context factory."""
+  import importlib
+  run_lib = importlib.import_module("ppguide_jax.pipeline.run")  # the package exports a function `run`
+  calls = []
+
+  def fn(ctx, out):
+    calls.append(out)
+    with open(os.path.join(out, "x.txt"), "w") as f:
+      f.write(str(len(calls)))
+    return {"n": len(calls)}
+
+  stage = Stage("a", (), (), fn, stale=stale)
+  wd = workdir.Workdir(str(tmp_path), {"a": "fa"})
+  new_ctx = lambda: workdir.Context(cfg=None, env=None, policy=None, root=str(tmp_path), dirs={}, timings={})
+  go = lambda ctx: run_lib._run_stage(wd, stage, ctx, 1, 1)
+  return calls, wd, new_ctx, go
+
+
+def test_a_finished_stage_is_cached_unless_its_stale_rule_gives_a_reason(tmp_path, capsys):
+  reasons = [None]
+  calls, wd, new_ctx, go = _stage_runner(tmp_path, stale=lambda ctx, rec: reasons[0])
+  ctx = new_ctx()
+  go(ctx)
+  assert len(calls) == 1 and ctx.ran == {"a"}
+  ctx = new_ctx()
+  go(ctx)  # stale rule says None: cached
+  assert len(calls) == 1 and ctx.ran == set() and "[a] cached" in capsys.readouterr().out
+  reasons[0] = "the world changed"
+  ctx = new_ctx()
+  go(ctx)
+  assert len(calls) == 2 and ctx.ran == {"a"} and wd.record("a")["summary"] == {"n": 2}
+  assert "[a] the world changed: re-running it" in capsys.readouterr().out
+  with open(tmp_path / "a" / "x.txt") as f:
+    assert f.read() == "2"
+
+
+def test_the_report_is_stale_once_a_stage_it_reads_ran_in_this_process():
+  from ppguide_jax import config as config_lib
+  cfg = config_lib.base_config("square", "ci")
+  ctx = workdir.Context(cfg=cfg, env=None, policy=None, root="", dirs={}, timings={})
+  report = workdir.STAGE_BY_NAME["report"]
+  assert report.stale(ctx, {}) is None
+  ctx.ran.add("policy")  # not read by the report: its inputs are the stages after it
+  assert report.stale(ctx, {}) is None
+  ctx.ran.add("evaluation")
+  assert report.stale(ctx, {}) == "evaluation ran again since the report was written"
+
+
+def _videos_dir(tmp_path, skipped, rerun):
+  d = tmp_path / "videos"
+  d.mkdir()
+  rows = [{"method": "DP", "episode": 0, "eval_success": True, "rerun_success": rerun, "steps": None, "file": None}]
+  (d / "videos.json").write_text(json.dumps({"epoch": 1, "skipped": skipped, "videos": rows}))
+  return str(d), {"summary": {"videos": 0, "skipped": skipped}}
+
+
+@pytest.mark.parametrize("usable", [True, False])
+def test_videos_skipped_for_want_of_gl_rerun_once_a_backend_renders(tmp_path, monkeypatch, usable):
+  from ppguide_jax import video as video_lib
+  from ppguide_jax.pipeline import videos
+  monkeypatch.setattr(video_lib, "usable_backends",
+                      lambda: (("osmesa",), None) if usable else ((), video_lib.NO_GL + " (MUJOCO_GL=egl): x"))
+  d, rec = _videos_dir(tmp_path, video_lib.NO_GL + " (MUJOCO_GL=egl): no EGL device", None)
+  why = videos.stale(d, rec)
+  assert (why is not None and "MUJOCO_GL=osmesa renders now" in why) if usable else why is None
+
+
+@pytest.mark.parametrize("case", ["written", "no_positions", "render_failed_after_probe"])
+def test_videos_not_skipped_for_want_of_gl_stay_finished(tmp_path, monkeypatch, case):
+  from ppguide_jax import video as video_lib
+  from ppguide_jax.pipeline import videos
+  probes = []
+  monkeypatch.setattr(video_lib, "usable_backends", lambda: probes.append(1) or (("egl",), None))
+  skipped, rerun = {"written": (None, True),
+                    "no_positions": ("videos skipped: the task's env has no MuJoCo positions to render", None),
+                    "render_failed_after_probe": (video_lib.NO_GL + " (MUJOCO_GL=egl): crashed", False)}[case]
+  d, rec = _videos_dir(tmp_path, skipped, rerun)
+  assert videos.stale(d, rec) is None
+  assert probes == []  # no backend probed (a second each) when the answer does not depend on it

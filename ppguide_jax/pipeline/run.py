@@ -158,17 +158,21 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
   rec = wd.record(name)
   if rec is not None:
     changed = wd.changed_files(name, rec)
-    if not changed:
+    why = None if changed or stage.stale is None else stage.stale(ctx, rec)
+    if why:
+      log(f"[{name}] {why}: re-running it")
+    elif not changed:
       ctx.timings[name] = rec["wall_s"]
       runs = len(rec.get("runs", ())) or 1
       log(f"stage {i}/{n} [{name}] cached ({rec['wall_s']:.1f} s when run{f', {runs} runs' if runs > 1 else ''})"
           f"{'' if 'files' in rec else ' (not verified: written before checksums)'}: {_short(rec['summary'])}")
       return wd.done_dir(name)
-    listed = ", ".join(changed[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
-    if not stage.rerun_if_changed:
-      raise PipelineError(f"stage '{name}': {len(changed)} file(s) changed since it finished ({listed}): delete "
-                          f"{wd.done_dir(name)} and rerun the same command to redo the stage")
-    log(f"[{name}] {len(changed)} file(s) changed since the stage finished ({listed}): re-running it")
+    else:
+      listed = ", ".join(changed[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
+      if not stage.rerun_if_changed:
+        raise PipelineError(f"stage '{name}': {len(changed)} file(s) changed since it finished ({listed}): delete "
+                            f"{wd.done_dir(name)} and rerun the same command to redo the stage")
+      log(f"[{name}] {len(changed)} file(s) changed since the stage finished ({listed}): re-running it")
   log(f"stage {i}/{n} [{name}] {stage.about(ctx.cfg, ctx.env) if stage.about else ''}".rstrip())
   part = wd.begin(name)
   runs = wd.earlier_runs(name)
@@ -189,6 +193,7 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
   runs = runs + [_this_run(wall)]
   total = sum(r["wall_s"] for r in runs)
   wd.commit(name, total, summary, runs)
+  ctx.ran.add(name)
   ctx.timings[name] = total
   over = f" ({total:.1f} s over {len(runs)} runs)" if len(runs) > 1 else ""
   log(f"[{name}] done in {wall:.1f} s{over}: {_short(summary)}")

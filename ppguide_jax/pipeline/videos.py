@@ -13,7 +13,9 @@ for each video the evaluation's outcome and the re-run's, and the file is named 
 re-run's (what the video shows). Without a GL backend nothing is rendered and ``videos.json``
 gives the reason, which the report prints; the backends are probed first (a tiny frame each, in a
 child process), so without one the re-runs are not computed and the rows list the picked episodes
-with ``file``, ``rerun_success`` and ``steps`` None.
+with ``file``, ``rerun_success`` and ``steps`` None. Such a stage is finished (the report can be
+written) but not for good: a later run that finds a backend rendering re-runs it (``stale``), and
+the report with it.
 """
 from __future__ import annotations
 
@@ -128,6 +130,26 @@ def _write(out: str, epoch: int, skipped, rows: list) -> dict:
   if skipped:
     log(f"[videos] {skipped}")
   return {"videos": sum(1 for r in rows if r.get("file")), "skipped": skipped or ""}
+
+
+def stale(videos_dir: str, rec: dict) -> str | None:
+  """Why the finished videos stage in ``videos_dir`` (its stage.json ``rec``) runs again: no OpenGL
+  backend rendered when it ran, so nothing was re-run or drawn, and one renders now (probed in child
+  processes, about a second). None otherwise: videos written, skipped for another reason (a task
+  without MuJoCo positions), or a backend that passed the probe and then failed (no re-run loop)."""
+  skipped = str(rec.get("summary", {}).get("skipped") or "")
+  if not skipped.startswith(video_lib.NO_GL):
+    return None
+  try:
+    rows = load_videos(videos_dir)["videos"]
+  except (OSError, ValueError, KeyError):
+    return None  # its files check out (stage.json's checksums), so this is not expected
+  if any(r.get("rerun_success") is not None for r in rows):
+    return None
+  backends, _ = video_lib.usable_backends()
+  if not backends:
+    return None
+  return f"the videos were skipped for want of an OpenGL backend, and MUJOCO_GL={backends[0]} renders now"
 
 
 def load_videos(videos_dir: str) -> dict:

@@ -46,6 +46,9 @@ class Context:
   # Methods the evaluation runs first, in this order (then the rest of eval.methods in theirs): a
   # schedule for a run cut short, not a config field (a method's numbers do not depend on it).
   eval_order: tuple[str, ...] = ()
+  # The stages this process ran (not those it found finished): a finished stage that reads one of
+  # them may be stale (see Stage.stale).
+  ran: set[str] = dataclasses.field(default_factory=set)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +60,7 @@ class Stage:
   folders it reads, a tuple or ``cfg -> tuple`` (the optional stages among them count in its
   fingerprint only when enabled and read). fn: ``fn(ctx, out) -> summary dict``, writing into
   the folder ``out``. enabled: None for a stage that always runs (the legacy chain), else
-  ``cfg -> bool``. about, rerun_if_changed: see below.
+  ``cfg -> bool``. about, rerun_if_changed, stale: see below.
   """
   name: str
   fields: tuple[str, ...]
@@ -69,6 +72,10 @@ class Stage:
   # A finished stage whose files no longer match their checksums re-runs; False for a stage too
   # costly to redo unasked (the policy's training): the run stops and says what to delete.
   rerun_if_changed: bool = True
+  # (ctx, its stage.json record) -> why a finished stage whose files check out must run again
+  # (logged), or None to take it as it is. For stages whose output depends on more than their
+  # fingerprint: the videos a missing OpenGL backend skipped, the report after a stage it reads ran.
+  stale: Callable[[Context, dict], str | None] | None = None
 
   def reads_for(self, cfg) -> tuple[str, ...]:
     return tuple(self.reads(cfg) if callable(self.reads) else self.reads)
@@ -91,6 +98,18 @@ def _videos_enabled(cfg) -> bool:
 
 def _uses_value(cfg) -> bool:
   return any(METHODS[m].guide == "value" for m in cfg.eval.methods if m in METHODS)
+
+
+def _report_reads(cfg) -> tuple[str, ...]:
+  return (("rollouts", "mil", "relabel", "evaluation") + (("branches",) if _branches_enabled(cfg) else ())
+          + (("videos",) if _videos_enabled(cfg) else ()))
+
+
+def _report_stale(ctx: Context, rec: dict) -> str | None:
+  """A finished report is rewritten when a stage it summarises ran in this process (re-run because
+  its files changed, or the videos once a GL backend renders)."""
+  ran = [s for s in _report_reads(ctx.cfg) if s in ctx.ran]
+  return f"{', '.join(ran)} ran again since the report was written" if ran else None
 
 
 # The stages in run order. A new stage is one entry here (and its module).
@@ -123,10 +142,10 @@ STAGE_TABLE: tuple[Stage, ...] = (
           + (("branches",) if _uses_value(cfg) else ()),
           lambda c, out: videos.stage_videos(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["classifiers"],
                                              c.dirs["evaluation"], out, c.dirs.get("branches")),
-          enabled=_videos_enabled, about=videos.about),
-    Stage("report", (), lambda cfg: ("rollouts", "mil", "relabel", "evaluation")
-          + (("branches",) if _branches_enabled(cfg) else ()) + (("videos",) if _videos_enabled(cfg) else ()),
-          lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about),
+          enabled=_videos_enabled, about=videos.about, stale=lambda c, rec: videos.stale(os.path.join(c.root, "videos"), rec)),
+    Stage("report", (), _report_reads,
+          lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about,
+          stale=_report_stale),
 )
 STAGES = tuple(s.name for s in STAGE_TABLE)
 STAGE_BY_NAME = {s.name: s for s in STAGE_TABLE}
