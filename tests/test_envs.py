@@ -45,6 +45,8 @@ def test_env(name, mode):
   key = jax.random.key(0)
   state = jax.eval_shape(env.reset, key)
   assert state.obs.shape == (env.observation_size,)
+  assert jax.tree.map(lambda s: (s.shape, s.dtype), env.feature_shapes) == jax.tree.map(
+      lambda s: (s.shape, s.dtype), state.info["features"])
   assert env.action_size == 5
   next_state = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
   assert next_state.obs.shape == (env.observation_size,)

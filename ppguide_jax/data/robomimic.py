@@ -69,7 +69,9 @@ def obs_layout(env: Env) -> dict[str, tuple[int, int]]:
 
 @functools.lru_cache(maxsize=32)
 def _named_layout(env: Env, keys: tuple[str, ...], size: int) -> tuple[tuple[str, tuple[int, int]], ...]:
-  features = jax.eval_shape(env.reset, jax.random.key(0)).info["features"]
+  features = getattr(env, "feature_shapes", None)  # a ppguide_jax task's, without tracing reset
+  if features is None:
+    features = jax.eval_shape(env.reset, jax.random.key(0)).info["features"]
   layout, start = {}, 0
   for k in keys:
     width = int(np.prod(features[k].shape)) if features[k].shape else 1

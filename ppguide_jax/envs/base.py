@@ -256,6 +256,7 @@ class GripperEnv(Env):
     self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
     self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
     self._obs_size = None
+    self._feature_shapes = None
 
   # --- task hooks -------------------------------------------------------------------------------
 
@@ -320,12 +321,17 @@ class GripperEnv(Env):
     return 5
 
   @property
+  def feature_shapes(self) -> dict[str, jax.ShapeDtypeStruct]:
+    """The shapes and dtypes of ``state.info['features']``, from a bare mjx.Data: tracing ``reset``
+    for them (an mjx.forward) cost 1-2.5 s per env and process, this 0.01 s (square, 2-core CPU)."""
+    if self._feature_shapes is None:
+      self._feature_shapes = jax.eval_shape(lambda: self._features(mjx.make_data(self.mjx_model)))
+    return self._feature_shapes
+
+  @property
   def observation_size(self) -> int:
     if self._obs_size is None:
-      # The observation's shape from the features of a bare mjx.Data: tracing ``reset`` for it
-      # (an mjx.forward) cost 1-2.5 s per env and process, this 0.01 s (square, 2-core CPU).
-      shape = jax.eval_shape(lambda: self._obs(self._features(mjx.make_data(self.mjx_model)))).shape
-      self._obs_size = int(shape[-1])
+      self._obs_size = int(jax.eval_shape(self._obs, self.feature_shapes).shape[-1])
     return self._obs_size
 
   @property
