@@ -197,7 +197,7 @@ def _stage_runner(tmp_path, stale=None):
 
 def test_a_finished_stage_is_cached_unless_its_stale_rule_gives_a_reason(tmp_path, capsys):
   reasons = [None]
-  calls, wd, new_ctx, go = _stage_runner(tmp_path, stale=lambda ctx, rec: reasons[0])
+  calls, wd, new_ctx, go = _stage_runner(tmp_path, stale=lambda ctx, folder, rec: reasons[0])
   ctx = new_ctx()
   go(ctx)
   assert len(calls) == 1 and ctx.ran == {"a"}
@@ -218,11 +218,11 @@ def test_the_report_is_stale_once_a_stage_it_reads_ran_in_this_process():
   cfg = config_lib.base_config("square", "ci")
   ctx = workdir.Context(cfg=cfg, env=None, policy=None, root="", dirs={}, timings={})
   report = workdir.STAGE_BY_NAME["report"]
-  assert report.stale(ctx, {}) is None
+  assert report.stale(ctx, "", {}) is None
   ctx.ran.add("policy")  # not read by the report: its inputs are the stages after it
-  assert report.stale(ctx, {}) is None
+  assert report.stale(ctx, "", {}) is None
   ctx.ran.add("evaluation")
-  assert report.stale(ctx, {}) == "evaluation ran again since the report was written"
+  assert report.stale(ctx, "", {}) == "evaluation ran again since the report was written"
 
 
 def _videos_dir(tmp_path, skipped, rerun):

@@ -158,7 +158,7 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
   rec = wd.record(name)
   if rec is not None:
     changed = wd.changed_files(name, rec)
-    why = None if changed or stage.stale is None else stage.stale(ctx, rec)
+    why = None if changed or stage.stale is None else stage.stale(ctx, wd.done_dir(name), rec)
     if why:
       log(f"[{name}] {why}: re-running it")
     elif not changed:

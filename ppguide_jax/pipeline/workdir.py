@@ -72,10 +72,10 @@ class Stage:
   # A finished stage whose files no longer match their checksums re-runs; False for a stage too
   # costly to redo unasked (the policy's training): the run stops and says what to delete.
   rerun_if_changed: bool = True
-  # (ctx, its stage.json record) -> why a finished stage whose files check out must run again
+  # (ctx, its folder, its stage.json record) -> why a finished stage whose files check out must run again
   # (logged), or None to take it as it is. For stages whose output depends on more than their
   # fingerprint: the videos a missing OpenGL backend skipped, the report after a stage it reads ran.
-  stale: Callable[[Context, dict], str | None] | None = None
+  stale: Callable[[Context, str, dict], str | None] | None = None
 
   def reads_for(self, cfg) -> tuple[str, ...]:
     return tuple(self.reads(cfg) if callable(self.reads) else self.reads)
@@ -105,7 +105,7 @@ def _report_reads(cfg) -> tuple[str, ...]:
           + (("videos",) if _videos_enabled(cfg) else ()))
 
 
-def _report_stale(ctx: Context, rec: dict) -> str | None:
+def _report_stale(ctx: Context, folder: str, rec: dict) -> str | None:
   """A finished report is rewritten when a stage it summarises ran in this process (re-run because
   its files changed, or the videos once a GL backend renders)."""
   ran = [s for s in _report_reads(ctx.cfg) if s in ctx.ran]
@@ -142,7 +142,7 @@ STAGE_TABLE: tuple[Stage, ...] = (
           + (("branches",) if _uses_value(cfg) else ()),
           lambda c, out: videos.stage_videos(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["classifiers"],
                                              c.dirs["evaluation"], out, c.dirs.get("branches")),
-          enabled=_videos_enabled, about=videos.about, stale=lambda c, rec: videos.stale(os.path.join(c.root, "videos"), rec)),
+          enabled=_videos_enabled, about=videos.about, stale=lambda c, folder, rec: videos.stale(folder, rec)),
     Stage("report", (), _report_reads,
           lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about,
           stale=_report_stale),
