@@ -19,7 +19,7 @@ import os
 import subprocess
 import sys
 import time
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from ppguide_jax import checkpoint
 from ppguide_jax import config as config_lib
@@ -65,6 +65,12 @@ class TaskRun:
   config_path: str
   workdir: str
   overrides: tuple[str, ...] = ()
+  # The task's loaded config (``plan`` loads and validates it once; None: load it when needed).
+  cfg: Any = dataclasses.field(default=None, compare=False, repr=False)
+
+  def config(self):
+    """The task's config: the one ``plan`` loaded, else ``configs/<task>.py`` loaded now."""
+    return self.cfg if self.cfg is not None else load_task_config(self.config_path, self.preset, self.overrides)
 
   @property
   def name(self) -> str:
@@ -128,7 +134,7 @@ def plan(table_cfg, workdir: str) -> list[TaskRun]:
       except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise ValueError(f"table config: task {task!r} (preset {preset!r}): {e}") from None
       runs.append(TaskRun(table=table, task=task, preset=preset, config_path=path,
-                          workdir=os.path.join(workdir, f"{task}_{preset}"), overrides=overrides))
+                          workdir=os.path.join(workdir, f"{task}_{preset}"), overrides=overrides, cfg=cfg))
   return runs
 
 
@@ -144,7 +150,7 @@ def is_finished(run: TaskRun) -> bool:
       rec = json.load(f)
   except (OSError, ValueError):
     return False
-  cfg = load_task_config(run.config_path, run.preset, run.overrides)
+  cfg = run.config()
   return rec.get("fingerprint") == fingerprints(cfg)["report"]
 
 
@@ -216,7 +222,7 @@ def task_rows(run: TaskRun) -> tuple[list[dict], list[str]]:
   """The finished rows of one task (Table I rows of report.table_rows, with the paper's numbers)
   and the cells (epoch, method) it lacks."""
   from ppguide_jax import report
-  cfg = load_task_config(run.config_path, run.preset, run.overrides)
+  cfg = run.config()
   epochs = [int(e) for e in cfg.eval.epochs]
   wanted = [m for m in cfg.eval.methods]
   eval_dir = _evaluation_dir(run.workdir, cfg)
