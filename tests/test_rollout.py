@@ -80,33 +80,43 @@ def test_episode_mask_after_success():
   np.testing.assert_allclose(raw, [1.0, 2.0], atol=1e-5)
 
 
-def test_rerank_with_one_candidate_is_the_plain_rollout(setup):
-  from ppguide_jax.rollout import make_episode
-  env, policy, params, _, _ = setup
-  p = params[0]
-  plain = make_episode(env, policy, horizon=HORIZON)
-  # A scorer that prefers chunks with a large first action coordinate.
-  score_builder = lambda args: (lambda cond, chunks: chunks[:, :, 0].mean(axis=1))
-  keys = jax.random.split(jax.random.key(3), 2)
-  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
+def _toy_rerank_setup():
+  """Re-ranking is the sampler's business, not MJX's: the physics-free toy of tests/helpers, whose
+  success step depends on the executed actions, with a tiny random policy (one compile each, seconds)."""
+  from helpers.toy_env import H, Toy
+  env = Toy()
+  cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=4, action_horizon=2,
+                     down_dims=(8,), diffusion_step_embed_dim=8, num_train_steps=4)
+  policy = DiffusionPolicy(cfg)
+  rng = np.random.default_rng(0)
+  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
+  p = PolicyParams(net=policy.init(jax.random.key(0)), normalizer=norm)
+  keys = jax.random.split(jax.random.key(3), 8)
+  mask = jnp.zeros((cfg.num_sampling_steps,), bool)
   run = lambda ep: jax.jit(jax.vmap(lambda k: ep(p, k, mask, None)))(keys)
-  base = run(plain)
-  one = run(make_episode(env, policy, horizon=HORIZON, score_builder=score_builder, num_candidates=1))
+  return env, policy, H, run
+
+
+# A scorer that prefers chunks with a large first action coordinate.
+_SCORE_BUILDER = lambda args: (lambda cond, chunks: chunks[:, :, 0].mean(axis=1))
+
+
+def test_rerank_with_one_candidate_is_the_plain_rollout():
+  from ppguide_jax.rollout import make_episode
+  env, policy, horizon, run = _toy_rerank_setup()
+  base = run(make_episode(env, policy, horizon=horizon))
+  one = run(make_episode(env, policy, horizon=horizon, score_builder=_SCORE_BUILDER, num_candidates=1))
   np.testing.assert_array_equal(np.asarray(one.bags.act_chunks), np.asarray(base.bags.act_chunks))
   np.testing.assert_array_equal(np.asarray(one.success_step), np.asarray(base.success_step))
 
 
-@pytest.mark.slow  # one more rollout compile (~40 s on 2 cores)
-def test_rerank_with_more_candidates_picks_the_best_scored(setup):
+def test_rerank_with_more_candidates_picks_the_best_scored():
   from ppguide_jax.rollout import make_episode
-  env, policy, params, _, _ = setup
-  p = params[0]
-  score_builder = lambda args: (lambda cond, chunks: chunks[:, :, 0].mean(axis=1))
-  keys = jax.random.split(jax.random.key(3), 2)
-  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
-  run = lambda ep: jax.jit(jax.vmap(lambda k: ep(p, k, mask, None)))(keys)
-  base = run(make_episode(env, policy, horizon=HORIZON))
-  four = run(make_episode(env, policy, horizon=HORIZON, score_builder=score_builder, num_candidates=4))
-  # At the first call (same state for both) the chosen chunk scores at least as high as DP's.
+  env, policy, horizon, run = _toy_rerank_setup()
+  base = run(make_episode(env, policy, horizon=horizon))
+  four = run(make_episode(env, policy, horizon=horizon, score_builder=_SCORE_BUILDER, num_candidates=4))
+  # At the first call (same state for both) the chosen chunk scores at least as high as DP's,
+  # and higher somewhere (else the test could not tell re-ranking from no re-ranking).
   first = lambda r: np.asarray(r.bags.act_chunks)[:, 0, :, 0].mean(-1)
-  assert np.all(first(four) >= first(base))
+  assert np.all(first(four) >= first(base) - 1e-6) and np.any(first(four) > first(base) + 1e-3)
+  assert not np.array_equal(np.asarray(four.bags.act_chunks), np.asarray(base.bags.act_chunks))
