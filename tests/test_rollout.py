@@ -11,15 +11,20 @@ from ppguide_jax.rollout import num_calls, rollout
 HORIZON = 20
 
 
-@pytest.fixture(scope="module")
-def setup():
-  env = make_env("square", episode_length=HORIZON)
+def tiny_policy(env, n):
+  """A tiny random-weight policy for ``env`` and n parameter sets (seeds 0..n-1), one normaliser."""
   cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8, action_horizon=4,
                      down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=4)
   policy = DiffusionPolicy(cfg)
   rng = np.random.default_rng(0)
   norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
-  params = [PolicyParams(net=policy.init(jax.random.key(i)), normalizer=norm) for i in range(2)]
+  return policy, [PolicyParams(net=policy.init(jax.random.key(i)), normalizer=norm) for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def setup():
+  env = make_env("square", episode_length=HORIZON)
+  policy, params = tiny_policy(env, 2)
   stacked = jax.tree.map(lambda *x: jnp.stack(x), *params)
   fn = jax.jit(lambda p, k: rollout(env, policy, p, k, 3, stacked_params=True))
   return env, policy, params, stacked, fn
@@ -85,14 +90,9 @@ def _toy_rerank_setup():
   success step depends on the executed actions, with a tiny random policy (one compile each, seconds)."""
   from helpers.toy_env import H, Toy
   env = Toy()
-  cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=4, action_horizon=2,
-                     down_dims=(8,), diffusion_step_embed_dim=8, num_train_steps=4)
-  policy = DiffusionPolicy(cfg)
-  rng = np.random.default_rng(0)
-  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
-  p = PolicyParams(net=policy.init(jax.random.key(0)), normalizer=norm)
+  policy, (p,) = tiny_policy(env, 1)
   keys = jax.random.split(jax.random.key(3), 8)
-  mask = jnp.zeros((cfg.num_sampling_steps,), bool)
+  mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   run = lambda ep: jax.jit(jax.vmap(lambda k: ep(p, k, mask, None)))(keys)
   return env, policy, H, run
 
@@ -116,7 +116,9 @@ def test_rerank_with_more_candidates_picks_the_best_scored():
   base = run(make_episode(env, policy, horizon=horizon))
   four = run(make_episode(env, policy, horizon=horizon, score_builder=_SCORE_BUILDER, num_candidates=4))
   # At the first call (same state for both) the chosen chunk scores at least as high as DP's,
-  # and higher somewhere (else the test could not tell re-ranking from no re-ranking).
+  # and higher somewhere (else the test could not tell re-ranking from no re-ranking). Where DP's
+  # own sample (candidate 0) wins, it was computed in a batch of 4: equal up to float32's last bits
+  # (1.2e-7 seen here), hence the 1e-6.
   first = lambda r: np.asarray(r.bags.act_chunks)[:, 0, :, 0].mean(-1)
   assert np.all(first(four) >= first(base) - 1e-6) and np.any(first(four) > first(base) + 1e-3)
   assert not np.array_equal(np.asarray(four.bags.act_chunks), np.asarray(base.bags.act_chunks))
