@@ -113,10 +113,8 @@ def test_replay_rebuilds_an_mjx_rollout():
   env = make_env("square", episode_length=16)
   cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8, action_horizon=4,
                      down_dims=(8,), n_groups=4, kernel_size=3, diffusion_step_embed_dim=8, num_train_steps=2)
-  policy = DiffusionPolicy(cfg)
-  rng = np.random.default_rng(0)
-  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
-  params = PolicyParams(net=jax.jit(policy.init)(jax.random.key(0)), normalizer=norm)
+  from helpers.random_policy import random_policy
+  policy, (params,) = random_policy(cfg)
   key = jax.random.key(1)
   res = jax.jit(lambda p, k: rollout(env, policy, p, k, 2))(params, key)
   rep = replay_rollout(env, policy, params, key, 2, res.bags)

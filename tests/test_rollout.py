@@ -8,17 +8,16 @@ from ppguide_jax import make_env
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.rollout import num_calls, rollout
 
+from helpers.random_policy import random_policy
+
 HORIZON = 20
 
 
 def tiny_policy(env, n):
   """A tiny random-weight policy for ``env`` and n parameter sets (seeds 0..n-1), one normaliser."""
-  cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8, action_horizon=4,
-                     down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=4)
-  policy = DiffusionPolicy(cfg)
-  rng = np.random.default_rng(0)
-  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
-  return policy, [PolicyParams(net=policy.init(jax.random.key(i)), normalizer=norm) for i in range(n)]
+  return random_policy(PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8,
+                                    action_horizon=4, down_dims=(8, 16), diffusion_step_embed_dim=8,
+                                    num_train_steps=4), n)
 
 
 @pytest.fixture(scope="module")

@@ -19,16 +19,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from ppguide_jax import config as config_lib  # noqa: E402
 from ppguide_jax import make_env, pipeline  # noqa: E402
-from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer  # noqa: E402
+from ppguide_jax.diffusion.policy import PolicyConfig  # noqa: E402
 from ppguide_jax.diffusion.sampler import make_guide_mask  # noqa: E402
 from ppguide_jax.rollout import make_episode  # noqa: E402
+from random_policy import random_policy  # noqa: E402
 
 
 def chunk_sums(env, cfg, n, horizon, chunk):
-  policy = DiffusionPolicy(cfg)
-  rng = np.random.default_rng(0)
-  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
-  params = PolicyParams(net=policy.init(jax.random.key(0)), normalizer=norm)
+  policy, (params,) = random_policy(cfg)
   stacked = jax.tree.map(lambda x: jnp.stack([x, 1.01 * x]), params)
   episode = make_episode(env, policy, horizon=horizon)
 

@@ -1,0 +1,16 @@
+"""A random-weight diffusion policy for tests: the network of a PolicyConfig, n parameter sets
+(seeds 0..n-1) and one normaliser fitted to 50 standard-normal observations and 50 actions
+uniform in [-1, 1] (numpy seed 0), so that tests need no training."""
+import jax
+import numpy as np
+
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
+
+
+def random_policy(cfg: PolicyConfig, n: int = 1):
+  """Returns (policy, [PolicyParams] * n): parameter set i initialised from jax.random.key(i)."""
+  policy = DiffusionPolicy(cfg)
+  rng = np.random.default_rng(0)
+  norm = fit_normalizer(rng.normal(size=(50, cfg.obs_dim)), rng.uniform(-1, 1, size=(50, cfg.act_dim)))
+  init = jax.jit(policy.init)
+  return policy, [PolicyParams(net=init(jax.random.key(i)), normalizer=norm) for i in range(n)]
