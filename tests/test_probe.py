@@ -5,10 +5,12 @@ import numpy as np
 import pytest
 
 from ppguide_jax import pipeline
-from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
+from ppguide_jax.diffusion.policy import PolicyConfig
 from ppguide_jax.diffusion.sampler import make_guide_mask
 from ppguide_jax.guidance.probe import guidance_effect
 from ppguide_jax.mil.relabel import FR, SR
+
+from helpers.random_policy import random_policy
 
 OBS, ACT = 3, 2
 
@@ -24,10 +26,7 @@ def fr_when_negative(params, obs, act, k):
 def setup():
   cfg = PolicyConfig(obs_dim=OBS, act_dim=ACT, pred_horizon=8, action_horizon=4, down_dims=(8, 16),
                      diffusion_step_embed_dim=8, num_train_steps=10)
-  policy = DiffusionPolicy(cfg)
-  rng = np.random.default_rng(0)
-  norm = fit_normalizer(rng.normal(size=(50, OBS)), rng.uniform(-1, 1, size=(50, ACT)))
-  params = PolicyParams(net=policy.init(jax.random.key(0)), normalizer=norm)
+  policy, (params,) = random_policy(cfg)
   cond = jax.random.normal(jax.random.key(1), (64, cfg.cond_dim))
   return policy, params, cond
 

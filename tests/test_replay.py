@@ -13,6 +13,8 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyPa
 from ppguide_jax.envs.experts import Expert
 from ppguide_jax.rollout import rollout
 
+from helpers.random_policy import random_policy
+
 HORIZON = 12
 
 
@@ -113,7 +115,6 @@ def test_replay_rebuilds_an_mjx_rollout():
   env = make_env("square", episode_length=16)
   cfg = PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8, action_horizon=4,
                      down_dims=(8,), n_groups=4, kernel_size=3, diffusion_step_embed_dim=8, num_train_steps=2)
-  from helpers.random_policy import random_policy
   policy, (params,) = random_policy(cfg)
   key = jax.random.key(1)
   res = jax.jit(lambda p, k: rollout(env, policy, p, k, 2))(params, key)
