@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
   # Both kinds are the sweep's own evaluator (``pipeline.make_evaluator`` with the method's
   # evaluator key), the refill one with ``num_lanes`` as the sweep builds it for ``eval.lanes``.
-  _, family, guide, cands = pipeline.evaluator_key(cfg, method)
+  _, family, guide, cands, _ = pipeline.evaluator_key(cfg, method)
   make = lambda dtype, **kw: pipeline.make_evaluator(cfg, env, policies[dtype], m_steps, family=family, guide=guide,
                                                      num_candidates=cands, **kw)
   fns, outs = {}, {}

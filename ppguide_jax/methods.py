@@ -22,6 +22,16 @@ unless named "Value-" (the action-value guide trained on branch outcomes, ``bran
 | Value-shift    | gradient | log P(success)                 | shift                    |
 | Value-rerank   | rerank   | log P(success) - log P(fail)   | -                        |
 
+Controls (``ppguide_jax.guidance.controls``): the same method with its guide's direction replaced,
+at every guided step, by a fresh random direction of the same per-sample RMS; the grid, the
+schedule and the size are the guided method's. A guide helps only if it beats its control.
+
+| name               | control of     |
+| ------------------ | -------------- |
+| PPGuide-random     | PPGuide        |
+| PPGuide-shift-random | PPGuide-shift |
+| Value-shift-random | Value-shift    |
+
 Gradient methods with the same (stochastic steps, attraction) share one compiled rollout: the
 schedule mask, the weights, the repulsion and the strength form are traced per item.
 """
@@ -51,6 +61,8 @@ class Method:
     repulsion: "log_p" (the paper's -log P(FR)) or "log_not_p" (log(1 - P(FR))).
     strength: "weights" (raw w_sr, w_fr: eval.w_sr_grid x eval.w_fr_grid) or "shift" (the RMS
       change of x0_hat per guided step: eval.shift_grid, direction w_sr : w_fr = eval.sr_fr_ratio : 1).
+    direction: "guide" (the guide's gradient) or "random" (the random-direction control of the
+      same size, ``guidance.controls.make_random_direction``).
   """
   name: str
   guided: bool
@@ -60,6 +72,7 @@ class Method:
   guide: str = "mil"
   repulsion: str = "log_p"
   strength: str = "weights"
+  direction: str = "guide"
 
   def stochastic_steps(self, ss_steps: int) -> int:
     return ss_steps if self.stochastic else 1
@@ -82,6 +95,11 @@ METHODS = {
         Method("Rerank", True, "none", False, family="rerank"),
         Method("Value-shift", True, "alternating", False, guide="value", repulsion="log_not_p", strength="shift"),
         Method("Value-rerank", True, "none", False, family="rerank", guide="value"),
+        Method("PPGuide-random", True, "alternating", False, direction="random"),
+        Method("PPGuide-shift-random", True, "alternating", False, repulsion="log_not_p", strength="shift",
+               direction="random"),
+        Method("Value-shift-random", True, "alternating", False, guide="value", repulsion="log_not_p",
+               strength="shift", direction="random"),
     )
 }
 # The paper's methods, the default evaluation set (existing work directories keep their fingerprints).

@@ -35,10 +35,13 @@ class RolloutResult:
     success: (..., E) bool, succeeded within the horizon.
     success_step: (..., E) int32, number of env steps until success (horizon + 1 if never).
     bags: the trajectory bags, leading axes (..., E).
+    metrics: the env's ``state.metrics`` at the horizon, leaves (..., E) (e.g. the fork task's
+      ``route``: the decision an episode took, beside its success).
   """
   success: jax.Array
   success_step: jax.Array
   bags: Bags
+  metrics: Any = None
 
 
 def num_calls(horizon: int, action_horizon: int) -> int:
@@ -184,7 +187,8 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
     final, (obs_chunks, act_chunks, mask) = jax.lax.scan(policy_call, init, jax.random.split(key_policy, calls))
     success = final.success_step <= horizon
     return RolloutResult(success=success, success_step=final.success_step,
-                         bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success))
+                         bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success),
+                         metrics=final.state.metrics)
 
   return episode
 

@@ -57,3 +57,29 @@ def holm(p_values: Sequence[float]) -> list[float]:
     running = max(running, min(1.0, (m - rank) * p[i]))
     out[i] = running
   return out.tolist()
+
+
+def clustered_difference(base: np.ndarray, other: np.ndarray, z: float = Z95) -> dict:
+  """Paired difference of success pooled over checkpoints that share their test seeds.
+
+  The C checkpoints of an evaluation run on the same E seeds, and their outcomes on a seed
+  correlate (the initial state sets much of the outcome), so the C x E outcomes are not C x E
+  independent pairs. Each seed is one cluster: its outcomes are averaged over the checkpoints,
+  d_e = mean_c other[c, e] - mean_c base[c, e], and the interval is the Wald interval of the mean
+  of the E values d_e. With C = 1 this is ``paired_difference``.
+
+  Args:
+    base, other: (C, E) bool outcomes on the same E seeds at each of C checkpoints.
+    z: normal quantile of the interval (default 95%).
+
+  Returns:
+    dict: diff, ci_low, ci_high, n (seeds), se.
+  """
+  base, other = np.asarray(base, np.float64), np.asarray(other, np.float64)
+  if base.shape != other.shape or base.ndim != 2:
+    raise ValueError(f"pooled outcomes must be two (C, E) arrays, got {base.shape} and {other.shape}")
+  if base.shape[1] < 2:
+    raise ValueError(f"need at least 2 paired seeds, got {base.shape[1]}")
+  d = other.mean(0) - base.mean(0)
+  mean, se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+  return {"diff": mean, "ci_low": mean - z * se, "ci_high": mean + z * se, "n": int(d.size), "se": se}

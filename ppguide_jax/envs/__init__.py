@@ -12,14 +12,14 @@ from typing import Any, Callable, NamedTuple
 
 import ml_collections
 
-from ppguide_jax.envs import (base, coffee, coffee_prep, kitchen, mug_cleanup, square, stack, stack_three,
+from ppguide_jax.envs import (base, coffee, coffee_prep, fork, kitchen, mug_cleanup, square, stack, stack_three,
                               transport)
 from ppguide_jax.envs.base import GripperEnv
 from ppguide_jax.envs.experts import Expert, ExpertState, get_expert, list_experts
 
 
 class _Entry(NamedTuple):
-  env_class: type[GripperEnv]
+  env_class: type
   config_fn: Callable[[], ml_collections.ConfigDict]
 
 
@@ -38,6 +38,8 @@ _REGISTRY: dict[str, _Entry] = {
     "mug_cleanup_d1": _Entry(mug_cleanup.MugCleanup, mug_cleanup.d1_config),
     "kitchen": _Entry(kitchen.Kitchen, kitchen.default_config),
     "kitchen_d1": _Entry(kitchen.Kitchen, kitchen.d1_config),
+    # Physics-free positive control: one early choice decides the outcome (envs/fork.py).
+    "fork": _Entry(fork.Fork, fork.default_config),
 }
 
 

@@ -508,7 +508,7 @@ _EXPERTS: dict[str, Expert] = {
 
 def list_experts() -> list[str]:
   """Names of the tasks that have a scripted expert."""
-  return sorted(_EXPERTS)
+  return sorted(list(_EXPERTS) + ["fork"])
 
 
 def get_expert(name: str) -> Expert:
@@ -518,6 +518,9 @@ def get_expert(name: str) -> Expert:
     ValueError: listing the valid names, for an unknown task.
   """
   task = re.sub(r"_d\d+$", "", name)
+  if task == "fork":  # the physics-free control keeps its expert beside its env
+    from ppguide_jax.envs.fork import EXPERT
+    return EXPERT
   if task not in _EXPERTS:
     raise ValueError(f"no expert for task {name!r}; valid names: {list_experts()}")
   return _EXPERTS[task]

@@ -23,6 +23,7 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.guidance.controls import make_random_direction
 from ppguide_jax.guidance.rerank import classifier_score
 from ppguide_jax.guidance.steer import make_guidance, make_x0_guidance
 from ppguide_jax.methods import Method, get_method
@@ -49,11 +50,14 @@ def make_guidance_builder(cfg, policy: DiffusionPolicy) -> Callable:
 
 
 def method_policy_args(cfg, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
-                       guide: str = "mil", num_candidates: int = 1) -> dict:
+                       guide: str = "mil", num_candidates: int = 1, direction: str = "guide") -> dict:
   """The policy-call arguments of a method (``make_episode``'s and ``lanes.make_policy_refill``'s):
   stochastic_steps, guidance_builder, score_builder and num_candidates, whose builders take
   ``guide_args = (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, net_params)`` of one item
-  (see ``make_evaluator`` for the arguments)."""
+  (see ``make_evaluator`` for the arguments). ``direction="random"`` replaces the gradient's
+  direction by the random control of the same size (``guidance.controls``)."""
+  if direction not in ("guide", "random"):
+    raise ValueError(f"direction must be 'guide' or 'random', got {direction!r}")
   gc = guide_config(cfg) if guide == "mil" else value_guide_config(cfg)
   c = policy.config
   apply_one = gc.model().apply
@@ -70,10 +74,12 @@ def method_policy_args(cfg, policy: DiffusionPolicy, stochastic_steps: int, *, f
       return None
     if family == "x0":
       eps_fn = lambda x, k, cond: policy.eps(net_params, x, k, cond)
-      return make_x0_guidance(apply_z, guide_params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=abar,
-                              obs_shape=obs_shape, repulsion=rep_alt, shift=shift)
-    return make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
-                         scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=rep_alt, shift=shift)
+      g = make_x0_guidance(apply_z, guide_params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=abar,
+                           obs_shape=obs_shape, repulsion=rep_alt, shift=shift)
+    else:
+      g = make_guidance(apply_z, guide_params, w_sr, w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
+                        scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=rep_alt, shift=shift)
+    return make_random_direction(g, control_key(cfg)) if direction == "random" else g
 
   def scorer(args):
     guide_params, z_idx = args[0], args[1]
@@ -84,9 +90,14 @@ def method_policy_args(cfg, policy: DiffusionPolicy, stochastic_steps: int, *, f
               num_candidates=num_candidates if family == "rerank" else 1)
 
 
+def control_key(cfg) -> jax.Array:
+  """The PRNG key of the random-direction controls' directions (its own stream of the seed)."""
+  return jax.random.fold_in(jax.random.key(cfg.seed), 7)
+
+
 def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, family: str = "gradient",
                    guide: str = "mil", num_candidates: int = 1, num_lanes: int = 0,
-                   num_groups: int = 1, return_result: bool = False) -> Callable:
+                   num_groups: int = 1, return_result: bool = False, direction: str = "guide") -> Callable:
   """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
   [, shift (B,), rep_alt (B,)], mask (S,)[, num_valid=()]) -> success (C, B)``: one rollout per item
   and checkpoint.
@@ -101,6 +112,7 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
       ``num_candidates`` unguided samples by the classifier's log P(SR) - log P(FR)); DP and DP-SS
       run through "gradient" with the "none" mask.
     guide: "mil" (the z classifiers, ``guide_config``) or "value" (the action-value guide).
+    direction: "guide" or "random" (the random-direction control of the same size).
     num_lanes: 0: every item has its own lane for the whole horizon (``make_episode`` vmapped).
       K > 0: lane refill (``lanes.make_refill``): K lanes per checkpoint run the B items, a lane
       whose episode ended taking the next one; item i's outcome is that of its own episode,
@@ -113,7 +125,7 @@ def make_evaluator(cfg, env, policy: DiffusionPolicy, stochastic_steps: int, *, 
       lanes and loop steps for a benchmark's utilisation) instead of the success array.
   """
   policy_args = method_policy_args(cfg, policy, stochastic_steps, family=family, guide=guide,
-                                   num_candidates=num_candidates)
+                                   num_candidates=num_candidates, direction=direction)
   if num_lanes:
     return _refill_evaluator(env, policy, policy_args, num_lanes, num_groups, return_result)
   if return_result:
@@ -308,10 +320,11 @@ def method_cells(cfg, method: Method) -> np.ndarray:
 
 
 def evaluator_key(cfg, method: Method) -> tuple:
-  """(stochastic steps, family, guide, candidates): methods with the same key share one compiled evaluator."""
+  """(stochastic steps, family, guide, candidates, direction): methods with the same key share one
+  compiled evaluator."""
   n = int(cfg.eval.get("rerank_candidates", 1)) if method.family == "rerank" else 1
   family = "gradient" if method.family == "none" else method.family
-  return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n)
+  return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n, method.direction)
 
 
 def call_shape(cfg, n_test: int, ndev: int) -> tuple[int, int]:
@@ -361,7 +374,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
     ek = evaluator_key(cfg, method)
     if ek not in evaluators:
       evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3],
-                                      num_lanes=lanes, num_groups=ndev if lanes else 1)
+                                      num_lanes=lanes, num_groups=ndev if lanes else 1, direction=ek[4])
     fn = evaluators[ek]
     guide_params = guides[method.guide]
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))

@@ -87,7 +87,7 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
     ek = evaluator_key(cfg, method)
     if ek not in episodes_fns:
       episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
-          cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3]))
+          cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3], direction=ek[4]))
       run = lambda p, kd, m, a, episode=episode: episode(p, jax.random.wrap_key_data(kd), m, a + (p.net,))
       episodes_fns[ek] = jax.jit(jax.vmap(run, in_axes=(None, 0, None, None)))
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))

@@ -1,0 +1,223 @@
+"""Dose-response of guidance against its random-direction control, with the decision beside success.
+
+  python -m experiments.control --workdir=workdir/fork_smoke
+
+Reads a finished sweep's work directory (stages up to ``branches``; the ``fork`` positive control
+is the intended task, any task works), and runs on the sweep's test seeds, every cell on the same
+seeds (a dose-response needs no selection, so no validation seeds are used):
+  - DP;
+  - PPGuide (the MIL-labelled classifier, alternating steps) at each --w_fr (w_sr = --sr_ratio x
+    w_fr), and its random-direction control of the same per-sample size;
+  - Value-shift (the action-value guide from branch outcomes: the mechanism without the MIL) at
+    each --shift, and its control;
+  - Rerank and Value-rerank with --candidates chunks per call.
+Per cell: success, the share of route-A decisions (tasks whose env reports ``metrics['route']``),
+the RMS change of the first call's chunk against DP's from the same state and noise (the measured
+shift), and the paired difference to DP pooled over the checkpoints by seed (clustered by seed).
+Writes <workdir>/control/control.json, control.md and success_vs_shift.png (atomically).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags, logging
+
+from ppguide_jax import checkpoint, pipeline, runtime, stats
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.methods import Method, get_method
+from ppguide_jax.pipeline.evaluation import episode_keys, evaluator_key, method_policy_args
+from ppguide_jax.rollout import make_episode
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "A sweep's work directory (stages up to branches done).")
+_W_FR = flags.DEFINE_list("w_fr", ["0.003", "0.01", "0.03", "0.1", "0.25", "1"], "PPGuide's repulsion strengths.")
+_SR_RATIO = flags.DEFINE_float("sr_ratio", 0.1, "w_sr = sr_ratio x w_fr.")
+_SHIFT = flags.DEFINE_list("shift", ["0.03", "0.1", "0.3", "1"], "Value-shift's strengths (RMS x0 shift per step).")
+_EPISODES = flags.DEFINE_integer("episodes", 0, "Test seeds per checkpoint (0: config.eval.test_episodes).")
+_CANDIDATES = flags.DEFINE_integer("candidates", 8, "N of Rerank and Value-rerank (0: no re-ranking rows).")
+_Z = flags.DEFINE_float("z", None, "The MIL classifier's z (default: the largest of config.z_grid).")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+  """One evaluated cell: a method at one strength."""
+  label: str
+  method: str
+  w_sr: float = 0.0
+  w_fr: float = 0.0
+  shift: float = 0.0
+  z_idx: int = 0
+
+
+def dose_cells(w_fr, sr_ratio: float, shifts, candidates: int, z_idx: int, value: bool) -> list[Cell]:
+  """DP, PPGuide and its control at each w_fr, Value-shift and its control at each shift, re-ranking."""
+  cells = [Cell("DP", "DP")]
+  for w in w_fr:
+    for m in ("PPGuide", "PPGuide-random"):
+      cells.append(Cell(f"{m} w_fr={w:g}", m, w_sr=sr_ratio * w, w_fr=w, z_idx=z_idx))
+  if value:
+    for s in shifts:
+      for m in ("Value-shift", "Value-shift-random"):
+        cells.append(Cell(f"{m} shift={s:g}", m, w_sr=sr_ratio, w_fr=1.0, shift=s))
+  if candidates > 0:
+    cells.append(Cell(f"Rerank N={candidates}", "Rerank", z_idx=z_idx))
+    if value:
+      cells.append(Cell(f"Value-rerank N={candidates}", "Value-rerank"))
+  return cells
+
+
+def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidates: int):
+  """A jitted ``fn(params (C, ...), guide_params, keys (E, 2), z_idx, w_sr, w_fr, shift) -> RolloutResult``
+  with leaves (C, E): one compile per evaluator key, the strengths traced."""
+  ss, family, guide, _, direction = evaluator_key(cfg, method)
+  n = candidates if family == "rerank" else 1
+  episode = make_episode(env, policy, horizon=env.episode_length, **method_policy_args(
+      cfg, policy, ss, family=family, guide=guide, num_candidates=n, direction=direction))
+  mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
+  rep_alt = method.repulsion == "log_not_p"
+
+  def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift):
+    args = (guide_params, z_idx, w_sr, w_fr, shift, jnp.asarray(rep_alt), params.net)
+    return episode(params, jax.random.wrap_key_data(key_data), mask, args)
+
+  over_seeds = jax.vmap(one, in_axes=(None, None, 0, None, None, None, None))
+  return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None, None, None, None, None)))
+
+
+def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
+              candidates: int = 8, log=print) -> dict:
+  """Runs every cell on the same episode keys.
+
+  Args:
+    params: PolicyParams stacked over C checkpoints.
+    guides: {"mil": (N_z, ...) classifier params, "value": (1, ...) value-guide params (optional)}.
+    cells: the cells; keys: (E, 2) raw episode keys.
+
+  Returns:
+    {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}}.
+  """
+  runners, out = {}, {}
+  for cell in cells:
+    method = get_method(cell.method)
+    ek = evaluator_key(cfg, method)
+    if ek not in runners:
+      runners[ek] = make_cell_runner(cfg, env, policy, method, candidates)
+    start = time.time()
+    r = runners[ek](params, guides[method.guide], jnp.asarray(keys), jnp.int32(cell.z_idx), jnp.float32(cell.w_sr),
+                    jnp.float32(cell.w_fr), jnp.float32(cell.shift))
+    r = jax.device_get(r)
+    route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
+    out[cell.label] = {"success": np.asarray(r.success), "route": None if route is None else np.asarray(route),
+                       "first_chunk": np.asarray(r.bags.act_chunks[:, :, 0])}
+    log(f"[control] {cell.label}: success {np.mean(r.success):.3f} ({time.time() - start:.1f} s)")
+  return out
+
+
+def summarise(cells: list[Cell], results: dict) -> list[dict]:
+  """One row per cell: success, route-A share, measured first-call shift, clustered difference to DP."""
+  base = results["DP"]
+  rows = []
+  for cell in cells:
+    r = results[cell.label]
+    d = stats.clustered_difference(base["success"], r["success"])
+    shift = float(np.sqrt(np.mean((r["first_chunk"] - base["first_chunk"]) ** 2)))
+    row = {"cell": cell.label, "method": cell.method, "w_sr": cell.w_sr, "w_fr": cell.w_fr, "shift": cell.shift,
+           "success": float(r["success"].mean()), "measured_shift": shift, "vs_dp": d,
+           "route_a": float(np.mean(r["route"] > 0)) if r["route"] is not None else float("nan")}
+    if r["route"] is not None:
+      row["route_a_vs_dp"] = stats.clustered_difference(base["route"] > 0, r["route"] > 0)
+    rows.append(row)
+  return rows
+
+
+def markdown(rows: list[dict], n_ckpt: int, n_seeds: int, task: str) -> str:
+  lines = [f"# Dose-response with a random-direction control on `{task}`", "",
+           f"Every cell on the same {n_seeds} test seeds at each of {n_ckpt} checkpoints (no selection: "
+           f"{len(rows)} cells, all reported). vs DP: paired difference of success, pooled over the checkpoints "
+           "by seed (each seed's outcomes averaged over the checkpoints), with its 95% interval. route A: share "
+           "of episodes that took route A (the decision). shift: RMS change of the first call's chunk against "
+           "DP's from the same state and noise (normalised action units).", "",
+           "| cell | success | vs DP [95% CI] | route A | route A vs DP [95% CI] | shift |",
+           "| --- | --- | --- | --- | --- | --- |"]
+  for r in rows:
+    d, ra = r["vs_dp"], r.get("route_a_vs_dp")
+    vs = "" if r["cell"] == "DP" else f"{100 * d['diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
+    rvs = "" if r["cell"] == "DP" or ra is None else (
+        f"{100 * ra['diff']:+.1f} [{100 * ra['ci_low']:+.1f}, {100 * ra['ci_high']:+.1f}]")
+    lines.append(f"| {r['cell']} | {100 * r['success']:.1f}% | {vs} | {100 * r['route_a']:.1f}% | {rvs} | "
+                 f"{r['measured_shift']:.3f} |")
+  return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: str) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, ax = plt.subplots(figsize=(6, 4))
+  dp = next(r for r in rows if r["cell"] == "DP")["success"]
+  for family, marker in (("PPGuide", "o"), ("Value-shift", "s")):
+    for suffix, style in (("", "-"), ("-random", "--")):
+      pts = sorted((r["measured_shift"], r["success"]) for r in rows if r["method"] == family + suffix)
+      if pts:
+        ax.plot(*zip(*pts), style, marker=marker, label=family + (" (random direction)" if suffix else ""))
+  ax.axhline(dp, color="k", lw=0.8, label="DP")
+  ax.set_xscale("symlog", linthresh=0.01)
+  ax.set_xlabel("measured RMS shift of the first chunk")
+  ax.set_ylabel("success")
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  tmp = path + ".tmp.png"
+  fig.savefig(tmp, dpi=120)
+  plt.close(fig)
+  os.replace(tmp, path)
+
+
+def load_run(root: str):
+  """(cfg, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory."""
+  cfg, wd = pipeline.open_workdir(root)
+  for stage in ("policy", "classifiers"):
+    if wd.record(stage) is None:
+      raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
+  env = pipeline.make_task_env(cfg)
+  policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
+  params = pipeline.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
+  guides = {"mil": checkpoint.load_tree(os.path.join(wd.done_dir("classifiers"), "params.msgpack"),
+                                        pipeline.guide_params_like(cfg, policy))}
+  if wd.record("branches") is not None:
+    from ppguide_jax.pipeline.branches import load_value_guide
+    guides["value"] = load_value_guide(cfg, policy, wd.done_dir("branches"))
+  return cfg, env, policy, params, guides
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)
+  root = os.path.abspath(_WORKDIR.value)
+  cfg, env, policy, params, guides = load_run(root)
+  if cfg.deterministic:
+    runtime.request_deterministic_gpu()
+  z_grid = [float(z) for z in cfg.z_grid]
+  z_idx = int(np.argmin([abs((_Z.value if _Z.value is not None else max(z_grid)) - z) for z in z_grid]))
+  cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
+                     _CANDIDATES.value, z_idx, "value" in guides)
+  keys = episode_keys(cfg, 1, _EPISODES.value or int(cfg.eval.test_episodes))
+  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value)
+  rows = summarise(cells, results)
+  out = os.path.join(root, "control")
+  os.makedirs(out, exist_ok=True)
+  text = markdown(rows, len(cfg.eval.epochs), keys.shape[0], cfg.task)
+  checkpoint.save_text(os.path.join(out, "control.md"), text)
+  checkpoint.save_text(os.path.join(out, "control.json"), json.dumps({"z": z_grid[z_idx], "rows": rows}, indent=1))
+  plot(rows, os.path.join(out, "success_vs_shift.png"))
+  print(text)
+
+
+if __name__ == "__main__":
+  flags.mark_flags_as_required(["workdir"])
+  pipeline.guard(lambda: app.run(main))
