@@ -8,6 +8,7 @@ import os
 
 import jax
 import numpy as np
+import scipy.stats
 
 from ppguide_jax import checkpoint
 
@@ -24,15 +25,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 
 def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:
-  """Two-sided exact McNemar p-value of paired binary outcomes (same seeds)."""
+  """Two-sided exact McNemar p-value of paired binary outcomes (same seeds): the exact binomial
+  test of the n01 discordant pairs one way among the n01 + n10 discordant pairs, at p = 1/2
+  (``scipy.stats.binomtest``, exact at any n)."""
   a, b = np.asarray(a, bool), np.asarray(b, bool)
   n01, n10 = int(np.sum(~a & b)), int(np.sum(a & ~b))
-  n = n01 + n10
-  if n == 0:
+  if n01 + n10 == 0:
     return 1.0
-  k = min(n01, n10)
-  p = 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
-  return min(1.0, p)
+  return float(scipy.stats.binomtest(n01, n01 + n10, 0.5).pvalue)
 
 
 def _load_methods(cfg, eval_dir):

@@ -13,6 +13,26 @@ def test_wilson_and_mcnemar_hand_values():
   assert mcnemar_exact(a, a) == 1.0
 
 
+def _exact_two_sided(n01, n10):
+  """The exact McNemar p in rational arithmetic: 2 P(X <= min) for X ~ Bin(n, 1/2), capped at 1."""
+  from fractions import Fraction
+  from math import comb
+  n, k = n01 + n10, min(n01, n10)
+  return float(min(Fraction(1), Fraction(2 * sum(comb(n, i) for i in range(k + 1)), 2 ** n)))
+
+
+@pytest.mark.parametrize("n01,n10", [(3, 9), (640, 711), (20, 1480), (700, 700), (0, 2000)])
+def test_mcnemar_exact_at_large_n(n01, n10):
+  """Pools of 4 checkpoints x 1000 seeds have over 1024 discordant pairs (the float form 2.0 ** n
+  overflowed there); the p-value must equal the exact rational one at any n."""
+  n_same = 4000 - n01 - n10
+  a = np.concatenate([np.zeros(n01, bool), np.ones(n10, bool), np.ones(n_same // 2, bool), np.zeros(n_same - n_same // 2, bool)])
+  b = np.concatenate([np.ones(n01, bool), np.zeros(n10, bool), np.ones(n_same // 2, bool), np.zeros(n_same - n_same // 2, bool)])
+  p = mcnemar_exact(a, b)
+  assert p == pytest.approx(_exact_two_sided(n01, n10), rel=1e-9, abs=1e-300)
+  assert p == mcnemar_exact(b, a)
+
+
 def test_mil_diagnostics_locates_attention_and_labels():
   # Bag 0 succeeds (length 4, attention all on call 0), bag 1 fails (length 2, uniform).
   att = np.array([[1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]])
