@@ -36,7 +36,14 @@ class ActionRelevance:
 
   Attributes:
     p_value: (S,) within-state permutation p-value, (1 + #{perm >= observed}) / (1 + P).
-    share: () share of states with p_value < alpha (<= alpha in expectation under no action effect).
+    share: () share of states with p_value < alpha. At most alpha in expectation under no action
+      effect, and often far less: a state whose outcomes are all equal (always or never solved)
+      has p = 1 under every permutation, so compare with ``null_share``, not with alpha.
+    null_share: () mean ``share`` over within-state shuffles of the same outcomes (the share this
+      data gives when the action has no effect, its all-equal states included); NaN when not drawn.
+    null_share_max: () the largest share over those shuffles.
+    global_p: () permutation p-value of the sum over states of the statistic, each state's
+      outcomes shuffled within the state (one test: does the action matter anywhere?).
     spread: (S,) max - min of the candidates' success rates.
     excess_variance: (S,) variance of the candidates' success rates across candidates (ddof 1)
       minus its binomial expectation under one common rate, p(1 - p) / R with p(1 - p) estimated
@@ -45,13 +52,17 @@ class ActionRelevance:
   """
   p_value: jax.Array
   share: jax.Array
+  null_share: jax.Array
+  null_share_max: jax.Array
+  global_p: jax.Array
   spread: jax.Array
   excess_variance: jax.Array
   rate: jax.Array
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
-def _permutation_p(success: jax.Array, key: jax.Array, num_permutations: int) -> jax.Array:
+def _permutation_stats(success: jax.Array, key: jax.Array, num_permutations: int):
+  """(S, N, R) outcomes -> observed (S,) and permuted (S, P) statistics, shuffled within states."""
   S, N, R = success.shape
   # sum_n k_n^2 orders permutations as the variance of the candidate means does (the total is
   # fixed), and in integers, so ties between equal arrangements are exact.
@@ -60,32 +71,65 @@ def _permutation_p(success: jax.Array, key: jax.Array, num_permutations: int) ->
 
   def one_state(x, k):
     keys = jax.random.split(k, num_permutations)
-    perm = jax.vmap(lambda kk: stat(jax.random.permutation(kk, x)))(keys)
-    return (1 + jnp.sum(perm >= stat(x))) / (1 + num_permutations)
+    return stat(x), jax.vmap(lambda kk: stat(jax.random.permutation(kk, x)))(keys)
 
   return jax.vmap(one_state)(flat, jax.random.split(key, S))
 
 
-def action_relevance(success, key: jax.Array, num_permutations: int = 1000, alpha: float = 0.05) -> ActionRelevance:
+def _p_values(observed, perm):
+  return (1 + jnp.sum(perm >= observed[:, None], axis=1)) / (1 + perm.shape[1])
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _null_shares(success: jax.Array, key: jax.Array, num_permutations: int, num_shuffles: int, alpha: float):
+  """(K,) share of states with p < alpha after shuffling each state's outcomes (no action effect)."""
+  S, N, R = success.shape
+
+  def one(k):
+    k_shuffle, k_perm = jax.random.split(k)
+    flat = success.reshape(S, N * R)
+    shuffled = jax.vmap(jax.random.permutation)(jax.random.split(k_shuffle, S), flat).reshape(S, N, R)
+    obs, perm = _permutation_stats(shuffled, k_perm, num_permutations)
+    return jnp.mean(_p_values(obs, perm) < alpha)
+
+  return jax.lax.map(one, jax.random.split(key, num_shuffles))
+
+
+def action_relevance(success, key: jax.Array, num_permutations: int = 1000, alpha: float = 0.05,
+                     num_shuffles: int = 20) -> ActionRelevance:
   """Within-state permutation test of an action effect on branch success.
 
   Statistic: the variance across candidates of their success means. Null: the state's N * R
   outcomes are exchangeable across candidates (shuffled within the state). Vectorised over
-  states and permutations (memory ~ S * num_permutations * N * R int32).
+  states and permutations (memory ~ S * num_permutations * N * R int32). The share of relevant
+  states is read against ``null_share``, the share the same outcomes give after a within-state
+  shuffle (no action effect by construction), not against alpha; ``global_p`` tests all states
+  at once.
 
   Args:
     success: (S, N, R) bool branch outcomes.
     key: PRNG key of the permutations.
     num_permutations: P.
     alpha: the level of ``share``.
+    num_shuffles: K within-state shuffles for ``null_share`` (0: not drawn, NaN).
 
   Returns:
     ActionRelevance (see there).
   """
   success = _check_success(success)
   _check_count("num_permutations", num_permutations)
+  if not isinstance(num_shuffles, (int, np.integer)) or num_shuffles < 0:
+    raise ValueError(f"num_shuffles must be a non-negative integer, got {num_shuffles!r}")
   S, N, R = success.shape
-  p = _permutation_p(jnp.asarray(success), key, int(num_permutations))
+  key_perm, key_null = jax.random.split(key)
+  observed, perm = _permutation_stats(jnp.asarray(success), key_perm, int(num_permutations))
+  p = _p_values(observed, perm)
+  global_p = (1 + jnp.sum(perm.sum(0) >= observed.sum())) / (1 + num_permutations)
+  if num_shuffles:
+    null = _null_shares(jnp.asarray(success), key_null, int(num_permutations), int(num_shuffles), float(alpha))
+    null_share, null_max = jnp.mean(null), jnp.max(null)
+  else:
+    null_share = null_max = jnp.float32(jnp.nan)
   rate = jnp.asarray(success.mean(-1), jnp.float32)
   pooled = rate.mean(-1)
   nr = N * R
@@ -95,7 +139,8 @@ def action_relevance(success, key: jax.Array, num_permutations: int = 1000, alph
     excess = between - expected
   else:
     excess = jnp.full((S,), jnp.nan, jnp.float32)
-  return ActionRelevance(p_value=p, share=jnp.mean(p < alpha), spread=rate.max(-1) - rate.min(-1),
+  return ActionRelevance(p_value=p, share=jnp.mean(p < alpha), null_share=null_share, null_share_max=null_max,
+                         global_p=global_p, spread=rate.max(-1) - rate.min(-1),
                          excess_variance=excess, rate=rate)
 
 
@@ -172,18 +217,25 @@ class SelectionHeadroom:
   Attributes:
     gain: () split-half oracle gain: per state, the candidate with the highest success on one half
       of the continuation seeds, scored on the other half, minus the mean candidate on that half;
-      averaged over the splits and the states. About the most a perfect re-ranker of these N
-      samples adds (optimism-free: picked and scored on different seeds); 0 when the action does
-      not matter.
+      averaged over the splits and the states; 0 in expectation when the action does not matter.
+      A LOWER bound of what a perfect re-ranker of these N samples adds per decision: its picks
+      are scored without bias, but chosen on R/2 noisy seeds, so they are not always the best.
+    gain_same_seeds: () the same oracle picking and scoring on all R seeds: an UPPER bound in
+      expectation of the perfect re-ranker's gain (the max of noisy means is biased up; > 0 even
+      without an action effect). The true per-decision headroom lies between the two. Both are
+      per decision: a re-ranker choosing at every call can add up such gains over the calls.
     lo, hi: () bootstrap 95% interval of ``gain`` (states resampled).
     state_gain: (S,) the per-state gain.
     var_total, var_states, var_candidates, var_noise: () variance of the 0/1 outcome, of the
       state means, of the candidate means around their state's, and of the outcomes around their
       candidate's (population variances; var_total = the sum of the three).
-    var_candidates_null: () the between-candidate variance continuation noise alone gives
-      (var_noise / (R - 1)): var_candidates near it means the action adds nothing detectable.
+    var_candidates_null: () the expected between-candidate variance under no action effect,
+      var_noise / (R - 1) x (N - 1) / N (both population variances: a candidate mean over R
+      outcomes of variance s2 varies by s2 / R, var_noise estimates s2 (R - 1) / R, and N means
+      spread around their own average by (N - 1) / N of their variance).
   """
   gain: np.ndarray
+  gain_same_seeds: np.ndarray
   lo: np.ndarray
   hi: np.ndarray
   state_gain: np.ndarray
@@ -223,10 +275,13 @@ def selection_headroom(success, key: jax.Array, num_bootstrap: int = 2000) -> Se
   lo, hi = np.percentile(state_gain[idx].mean(1), [2.5, 97.5])
   m_state, m_cand = y.mean((1, 2)), y.mean(2)
   var_noise = (y - m_cand[..., None]).var()
-  return SelectionHeadroom(gain=np.float64(state_gain.mean()), lo=np.float64(lo), hi=np.float64(hi),
+  same = (m_cand.max(1) - m_cand.mean(1)).mean()
+  return SelectionHeadroom(gain=np.float64(state_gain.mean()), gain_same_seeds=np.float64(same),
+                           lo=np.float64(lo), hi=np.float64(hi),
                            state_gain=state_gain, var_total=np.float64(y.var()), var_states=np.float64(m_state.var()),
                            var_candidates=np.float64((m_cand - m_state[:, None]).var()),
-                           var_noise=np.float64(var_noise), var_candidates_null=np.float64(var_noise / (R - 1)))
+                           var_noise=np.float64(var_noise),
+                           var_candidates_null=np.float64(var_noise / (R - 1) * (N - 1) / N))
 
 
 def gradient_anatomy(logit_fn: Callable[[jax.Array, jax.Array], jax.Array], obs, act, labels) -> dict:

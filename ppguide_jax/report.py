@@ -338,8 +338,12 @@ def _headroom_lines(h) -> list[str]:
   by_pos = ", ".join(f"{q}: {100 * v['gain']:+.1f}" for q, v in h["by_position"].items())
   return ["", f"**Headroom of choosing among the policy's chunks**: a split-half oracle (each state's best "
           f"candidate on half the continuation seeds, scored on the other half) adds {100 * h['gain']:+.1f} points "
-          f"[95% CI {100 * h['lo']:+.1f}, {100 * h['hi']:+.1f}] over the mean candidate (by position: {by_pos}); "
-          "about the most a perfect re-ranker of these samples could add. Variance of the outcome "
+          f"[95% CI {100 * h['lo']:+.1f}, {100 * h['hi']:+.1f}] over the mean candidate (by position: {by_pos}): "
+          "a lower bound of what a perfect re-ranker of these samples adds per decision (its picks rest on half the "
+          "seeds)"
+          + (f"; picking and scoring on the same seeds, an upper bound, gives {100 * h['gain_same_seeds']:+.1f}"
+             if "gain_same_seeds" in h else "")
+          + ". Both are per decision: a re-ranker that chooses at every call can add up such gains. Variance of the outcome "
           f"{h['var_total']:.4f}: between states {h['var_states']:.4f} ({100 * h['var_states'] / max(h['var_total'], 1e-12):.0f}%), "
           f"between candidates {h['var_candidates']:.4f} (continuation noise alone gives {h['var_candidates_null']:.4f}), "
           f"continuation noise {h['var_noise']:.4f}."]
@@ -360,8 +364,12 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).",
            *_replay_lines(d.get("replay")), "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
-           "beyond the continuation noise (within-state permutation test at 5%; about 5% under no effect of the "
-           f"action); mean spread (best - worst candidate) {rel['spread_mean']:.2f}.", "",
+           "beyond the continuation noise (within-state permutation test at 5%); "
+           + (f"the same outcomes shuffled within each state (no action effect) give {100 * rel['null_share']:.1f}% "
+              f"(largest of the shuffles {100 * rel['null_share_max']:.1f}%: states whose outcomes are all equal can never "
+              f"reject, so the null share is below 5%); one test over all states, p = {rel['global_p']:.3g}; "
+              if "null_share" in rel else "at most 5% under no effect of the action; ")
+           + f"mean spread (best - worst candidate) {rel['spread_mean']:.2f}.", "",
            "| states | share relevant | mean spread |", "| --- | --- | --- |"]
   for group in ("by_bag", "by_position"):
     for g, v in rel[group].items():

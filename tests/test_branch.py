@@ -313,6 +313,32 @@ def test_action_relevance_equal_vs_different_candidates():
   assert rel.rate.shape == (300, 4) and rel.p_value.shape == (300,)
 
 
+def test_action_relevance_null_share_and_global_test():
+  """The share is read against the within-state shuffle of the same data, not against alpha."""
+  key = jax.random.key(0)
+  rng = np.random.default_rng(2)
+  # No action effect, and two thirds of the states decided (all 0 or all 1): such states never
+  # reject, so the share and its null are both well below 5%, and close to each other.
+  p_state = np.concatenate([np.zeros(100), np.ones(100), rng.uniform(0.2, 0.8, 100)])
+  null = rng.uniform(size=(300, 8, 4)) < p_state[:, None, None]
+  rel = action_relevance(null, key, num_permutations=200, num_shuffles=10)
+  assert float(rel.null_share) < 0.03 and float(rel.share) < 0.03
+  assert float(rel.null_share_max) >= float(rel.null_share)
+  assert float(rel.global_p) > 0.01, float(rel.global_p)
+  # A decisive action at a few undecided states only: the share stays small, but exceeds its null
+  # and the one global test rejects.
+  effect = null.copy()
+  effect[200:230, 0] = True
+  effect[200:230, 1] = False
+  rel_e = action_relevance(effect, key, num_permutations=200, num_shuffles=10)
+  assert float(rel_e.share) > float(rel_e.null_share_max) and float(rel_e.global_p) <= 2 / 201
+  # Coin flips at every state: the share of a valid test is at most alpha, and its null says so.
+  coins = rng.uniform(size=(400, 8, 4)) < 0.5
+  rel_c = action_relevance(coins, key, num_permutations=200, num_shuffles=10)
+  assert abs(float(rel_c.share) - float(rel_c.null_share)) < 0.03 and float(rel_c.null_share) <= 0.06
+  assert np.isnan(float(action_relevance(coins, key, num_permutations=20, num_shuffles=0).null_share))
+
+
 def test_gradient_anatomy_hand_worked():
   a, b = 2.0, 3.0
   logit_fn = lambda o, x: jnp.stack([a * x.sum((1, 2)), b * o.sum((1, 2)), jnp.zeros(o.shape[0])], -1)

@@ -122,7 +122,21 @@ def test_selection_headroom_of_a_decisive_and_an_irrelevant_action():
   h = branch_stats.selection_headroom(coins, key)
   assert h.lo < h.gain < h.hi
   assert h.var_total == pytest.approx(h.var_states + h.var_candidates + h.var_noise)
-  assert h.var_candidates == pytest.approx(h.var_candidates_null, rel=0.2)
+  # The null of the between-candidate variance, E = s2 / R x (N - 1) / N with s2 = p (1 - p) = 1/4
+  # here, derived by hand (not the code's formula in var_noise): 1/4 / 4 x 7/8 = 0.02734. Without
+  # the (N - 1) / N factor it would read 0.03125, 14% off.
+  many = rng.random((4000, 8, 4)) < 0.5
+  h_many = branch_stats.selection_headroom(many, key, num_bootstrap=10)
+  assert h_many.var_candidates_null == pytest.approx(0.25 / 4 * 7 / 8, rel=0.01)
+  assert h_many.var_candidates == pytest.approx(0.25 / 4 * 7 / 8, rel=0.03)
+  # Bounds bracket the perfect re-ranker's gain (0 for coins): split-half about 0, same seeds above
+  # it (the expected max of 8 Binomial(4, 1/2) / 4 means minus 1/2 is 0.2549 by enumeration below).
+  from math import comb
+  cdf = lambda k: sum(comb(4, j) for j in range(k + 1)) / 16
+  e_max = sum(k / 4 * (cdf(k) ** 8 - (cdf(k - 1) if k else 0.0) ** 8) for k in range(5))
+  assert h_many.gain_same_seeds == pytest.approx(e_max - 0.5, abs=0.005) and abs(h_many.gain) < 0.01
+  assert h.gain_same_seeds > h.gain
+  assert branch_stats.selection_headroom(decisive, key).gain_same_seeds == pytest.approx(0.75)
   with pytest.raises(ValueError, match="at least 2 continuations"):
     branch_stats.selection_headroom(coins[..., :1], key)
   positions = np.repeat([0.1, 0.5], 3)

@@ -95,7 +95,7 @@ def _headroom_summary(success, positions, key) -> dict | None:
   if success.shape[-1] < 2:
     return None
   h = branch_stats.selection_headroom(success, key)
-  return {"gain": float(h.gain), "lo": float(h.lo), "hi": float(h.hi),
+  return {"gain": float(h.gain), "lo": float(h.lo), "hi": float(h.hi), "gain_same_seeds": float(h.gain_same_seeds),
           "var_total": float(h.var_total), "var_states": float(h.var_states),
           "var_candidates": float(h.var_candidates), "var_noise": float(h.var_noise),
           "var_candidates_null": float(h.var_candidates_null),
@@ -148,7 +148,9 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
           "replay": _replay_summary(state_err, positions, succ, np.asarray(sel.success)),
-          "relevance": {"share": float(rel.share), "spread_mean": float(np.mean(rel.spread)),
+          "relevance": {"share": float(rel.share), "null_share": float(rel.null_share),
+                        "null_share_max": float(rel.null_share_max), "global_p": float(rel.global_p),
+                        "spread_mean": float(np.mean(rel.spread)),
                         "excess_variance_mean": float(np.mean(rel.excess_variance)),
                         "by_position": relevance_by(_position_groups(positions)),
                         "by_bag": relevance_by((("successful", sel.success), ("failed", ~sel.success)))},
