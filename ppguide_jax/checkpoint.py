@@ -72,13 +72,36 @@ def restore_stacked(directory: str, steps: Sequence[int], like: Any) -> Any:
   return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def _umask() -> int:
+  """The process's umask (read by setting it and restoring it at once)."""
+  mask = os.umask(0o022)
+  os.umask(mask)
+  return mask
+
+
+def _fsync_dir(directory: str) -> None:
+  """Syncs a folder's entries (a rename's new name) where the platform allows it."""
+  try:
+    fd = os.open(directory, os.O_RDONLY)
+  except OSError:
+    return
+  try:
+    os.fsync(fd)
+  except OSError:
+    pass  # some file systems refuse fsync on a folder
+  finally:
+    os.close(fd)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str, suffix: str = "") -> Iterator[str]:
   """A temporary path beside ``path`` for a writer that needs a file name (h5py, a video
   encoder): on leaving the block without an error the file is synced and renamed onto ``path``;
   on an error (Ctrl-C included) it is removed and ``path`` is left as it was.
 
-  ``suffix`` keeps the extension a writer reads the format from (e.g. ".mp4").
+  ``suffix`` keeps the extension a writer reads the format from (e.g. ".mp4"). The file gets the
+  mode of an ordinary new file (0666 less the umask, not mkstemp's 0600), and the folder is synced
+  after the rename so that the new name survives a crash too.
   """
   directory = os.path.dirname(os.path.abspath(path))
   os.makedirs(directory, exist_ok=True)
@@ -87,8 +110,10 @@ def atomic_path(path: str, suffix: str = "") -> Iterator[str]:
   try:
     yield tmp
     with open(tmp, "rb+") as f:
+      os.fchmod(f.fileno(), 0o666 & ~_umask())
       os.fsync(f.fileno())
     os.replace(tmp, path)
+    _fsync_dir(directory)
   except BaseException:
     if os.path.exists(tmp):
       os.remove(tmp)

@@ -14,6 +14,7 @@ import pytest
 
 from ppguide_jax import config as config_lib
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, cast_net_params, fit_normalizer
+from ppguide_jax.diffusion import sampler as sampler_lib
 from ppguide_jax.diffusion.train import diffusion_loss
 
 # bf16 chunk - float32 chunk from the same noise, accepted (normalised actions live in [-1, 1]).
@@ -105,8 +106,13 @@ def test_bf16_sampler_close_to_float32(setup):
     print(f"bf16 vs float32 sampled chunks ({kw or 'ddpm 10'}): max abs diff {diff:.4f}, rms {rms:.4f}, "
           f"chunk rms {float(np.sqrt(np.mean(a ** 2))):.3f}")
     assert 0 < diff < CHUNK_MAX_ABS and rms < CHUNK_RMS
-  # The float32 option is the float32 computation, bitwise.
-  np.testing.assert_array_equal(np.asarray(jax.jit(make("float32").sample_chunk)(params, cond, key)),
+  # The float32 option is the float32 computation, bitwise: the library sampler driven by the
+  # training network (``eps``, no inference cast) gives the same chunk as ``sample_chunk``.
+  c = f32.config
+  plain = jax.jit(lambda net, cond, key: sampler_lib.sample(
+      lambda p, x, t, o: f32.eps(p, x, t, o), net, cond, key, f32.schedule,
+      action_shape=(c.pred_horizon, c.act_dim), method=c.sampler, num_inference_steps=c.num_inference_steps))
+  np.testing.assert_array_equal(np.asarray(plain(params.net, cond, key)),
                                 np.asarray(jax.jit(f32.sample_chunk)(params, cond, key)))
 
 

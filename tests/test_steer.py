@@ -6,6 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ppguide_jax.diffusion import sampler
+from ppguide_jax.diffusion import schedule as schedule_lib
 from ppguide_jax.guidance.classifier import GuideClassifier, GuideTrainConfig, train_guide_classifiers
 from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.mil.relabel import FR, SR
@@ -181,8 +183,6 @@ def test_guided_samples_move_toward_sr_and_away_from_fr(scale_by_sigma):
 
 def test_trained_classifier_steers_the_library_sampler():
   """End to end: noise-trained GuideClassifier + ppguide_jax.diffusion.sampler.sample."""
-  sampler = pytest.importorskip("ppguide_jax.diffusion.sampler")
-  schedule_lib = pytest.importorskip("ppguide_jax.diffusion.schedule")
   schedule = schedule_lib.make_schedule("squaredcos_cap_v2", 30)
   # Labelled instances: SR chunks sit at +0.6 along action channel 0, FR at -0.6, IR around 0.
   key = jax.random.key(2)

@@ -174,6 +174,24 @@ def test_atomic_path_replaces_on_success_and_leaves_the_target_on_error(tmp_path
   assert target.read_text() == "first" and os.listdir(target.parent) == ["out.txt"]
 
 
+def test_atomic_files_get_an_ordinary_files_mode(tmp_path):
+  """0666 less the umask, as open() would give, not mkstemp's 0600 (others could not read a report)."""
+  import stat
+  from ppguide_jax import checkpoint
+  old = os.umask(0o022)
+  try:
+    checkpoint.save_text(str(tmp_path / "r.md"), "x")
+    with open(tmp_path / "plain.md", "w") as f:
+      f.write("x")
+    os.umask(0o002)
+    checkpoint.save_text(str(tmp_path / "g.md"), "x")
+  finally:
+    os.umask(old)
+  mode = lambda n: stat.S_IMODE(os.stat(tmp_path / n).st_mode)
+  assert mode("r.md") == mode("plain.md") == 0o644
+  assert mode("g.md") == 0o664
+
+
 # --- stale finished stages: re-run although their files check out ------------------------------
 
 def _stage_runner(tmp_path, stale=None):
