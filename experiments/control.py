@@ -14,7 +14,8 @@ seeds (a dose-response needs no selection, so no validation seeds are used):
 Per cell: success, the share of route-A decisions (tasks whose env reports ``metrics['route']``),
 the RMS change of the first call's chunk against DP's from the same state and noise (the measured
 shift), and the paired difference to DP pooled over the checkpoints by seed (clustered by seed).
-Writes <workdir>/control/control.json, control.md and success_vs_shift.png (atomically).
+Writes <workdir>/control/control.json, control.md, outcomes.npz (every cell's (C, E) success and
+route, for paired re-analysis) and success_vs_shift.png (atomically).
 """
 from __future__ import annotations
 
@@ -26,13 +27,14 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags, logging
+from absl import flags, logging
 
 from ppguide_jax import checkpoint, pipeline, runtime, stats
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.methods import Method, get_method
 from ppguide_jax.pipeline.evaluation import episode_keys, evaluator_key, method_policy_args
 from ppguide_jax.rollout import make_episode
+from ppguide_jax.pipeline.errors import run_app
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A sweep's work directory (stages up to branches done).")
 _W_FR = flags.DEFINE_list("w_fr", ["0.003", "0.01", "0.03", "0.1", "0.25", "1"], "PPGuide's repulsion strengths.")
@@ -135,6 +137,16 @@ def summarise(cells: list[Cell], results: dict) -> list[dict]:
   return rows
 
 
+def outcome_arrays(results: dict) -> dict:
+  """{"<cell>/success": (C, E) bool, "<cell>/route": (C, E)} of every cell, for paired re-analysis."""
+  out = {}
+  for label, r in results.items():
+    out[f"{label}/success"] = r["success"]
+    if r["route"] is not None:
+      out[f"{label}/route"] = r["route"]
+  return out
+
+
 def markdown(rows: list[dict], n_ckpt: int, n_seeds: int, task: str) -> str:
   lines = [f"# Dose-response with a random-direction control on `{task}`", "",
            f"Every cell on the same {n_seeds} test seeds at each of {n_ckpt} checkpoints (no selection: "
@@ -214,10 +226,11 @@ def main(argv):
   text = markdown(rows, len(cfg.eval.epochs), keys.shape[0], cfg.task)
   checkpoint.save_text(os.path.join(out, "control.md"), text)
   checkpoint.save_text(os.path.join(out, "control.json"), json.dumps({"z": z_grid[z_idx], "rows": rows}, indent=1))
+  checkpoint.save_arrays(os.path.join(out, "outcomes.npz"), outcome_arrays(results))
   plot(rows, os.path.join(out, "success_vs_shift.png"))
   print(text)
 
 
 if __name__ == "__main__":
   flags.mark_flags_as_required(["workdir"])
-  pipeline.guard(lambda: app.run(main))
+  run_app(main)  # one line per error, flag parsing included

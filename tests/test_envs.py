@@ -26,15 +26,18 @@ TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 30
 SLOW = {"stack", "stack_d1", "stack_three", "stack_three_d1", "transport", "coffee", "coffee_d2", "coffee_prep",
         "coffee_prep_d1", "mug_cleanup", "mug_cleanup_d1", "kitchen", "kitchen_d1"}
 NUM_EPISODES = 32
+# The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
+PHYSICS_FREE = {"fork"}
+MJX_TASKS = [n for n in envs.list_envs() if n not in PHYSICS_FREE]
 
 
 def _task(name: str) -> str:
   return name.rsplit("_d", 1)[0] if name[-3:-1] == "_d" else name
 
 
-CASES = [pytest.param(n, "trace", id=f"{n}-trace") for n in envs.list_envs()] + [
+CASES = [pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS] + [
     pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow] if n in SLOW else [])
-    for n in envs.list_envs()]
+    for n in MJX_TASKS]
 
 
 @pytest.mark.parametrize("name,mode", CASES)

@@ -1,0 +1,175 @@
+"""The fork positive control: the task's stated rates, its mechanics, the random-direction control
+and the clustered paired difference on synthetic data with a known answer, and the end-to-end
+check that a guide which knows the decision steers it (ci preset, deterministic in its seeds).
+"""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppguide_jax import envs, stats
+from ppguide_jax.data.demos import generate_demos
+from ppguide_jax.envs import fork
+from ppguide_jax.guidance.controls import make_random_direction, rms
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _binomial_ok(k, n, p, sigmas=4.0):
+  """|k/n - p| within `sigmas` binomial standard errors (a false alarm about 6e-5 per check)."""
+  return abs(k / n - p) <= sigmas * np.sqrt(p * (1 - p) / n)
+
+
+def _routes(env, demos):
+  """(N,) +1 / -1 / 0 route of each episode from its last observation."""
+  last = np.asarray(demos.obs)[:, -1]
+  reached = last[:, 0] >= env.config.fork_x
+  return np.where(reached, np.sign(last[:, 1]), 0.0)
+
+
+def test_expert_takes_each_route_at_its_rate_and_route_b_fails_at_its_rate():
+  env = envs.make_env("fork")
+  c = env.config
+  n = 4000
+  demos = generate_demos(env, envs.get_expert("fork"), jax.random.key(3), n, 0.1)
+  route, success = _routes(env, demos), np.asarray(demos.success) > 0
+  assert np.all(route != 0), "every expert episode passes the fork"
+  b = route < 0
+  assert _binomial_ok(b.sum(), n, c.expert_route_b_prob), b.mean()
+  assert success[~b].mean() == 1.0, "route A always gets through"
+  assert _binomial_ok(success[b].sum(), b.sum(), 1.0 - c.block_prob), success[b].mean()
+  a_share = (~b & success).sum() / success.sum()
+  assert _binomial_ok((~b & success).sum(), success.sum(), fork.route_mix(c)), (a_share, fork.route_mix(c))
+
+
+def _run(env, key, action_fn, steps):
+  state = env.reset(key)
+  for _ in range(steps):
+    state = env.step(state, action_fn(state))
+  return state
+
+
+def test_route_latches_block_stops_route_b_and_reset_is_deterministic():
+  env = envs.make_env("fork", block_prob=1.0)
+  c = env.config
+  reset, step = jax.jit(env.reset), jax.jit(env.step)
+  s0, s1 = reset(jax.random.key(5)), reset(jax.random.key(5))
+  assert np.array_equal(s0.obs, s1.obs) and s0.obs.shape == (2,)
+  # Route B: down to the fork, then try to come back up: the corridor holds y <= -corridor_min,
+  # and the block stops x at block_x; the episode fails.
+  s = s0
+  for t in range(env.episode_length):
+    s = step(s, jnp.array([1.0, -1.0 if t < 6 else 1.0]))
+  assert float(s.metrics["route"]) == fork.ROUTE_B
+  assert float(s.obs[1]) <= -c.corridor_min + 1e-6
+  assert float(s.obs[0]) == pytest.approx(c.block_x) and float(s.metrics["success"]) == 0.0
+  assert 0 < int(s.info["fork_step"]) <= 6
+  # Route A with the same (certain) block: it is only route B's.
+  s = s0
+  for _ in range(env.episode_length):
+    s = step(s, jnp.array([1.0, 1.0]))
+  assert float(s.metrics["route"]) == fork.ROUTE_A and float(s.metrics["success"]) == 1.0
+  with pytest.raises(ValueError, match="fork_x < block_x < goal_x"):
+    envs.make_env("fork", block_x=2.0)
+
+
+def _toy_guidance(cond, x_k, k):
+  """A deterministic 'guide' whose correction depends on the inputs (B, T, A)."""
+  del k
+  return jnp.tanh(x_k * 3.0 + cond[:, None, :1]) * (1.0 + jnp.arange(x_k.shape[0]))[:, None, None]
+
+
+def test_random_direction_has_the_guides_rms_and_not_its_direction():
+  b, t, a = 512, 16, 2
+  key = jax.random.key(0)
+  x = jax.random.normal(jax.random.key(1), (b, t, a))
+  cond = jax.random.normal(jax.random.key(2), (b, 4))
+  guide = _toy_guidance(cond, x, 3)
+  control = make_random_direction(_toy_guidance, key)
+  out = control(cond, x, 3)
+  assert out.shape == guide.shape
+  np.testing.assert_allclose(rms(out), rms(guide), rtol=1e-5)
+  # Direction: the cosine with the guide's correction is that of two independent Gaussian vectors
+  # of dimension T*A (mean 0, sd 1/sqrt(T*A)); a control that leaked the guide's direction would
+  # have a mean cosine near 1.
+  flat_g, flat_o = np.asarray(guide).reshape(b, -1), np.asarray(out).reshape(b, -1)
+  cos = (flat_g * flat_o).sum(1) / np.linalg.norm(flat_g, axis=1) / np.linalg.norm(flat_o, axis=1)
+  assert abs(cos.mean()) < 4 / np.sqrt(b * t * a), cos.mean()
+  assert cos.std() == pytest.approx(1 / np.sqrt(t * a), rel=0.2)
+  # Same key and inputs: same numbers; another step k or another sample: another direction.
+  np.testing.assert_array_equal(control(cond, x, 3), out)
+  other_k = np.asarray(control(cond, x, 4)).reshape(b, -1)
+  assert np.abs((other_k * flat_o).sum(1) / np.linalg.norm(other_k, axis=1) / np.linalg.norm(flat_o, axis=1)).mean() < 0.5
+  # A zero correction stays zero (the schedule's unguided steps keep their size).
+  zero = make_random_direction(lambda c_, x_, k_: jnp.zeros_like(x_), key)(cond, x, 3)
+  assert np.all(np.asarray(zero) == 0)
+
+
+def test_clustered_difference_on_synthetic_outcomes():
+  rng = np.random.default_rng(0)
+  c_, e = 2, 400
+  base = rng.random((c_, e)) < 0.5
+  # No effect: the same outcomes.
+  d = stats.clustered_difference(base, base)
+  assert d["diff"] == 0.0 and d["ci_low"] == 0.0 == d["ci_high"]
+  # A decisive effect: every episode fails under one, succeeds under the other.
+  d = stats.clustered_difference(np.zeros((c_, e), bool), np.ones((c_, e), bool))
+  assert d["diff"] == 1.0 and d["se"] == 0.0
+  # C = 1 is the ordinary paired difference (its interval's centre and width).
+  other = rng.random((1, e)) < 0.6
+  one, paired = stats.clustered_difference(base[:1], other), stats.paired_difference(base[0], other[0])
+  assert one["diff"] == pytest.approx(paired["diff"])
+  # Perfectly correlated checkpoints (the same outcomes twice) carry the information of one: the
+  # standard error must not shrink by sqrt(2), as it would if the 2E pairs were independent.
+  twice = stats.clustered_difference(np.repeat(base[:1], 2, 0), np.repeat(other, 2, 0))
+  assert twice["se"] == pytest.approx(one["se"])
+  # Coverage under coin flips with checkpoints that share the seed's effect (correlation about
+  # 0.5): the 95% interval of a true difference of +0.1 covers it in about 95% of 400 draws.
+  hits = 0
+  for _ in range(400):
+    seed_effect = rng.random(e)
+    p_base = 0.3 + 0.4 * seed_effect
+    b = rng.random((c_, e)) < p_base
+    o = rng.random((c_, e)) < p_base + 0.1
+    r = stats.clustered_difference(b, o)
+    hits += r["ci_low"] <= 0.1 <= r["ci_high"]
+  assert 0.92 <= hits / 400 <= 0.98, hits / 400
+
+
+@pytest.fixture(scope="module")
+def control_run(tmp_path_factory):
+  """The fork's ci sweep up to the branches, then the control experiment on its test seeds."""
+  root = tmp_path_factory.mktemp("fork")
+  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(root / "cache"), PYTHONUNBUFFERED="1")
+  workdir = root / "wd"
+  for cmd in (["experiments.sweep", "--config=configs/fork.py:ci", f"--workdir={workdir}", "--until=branches"],
+              ["experiments.control", f"--workdir={workdir}", "--w_fr=0.25", "--shift=0.3", "--candidates=0"]):
+    out = subprocess.run([sys.executable, "-m", *cmd], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=1200)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
+  with open(workdir / "control" / "control.json") as f:
+    rows = {r["cell"]: r for r in json.load(f)["rows"]}
+  outcomes = np.load(workdir / "control" / "outcomes.npz")
+  return rows, outcomes
+
+
+def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(control_run):
+  """By construction: the value guide learnt from branch outcomes at the fork knows that route A
+  succeeds; guiding with it must move the decision toward A and raise success over DP (paired 95%
+  intervals above zero), and a random direction of the same size must not do as well."""
+  rows, outcomes = control_run
+  guided, random_, dp = rows["Value-shift shift=0.3"], rows["Value-shift-random shift=0.3"], rows["DP"]
+  assert guided["route_a_vs_dp"]["ci_low"] > 0, guided["route_a_vs_dp"]
+  assert guided["vs_dp"]["ci_low"] > 0, guided["vs_dp"]
+  assert guided["measured_shift"] > 0 and random_["measured_shift"] > 0
+  vs_random = stats.clustered_difference(outcomes["Value-shift-random shift=0.3/success"],
+                                         outcomes["Value-shift shift=0.3/success"])
+  assert vs_random["ci_low"] > 0, vs_random
+  assert 0 < dp["success"] < 1
+  # The MIL chain's PPGuide is measured whatever it gives (the report's finding), not asserted.
+  assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
