@@ -45,6 +45,15 @@ def paired_difference(base: np.ndarray, other: np.ndarray, z: float = Z95) -> di
           "n_better": int(np.sum(other & ~base)), "n_worse": int(np.sum(~other & base)), "mde": mde}
 
 
+def episodes_for_mde(target: float, discordance: float = 1 / 3) -> int:
+  """Paired episodes at which the MDE of ``paired_difference`` (5% two-sided, 80% power) is
+  ``target``, when a share ``discordance`` of the pairs is discordant and the difference is small
+  (sd(d) = sqrt(discordance)): n = ((1.96 + 0.84) sqrt(discordance) / target)^2, rounded up."""
+  if not 0 < target < 1 or not 0 < discordance <= 1:
+    raise ValueError(f"need 0 < target < 1 and 0 < discordance <= 1, got {target}, {discordance}")
+  return math.ceil(((Z95 + Z80) * math.sqrt(discordance) / target) ** 2)
+
+
 def holm(p_values: Sequence[float]) -> list[float]:
   """Holm-Bonferroni adjusted p-values (same order as given; NaN entries are left out and kept NaN)."""
   p = np.asarray(p_values, np.float64)

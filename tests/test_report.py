@@ -1,6 +1,7 @@
 import pytest
 import numpy as np
 
+from ppguide_jax import stats
 from ppguide_jax.report import mcnemar_exact, mil_diagnostics, wilson_interval
 
 
@@ -146,3 +147,32 @@ def test_selection_headroom_of_a_decisive_and_an_irrelevant_action():
   text = "\n".join(_headroom_lines(summary))
   assert "adds +75.0 points [95% CI +75.0, +75.0]" in text and "0.1: +75.0, 0.5: +75.0" in text
   assert _headroom_lines(None) == []
+
+
+def test_episodes_for_mde_gives_80_percent_power_by_simulation():
+  """At n = episodes_for_mde(0.1), a true paired difference of 0.1 (a third of the pairs
+  discordant) is detected by the paired interval in about 80% of simulated runs."""
+  n = stats.episodes_for_mde(0.10)
+  assert n == 262  # ((1.96 + 0.84) sqrt(1/3) / 0.1)^2 = 261.6
+  rng = np.random.default_rng(0)
+  better, worse = (1 / 3 + 0.1) / 2, (1 / 3 - 0.1) / 2
+  hits = 0
+  for _ in range(2000):
+    u = rng.random(n)
+    base = np.ones(n, bool)
+    other = np.ones(n, bool)
+    other[u < worse] = False
+    base[(u >= worse) & (u < worse + better)] = False
+    hits += stats.paired_difference(base, other)["ci_low"] > 0
+  assert 0.76 <= hits / 2000 <= 0.84, hits / 2000
+  with pytest.raises(ValueError):
+    stats.episodes_for_mde(0.0)
+
+
+def test_report_size_line_flags_a_smoke_run_and_not_a_powered_one():
+  from ppguide_jax import report
+  from test_config import load_task_config  # tests/ is on sys.path under pytest
+  ci = " ".join(report._size_lines(load_task_config("square", "ci")))
+  assert "smoke check of the pipeline" in ci and "not a finding" in ci
+  full = " ".join(report._size_lines(load_task_config("square", "full")))
+  assert "smoke check" not in full and full.startswith("Size: ")

@@ -1,0 +1,115 @@
+"""The report's statistics against independent oracles (scipy, or a definition that is not the
+code's own formula), at small and large n, and the coverage of their intervals on simulated data
+whose truth is known."""
+import jax
+import numpy as np
+import pytest
+import scipy.stats
+
+from ppguide_jax import branch_stats, stats
+from ppguide_jax.report import wilson_interval
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (5, 10), (37, 50), (999, 1000), (58_012, 100_000)])
+def test_wilson_matches_scipy(k, n):
+  ci = scipy.stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+  lo, hi = wilson_interval(k, n)
+  assert lo == pytest.approx(ci.low, abs=1e-6) and hi == pytest.approx(ci.high, abs=1e-6)
+
+
+@pytest.mark.parametrize("n", [30, 5000])
+def test_paired_difference_interval_matches_scipy_sem(n):
+  rng = np.random.default_rng(n)
+  base, other = rng.random(n) < 0.55, rng.random(n) < 0.6
+  r = stats.paired_difference(base, other)
+  d = other.astype(float) - base.astype(float)
+  half = scipy.stats.norm.ppf(0.975) * scipy.stats.sem(d)
+  assert r["diff"] == pytest.approx(d.mean()) and r["ci_high"] - r["diff"] == pytest.approx(half, rel=1e-5)
+  assert r["diff"] - r["ci_low"] == pytest.approx(half, rel=1e-5)
+
+
+def test_paired_interval_covers_the_true_difference_95_percent():
+  """Simulated pairs with P(other better) 0.15, P(worse) 0.10: the truth is +0.05."""
+  rng = np.random.default_rng(1)
+  n, hits = 400, 0
+  for _ in range(1000):
+    u = rng.random(n)
+    base = np.where(u < 0.15, False, np.where(u < 0.25, True, rng.random(n) < 0.5))
+    other = np.where(u < 0.15, True, np.where(u < 0.25, False, base))
+    r = stats.paired_difference(base, other)
+    hits += r["ci_low"] <= 0.05 <= r["ci_high"]
+  assert 0.93 <= hits / 1000 <= 0.97, hits / 1000
+
+
+def _holm_step_down_rejects(p, alpha):
+  """Holm (1979) as a procedure: reject in order of p while p_(k) <= alpha / (m - k + 1)."""
+  order, m, rejected = np.argsort(p), len(p), set()
+  for k, i in enumerate(order):
+    if p[i] > alpha / (m - k):
+      break
+    rejected.add(int(i))
+  return rejected
+
+
+def test_holm_adjusted_p_reproduces_the_step_down_procedure():
+  rng = np.random.default_rng(2)
+  for _ in range(300):
+    p = rng.uniform(0, 0.2, size=rng.integers(1, 8)) ** rng.uniform(1, 3)
+    adj = np.asarray(stats.holm(p))
+    for alpha in (0.01, 0.05, 0.1):
+      assert {i for i in range(len(p)) if adj[i] <= alpha} == _holm_step_down_rejects(p, alpha)
+
+
+def test_within_state_auc_matches_mann_whitney():
+  """With one continuation the pairs of a state are (success, failure): its AUC is U / (n1 n0),
+  and the pooled AUC is the sum of the states' U over the sum of their n1 n0."""
+  rng = np.random.default_rng(3)
+  S, N = 40, 8
+  success = rng.random((S, N, 1)) < 0.5
+  scores = np.round(success[..., 0] * 0.5 + rng.normal(size=(S, N)), 1)  # rounding makes ties
+  u_sum = pairs = 0.0
+  for s in range(S):
+    y = success[s, :, 0]
+    if y.all() or not y.any():
+      continue
+    u_sum += scipy.stats.mannwhitneyu(scores[s, y], scores[s, ~y]).statistic
+    pairs += y.sum() * (~y).sum()
+  r = branch_stats.within_state_auc(scores, success, jax.random.key(0), num_bootstrap=10)
+  assert float(r.auc) == pytest.approx(u_sum / pairs, abs=1e-12) and int(r.num_pairs) == pairs
+
+
+def test_within_state_auc_interval_matches_scipy_bootstrap_and_covers_the_truth():
+  rng = np.random.default_rng(4)
+
+  def draw(S):
+    success = rng.random((S, 8, 4)) < rng.uniform(0.2, 0.8, (S, 1, 1))
+    return success.mean(-1) + rng.normal(scale=0.5, size=(S, 8)), success
+
+  scores, success = draw(60)
+  r = branch_stats.within_state_auc(scores, success, jax.random.key(1), num_bootstrap=4000)
+  wins, pairs = r.state_wins[r.state_pairs > 0], r.state_pairs[r.state_pairs > 0]
+  ref = scipy.stats.bootstrap((np.arange(wins.size),), lambda i: wins[i].sum() / pairs[i].sum(),
+                              n_resamples=4000, method="percentile", random_state=0).confidence_interval
+  assert float(r.lo) == pytest.approx(ref.low, abs=0.01) and float(r.hi) == pytest.approx(ref.high, abs=0.01)
+  big_scores, big_success = draw(20000)  # the truth: the pooled AUC of a very large draw
+  truth = float(branch_stats.within_state_auc(big_scores, big_success, jax.random.key(2), num_bootstrap=2).auc)
+  hits = 0
+  for i in range(200):
+    s, y = draw(40)
+    ri = branch_stats.within_state_auc(s, y, jax.random.key(10 + i), num_bootstrap=500)
+    hits += float(ri.lo) <= truth <= float(ri.hi)
+  assert 0.88 <= hits / 200 <= 0.99, hits / 200
+
+
+def test_action_relevance_p_matches_scipy_permutation_test():
+  """One state, 6 candidates x 8 continuations: the within-state permutation p of the variance of
+  the candidates' means equals scipy's permutation test of the same statistic (Monte Carlo)."""
+  rng = np.random.default_rng(5)
+  rates = np.array([0.2, 0.3, 0.5, 0.5, 0.6, 0.7])
+  state = rng.random((6, 8)) < rates[:, None]
+  r = branch_stats.action_relevance(state[None], jax.random.key(3), num_permutations=20000, num_shuffles=0)
+  ref = scipy.stats.permutation_test([row.astype(float) for row in state],
+                                     lambda *xs: np.var([x.mean() for x in xs]), permutation_type="independent",
+                                     n_resamples=20000, alternative="greater", random_state=0).pvalue
+  assert 0.005 < ref < 0.5  # a case between the extremes
+  assert float(r.p_value[0]) == pytest.approx(ref, abs=0.015)
