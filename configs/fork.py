@@ -8,7 +8,7 @@ moves the choice toward A and success toward the route-A ceiling.
 get_config("smoke") (default: about two minutes on 2 CPU cores), "ci" (the end-to-end test's
 size) or "full" (more episodes per cell, for a GPU or a long CPU run).
 """
-from ppguide_jax.config import base_config
+from ppguide_jax.config import base_config, did_you_mean
 
 PRESETS = ("smoke", "ci", "full")
 
@@ -54,7 +54,8 @@ def _common(c):
 def get_config(arg: str = "smoke"):
   preset = arg or "smoke"
   if preset not in PRESETS:
-    raise ValueError(f"unknown preset {preset!r} for configs/fork.py; expected one of {PRESETS}")
+    raise ValueError(f"unknown preset {preset!r}{did_you_mean(preset, PRESETS)} for configs/fork.py; "
+                     f"expected one of {PRESETS}")
   c = _common(base_config("fork", "smoke" if preset == "full" else preset))
   c.preset = preset
   if preset == "ci":

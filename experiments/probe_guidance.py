@@ -17,7 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags, logging
+from absl import flags, logging
 from ml_collections import config_flags
 
 from ppguide_jax import checkpoint, pipeline, runtime
@@ -25,6 +25,7 @@ from ppguide_jax.data.bags import flatten_instances
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.guidance.probe import guidance_effect
 from ppguide_jax.methods import get_method
+from ppguide_jax.pipeline.errors import run_app
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py.",
                                           lock_config=True)
@@ -196,4 +197,4 @@ def report_md(r: dict) -> str:
 
 
 if __name__ == "__main__":
-  app.run(main)
+  run_app(main)  # one line per error, flag parsing included

@@ -5,11 +5,12 @@
 An error prints one line naming the problem and the fix (the traceback with --traceback or
 --verbosity=1); Ctrl-C exits with status 130, and rerunning the same command resumes.
 """
-from absl import app, flags, logging
+from absl import flags, logging
 from ml_collections import config_flags
 
 from ppguide_jax import pipeline
 from ppguide_jax import runtime
+from ppguide_jax.pipeline.errors import run_app
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py:smoke.",
                                           lock_config=True)
@@ -40,4 +41,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  pipeline.guard(lambda: app.run(main))  # one line per error, flag parsing included
+  run_app(main)  # one line per error, flag parsing included

@@ -8,11 +8,11 @@ writes <workdir>/table.md and table.csv from what is finished (missing cells lis
 """
 import os
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
 from ppguide_jax import table
-from ppguide_jax.pipeline import guard
+from ppguide_jax.pipeline.errors import run_app
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Table config, e.g. configs/table.py:ci.", lock_config=False)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder holding one work directory per task, and the table.")
@@ -34,4 +34,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  guard(lambda: app.run(main))
+  run_app(main)  # one line per error, flag parsing included

@@ -25,10 +25,17 @@ PRESETS = ("full", "hetero", "smoke", "ci")
 _CPU_HORIZONS = {"square": {"smoke": 120, "ci": 100}}
 
 
+def did_you_mean(name: str, choices) -> str:
+  """' (did you mean X?)' for the closest of ``choices`` to a misspelt ``name``, else ''."""
+  import difflib
+  close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.6)
+  return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def base_config(task: str, preset: str = "full") -> ml_collections.ConfigDict:
   """Returns a fresh config for ``task`` at ``preset`` (see the module docstring)."""
   if preset not in PRESETS:
-    raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    raise ValueError(f"unknown preset {preset!r}{did_you_mean(preset, PRESETS)}; expected one of {PRESETS}")
   c = ml_collections.ConfigDict()
   c.task = task
   c.preset = preset
@@ -286,7 +293,7 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     raise ValueError(f"config.{field}: {msg}")
 
   if c.task not in list_envs():
-    fail("task", f"unknown task {c.task!r}; registered: {list_envs()}")
+    fail("task", f"unknown task {c.task!r}{did_you_mean(c.task, list_envs())}; registered: {list_envs()}")
   if not c.eval.methods:
     fail("eval.methods", "empty")
   if c.classifier.get("mode", "noise_aware") not in ("paper", "noise_aware"):

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import scipy.stats
 
-from ppguide_jax import checkpoint
+from ppguide_jax import checkpoint, stats
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -55,7 +55,6 @@ def table_rows(cfg, results) -> list[dict]:
   adjustment over the methods compared at that checkpoint, and the minimum detectable difference
   (80% power) at this number of episodes; the chosen cell.
   """
-  from ppguide_jax import stats
   rows = []
   base = results.get("DP")
   epochs = [int(e) for e in cfg.eval.epochs]
@@ -128,6 +127,7 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+  import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
   written = []
   guided = {m: r for m, r in results.items() if "val" in r and "cell_values" in r and m not in ("DP", "DP-SS")}
   dp = results.get("DP")
@@ -141,6 +141,12 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
     if dp_val is not None:
       ax.axhline(dp_val, color="k", ls="--", label="DP (same validation seeds)")
     ax.set_xscale("symlog", linthresh=0.01)
+    # Ticks at the grid's own values (symlog alone labels none between 0.25 and 0.35, or 1.5 and 2).
+    ticks = np.unique(np.concatenate([np.asarray(x, np.float64) for _, x, _ in curves]))
+    ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FixedFormatter([f"{t:g}" for t in ticks]))
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax.tick_params(axis="x", labelsize=7)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (validation)")
     ax.set_title(f"{cfg.task}: {title}")
@@ -194,6 +200,25 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
   return written
 
 
+# A run whose per-checkpoint MDE is above this is a smoke check of the pipeline, not a finding.
+FINDING_MDE = 0.10
+
+
+def _size_lines(cfg) -> list[str]:
+  """The run's size, and a warning when its test episodes are too few for a finding."""
+  n, c = int(cfg.eval.test_episodes), len(tuple(cfg.eval.epochs))
+  need = stats.episodes_for_mde(FINDING_MDE)
+  mde = (stats.Z95 + stats.Z80) * math.sqrt(1 / 3) / math.sqrt(max(n, 1))
+  line = (f"Size: {n} test episodes per cell and checkpoint at {c} checkpoint(s), {int(cfg.eval.val_episodes)} "
+          f"validation episodes per cell; a paired difference of about {100 * mde:.0f} points per checkpoint is "
+          "detectable (80% power, a third of the pairs discordant).")
+  if n < need:
+    line += (f" **Below {need} test episodes per checkpoint (an MDE of {100 * FINDING_MDE:.0f} points) these numbers "
+             f"are a smoke check of the pipeline (preset `{cfg.preset}`: a small policy on few episodes), not a "
+             "finding about the method.**")
+  return [line, ""]
+
+
 def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   """Writes report.md, results.csv and PNG plots into ``out``."""
   results = _load_methods(cfg, dirs.get("evaluation"))
@@ -222,6 +247,7 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
            "against DP, Holm-adjusted over the methods of the checkpoint; MDE: the paired difference this "
            "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
            "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints.", ""]
+  lines += _size_lines(cfg)
   missing = [m for m in cfg.eval.methods if m not in results]
   if missing:
     why = "the evaluation stage was cut short" if results else "the evaluation has not begun"
@@ -238,6 +264,12 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     cell = ", ".join(f"{k}={r[k]:g}" for k in ("z", "w_sr", "w_fr", "shift") if not math.isnan(r[k]))
     lines.append(f"| {r['epoch']} | {r['method']} | {100 * r['success']:.1f}% | [{100 * r['ci_low']:.1f}, "
                  f"{100 * r['ci_high']:.1f}] | {diff} | {p} | {mde} | {r['episodes']} | {val} | {cell} |")
+  if results:  # each method's own time (a partial evaluation has no stage summary yet)
+    total_eps = sum(int(r["episodes"]) for r in results.values())
+    total_s = sum(float(r["wall_s"]) for r in results.values())
+    lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
+              "episodes/s, compile included); per method: "
+              + ", ".join(f"{m} {float(r['wall_s']):.1f} s" for m, r in results.items())]
   lines += ["", "## Stages", "", "| stage | wall time (s) | summary |", "| --- | --- | --- |"]
   for stage in dirs:
     if stage == "report":
@@ -274,12 +306,6 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     lines += branches_section(dirs["branches"], out, plots)
   if "videos" in dirs:
     lines += videos_section(dirs["videos"], out)
-  if results:  # each method's own time (a partial evaluation has no stage summary yet)
-    total_eps = sum(int(r["episodes"]) for r in results.values())
-    total_s = sum(float(r["wall_s"]) for r in results.values())
-    lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
-              "episodes/s, compile included); per method: "
-              + ", ".join(f"{m} {float(r['wall_s']):.1f} s" for m, r in results.items())]
   lines += [""]
   lines += [f"![{p}]({p})" for p in plots]
   lines += ["", f"JAX {jax.__version__}, backend {jax.default_backend()}, devices: "

@@ -1,4 +1,4 @@
-"""Test order for the two CI workers.
+"""Test order for the two CI workers, and a summary of the slow tests left out.
 
 pytest-xdist's `loadfile` hands whole files to workers in collection order (with
 `--no-loadscope-reorder`; by default it would start with the files that have the most tests).
@@ -8,7 +8,7 @@ and the other worker takes the rest; started last, it alone would decide the wal
 import os
 
 # Longest files first (durations on the 2-core CI kind); the others keep their order.
-FIRST = ("test_pipeline.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py")
+FIRST = ("test_pipeline.py", "test_fork.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -16,3 +16,41 @@ def pytest_collection_modifyitems(session, config, items):
     name = os.path.basename(str(item.path))
     return FIRST.index(name) if name in FIRST else len(FIRST)
   items.sort(key=rank)  # stable: the order within a file is kept
+
+
+def pytest_deselected(items):
+  """Keeps the names of the deselected slow tests (xdist's controller hears node ids as strings)."""
+  for item in items:
+    if isinstance(item, str) or item.get_closest_marker("slow"):
+      config = _CONFIG[0] if _CONFIG else None
+      if config is not None:
+        config._slow_deselected = getattr(config, "_slow_deselected", set()) | {getattr(item, "nodeid", item)}
+
+
+_CONFIG = []
+
+
+def pytest_configure(config):
+  _CONFIG[:] = [config]
+
+
+def pytest_sessionfinish(session, exitstatus):
+  config = session.config
+  if hasattr(config, "workeroutput"):  # an xdist worker: hand the names to the controller
+    config.workeroutput["slow_deselected"] = sorted(getattr(config, "_slow_deselected", ()))
+
+
+def pytest_testnodedown(node, error):
+  """xdist's controller: the names its workers deselected."""
+  names = getattr(node, "workeroutput", {}).get("slow_deselected", [])
+  node.config._slow_deselected = getattr(node.config, "_slow_deselected", set()) | set(names)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+  """Names the slow tests the default `-m 'not slow'` left out, and the command that runs them."""
+  names = sorted(getattr(config, "_slow_deselected", ()))
+  if "not slow" not in (config.getoption("markexpr") or "") or config.getoption("keyword") or not names:
+    return
+  terminalreporter.write_sep("-", f"{len(names)} slow tests deselected (run them with: python -m pytest -m slow)")
+  for name in names:
+    terminalreporter.write_line(f"  {name}")

@@ -227,3 +227,26 @@ def test_eval_order_naming_no_method_of_the_config_is_refused_before_anything_is
   assert line == ("error: --eval_order: 'PPGuid' is not one of eval.methods "
                   "('DP', 'DP-SS', 'PPGuide-SS', 'PPGuide-CG', 'PPGuide')")
   assert not (work / "config.json").exists()
+
+
+def test_flag_errors_are_one_line_with_the_fix(tmp_path):
+  """A preset typo, a wrong type, a missing flag and a task typo: one line, exit 1, no traceback."""
+  def run(*args):
+    return subprocess.run([sys.executable, "-m", "experiments.sweep", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, PPGUIDE_JAX_CACHE=str(tmp_path / "c")))
+  work = f"--workdir={tmp_path / 'w'}"
+  line = one_error(run("--config=configs/square.py:smok", work))
+  assert line.startswith("error: flag --config=configs/square.py:smok: unknown preset 'smok' (did you mean 'smoke'?)")
+  line = one_error(run(CONFIG, work, "--config.eval.test_episodes=abc"))
+  assert line.startswith("error: flag --config.eval.test_episodes=abc: ") and "'abc'" in line
+  line = one_error(run(CONFIG))
+  assert line.startswith("error: flag --workdir=None: ") and "--helpshort" in line
+  line = one_error(run(CONFIG, work, "--config.task=sqare"))
+  assert line.startswith("error: config.task: unknown task 'sqare' (did you mean 'square'?)")
+  assert not (tmp_path / "w").exists()
+
+
+def test_flag_error_line_keeps_the_config_files_own_message():
+  message = ("flag --config=c.py:x: Error whilst parsing config file:\n\n  Traceback (most recent call last):\n"
+             "    File \"c.py\", line 3\n  ValueError: unknown preset 'x'\n")
+  assert errors.flag_error_line(message) == "flag --config=c.py:x: unknown preset 'x' (--helpshort lists the flags)"

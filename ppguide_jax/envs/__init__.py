@@ -50,7 +50,10 @@ def list_envs() -> list[str]:
 
 def _entry(name: str) -> _Entry:
   if name not in _REGISTRY:
-    raise ValueError(f"unknown env {name!r}; valid names: {list_envs()}")
+    import difflib
+    close = difflib.get_close_matches(str(name), list_envs(), n=1, cutoff=0.6)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ValueError(f"unknown env {name!r}{hint}; valid names: {list_envs()}")
   return _REGISTRY[name]
 
 

@@ -1,5 +1,7 @@
 """Errors a person can act on: one line naming the problem and the fix, the traceback on request.
 
+``run_app(main)`` runs an absl main under ``guard``, with flag-parsing errors (a wrong type, a
+missing required flag, a config file or preset that cannot load) as one line too.
 ``guard(main)`` wraps a command-line main (``experiments/sweep.py``): a ``PipelineError`` prints
 its message, Ctrl-C prints how to resume (exit 130), an unknown ``--config.<field>`` override names
 the field's dotted path and the closest existing name, any other exception prints its type and
@@ -53,6 +55,31 @@ def guard(main: Callable[[], object], argv: Sequence[str] | None = None) -> NoRe
     print(f"error: {describe(e, argv)}", file=sys.stderr, flush=True)
     sys.exit(1)
   sys.exit(0)
+
+
+def parse_flags(argv: Sequence[str]) -> list[str]:
+  """absl's flag parsing, raising a one-line ``PipelineError`` where absl would print and exit."""
+  from absl import flags
+  try:
+    return flags.FLAGS(list(argv))
+  except flags.Error as e:
+    raise PipelineError(flag_error_line(str(e))) from None
+
+
+def flag_error_line(message: str) -> str:
+  """absl's flag error (a config file's traceback included) -> one line with what to do."""
+  lines = [l.strip() for l in message.strip().splitlines() if l.strip()]
+  head = lines[0] if lines else message
+  if "Error whilst parsing config file" in head and len(lines) > 1:
+    # config_flags embeds the file's traceback: keep the flag and the exception's own message.
+    head = head.split(": Error whilst parsing config file")[0] + ": " + lines[-1].split(": ", 1)[-1]
+  return f"{head} (--helpshort lists the flags)"
+
+
+def run_app(main: Callable[[list[str]], object]) -> NoReturn:
+  """``app.run(main)`` under ``guard``, flag errors as one line (the command-line entry point)."""
+  from absl import app
+  guard(lambda: app.run(main, flags_parser=parse_flags))
 
 
 def _close_progress_bars() -> None:
