@@ -6,9 +6,12 @@ candidate chunks at 200 states under 4 continuation seeds) and prints
 - a variance decomposition of the branch outcome: between states, between the candidates of a
   state, and continuation noise, with the between-candidate variance that noise alone gives;
 - a split-half oracle: pick each state's best candidate on 2 of the 4 continuation seeds and score
-  it on the other 2 (averaged over the 6 splits): what a perfect ranker of 8 policy samples would
-  add to the mean candidate's success, without the optimism of picking and scoring on the same
-  seeds, with its bootstrap 95% interval over states;
+  it on the other 2 (averaged over the 6 splits), with its bootstrap 95% interval over states: a
+  lower bound of what a perfect ranker of 8 policy samples adds per decision (its picks rest on 2
+  noisy seeds), beside the same oracle picking and scoring on all 4 seeds, an upper bound;
+- `branch_stats.action_relevance`: the share of states whose candidates differ (within-state
+  permutation test at 5%) against the share the same outcomes give after a within-state shuffle
+  (no action effect), and one permutation test over all states;
 and, per call position, the share of states whose outcomes are not all the same.
   python results/square/h100_2026-12-17/headroom.py
 """
@@ -33,8 +36,19 @@ def main():
         f"continuation noise {h.var_noise:.4f}")
   print(f"between-candidate variance from continuation noise alone (no effect of the action): "
         f"{h.var_candidates_null:.4f}")
-  print(f"split-half oracle: {100 * h.gain:+.1f} points over the mean candidate "
-        f"[95% CI {100 * h.lo:+.1f}, {100 * h.hi:+.1f}]")
+  print(f"split-half oracle (lower bound): {100 * h.gain:+.1f} points over the mean candidate "
+        f"[95% CI {100 * h.lo:+.1f}, {100 * h.hi:+.1f}]; same seeds (upper bound): {100 * h.gain_same_seeds:+.1f}")
+  flat = s.reshape(S, -1)
+  undecided = flat.min(1) != flat.max(1)
+  if undecided.any():
+    hu = branch_stats.selection_headroom(s[undecided], jax.random.key(0))
+    print(f"  on the {undecided.sum()} states whose outcomes are not all equal: split-half {100 * hu.gain:+.1f}, "
+          f"same seeds {100 * hu.gain_same_seeds:+.1f} points")
+  rel = branch_stats.action_relevance(s, jax.random.key(1), num_permutations=1000, num_shuffles=20)
+  print(f"action-relevant states (p < 0.05): {100 * float(rel.share):.1f}%; the same outcomes shuffled within "
+        f"states give {100 * float(rel.null_share):.1f}% (max {100 * float(rel.null_share_max):.1f}% over 20 "
+        f"shuffles); one test over all states p = {float(rel.global_p):.4f} (1000 permutations); "
+        f"mean spread {float(rel.spread.mean()):.3f}")
   pos = b["position"]
   for q in np.unique(pos):
     m = np.isclose(pos, q)
