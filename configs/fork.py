@@ -5,8 +5,9 @@ with probability 0.7 whatever the policy does; the demos are about half A, half 
 episodes of an expert that takes B 77% of the time). If every link of the chain works, guidance
 moves the choice toward A and success toward the route-A ceiling.
 
-get_config("smoke") (default: about two minutes on 2 CPU cores), "ci" (the end-to-end test's
-size) or "full" (more episodes per cell, for a GPU or a long CPU run).
+get_config("smoke") (default: 17 min 37 s on 2 CPU cores, 12.7 min of it the evaluation, whose
+Rerank and Value-rerank with 8 candidates per call take 9.4 min), "ci" (the end-to-end test's size:
+about 3.5 min up to the branches) or "full" (more episodes per cell, for a GPU or a long CPU run).
 """
 from ppguide_jax.config import base_config, did_you_mean
 

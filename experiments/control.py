@@ -73,22 +73,26 @@ def dose_cells(w_fr, sr_ratio: float, shifts, candidates: int, z_idx: int, value
   return cells
 
 
+def guide_mask(policy: DiffusionPolicy, method: Method) -> jax.Array:
+  """(S,) bool: the denoising steps ``method`` guides (DP none, PPGuide alternating, ...)."""
+  return jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
+
+
 def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidates: int):
-  """A jitted ``fn(params (C, ...), guide_params, keys (E, 2), z_idx, w_sr, w_fr, shift) -> RolloutResult``
-  with leaves (C, E): one compile per evaluator key, the strengths traced."""
+  """A jitted ``fn(params (C, ...), guide_params, keys (E, 2), z_idx, w_sr, w_fr, shift, rep_alt, mask (S,))
+  -> RolloutResult`` with leaves (C, E): one compile per evaluator key (methods that share it, e.g. DP
+  and PPGuide, share the runner), the strengths, the repulsion form and the step mask traced."""
   ss, family, guide, _, direction = evaluator_key(cfg, method)
   n = candidates if family == "rerank" else 1
   episode = make_episode(env, policy, horizon=env.episode_length, **method_policy_args(
       cfg, policy, ss, family=family, guide=guide, num_candidates=n, direction=direction))
-  mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
-  rep_alt = method.repulsion == "log_not_p"
 
-  def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift):
-    args = (guide_params, z_idx, w_sr, w_fr, shift, jnp.asarray(rep_alt), params.net)
+  def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
+    args = (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)
     return episode(params, jax.random.wrap_key_data(key_data), mask, args)
 
-  over_seeds = jax.vmap(one, in_axes=(None, None, 0, None, None, None, None))
-  return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None, None, None, None, None)))
+  over_seeds = jax.vmap(one, in_axes=(None, None, 0) + (None,) * 6)
+  return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None) + (None,) * 6))
 
 
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
@@ -110,8 +114,11 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     if ek not in runners:
       runners[ek] = make_cell_runner(cfg, env, policy, method, candidates)
     start = time.time()
+    # The mask and the repulsion form are the cell's method's, passed in: a runner is shared by every
+    # method of its evaluator key (a mask closed over would be the first method's, DP's "none").
     r = runners[ek](params, guides[method.guide], jnp.asarray(keys), jnp.int32(cell.z_idx), jnp.float32(cell.w_sr),
-                    jnp.float32(cell.w_fr), jnp.float32(cell.shift))
+                    jnp.float32(cell.w_fr), jnp.float32(cell.shift), jnp.asarray(method.repulsion == "log_not_p"),
+                    guide_mask(policy, method))
     r = jax.device_get(r)
     route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
     out[cell.label] = {"success": np.asarray(r.success), "route": None if route is None else np.asarray(route),
@@ -179,6 +186,7 @@ def plot(rows: list[dict], path: str) -> None:
         ax.plot(*zip(*pts), style, marker=marker, label=family + (" (random direction)" if suffix else ""))
   ax.axhline(dp, color="k", lw=0.8, label="DP")
   ax.set_xscale("symlog", linthresh=0.01)
+  ax.set_xlim(left=0)  # shifts are RMS values: the symlog axis's negative side is empty
   ax.set_xlabel("measured RMS shift of the first chunk")
   ax.set_ylabel("success")
   ax.legend(fontsize=8)

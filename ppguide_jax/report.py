@@ -146,7 +146,7 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
     ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
     ax.xaxis.set_major_formatter(matplotlib.ticker.FixedFormatter([f"{t:g}" for t in ticks]))
     ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
-    ax.tick_params(axis="x", labelsize=7)
+    ax.tick_params(axis="x", labelsize=7, labelrotation=60)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (validation)")
     ax.set_title(f"{cfg.task}: {title}")
@@ -164,17 +164,23 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
   for m, r in guided.items():
     values, val = np.asarray(r["cell_values"], np.float64), np.asarray(r["val"]).mean(axis=(0, 2))
     best = int(r["best"])
-    same = ((values[:, 0] == values[best, 0]) & (values[:, 1] == values[best, 1])
+    # The chosen cell's z and w_sr (NaN for guides without them, e.g. the value guide's z).
+    same = (np.isclose(values[:, 0], values[best, 0], equal_nan=True)
+            & np.isclose(values[:, 1], values[best, 1], equal_nan=True)
             & ((values[:, 3] > 0) == (values[best, 3] > 0)))
     x = strength(values)[same]
     order = np.argsort(x)
     unit = "shift" if values[best, 3] > 0 else "w_fr"
-    curves.append((f"{m} ({unit}; z={values[best, 0]:g})", x[order], val[same][order]))
+    z_note = f"; z={values[best, 0]:g}" if np.isfinite(values[best, 0]) else ""
+    curves.append((f"{m} ({unit}{z_note})", x[order], val[same][order]))
     zs = np.unique(values[:, 0])
-    zcurves.append((m, zs, np.array([val[values[:, 0] == z].mean() for z in zs])))
+    zs = zs[np.isfinite(zs)]
+    if zs.size:  # guides without a z threshold (the value guide) have no z curve
+      zcurves.append((m, zs, np.array([val[values[:, 0] == z].mean() for z in zs])))
   if curves:
     sensitivity_plot(curves, "guidance strength (w_fr, or the x0 shift for shift methods)",
                      "success vs guidance strength", "success_vs_strength.png")
+  if zcurves:
     sensitivity_plot(zcurves, "z-score threshold", "success vs z threshold (mean over strengths)",
                      "success_vs_z.png")
   # MIL attention along a few successful and failed trajectories, SR / FR instances marked.

@@ -171,5 +171,8 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(con
                                          outcomes["Value-shift shift=0.3/success"])
   assert vs_random["ci_low"] > 0, vs_random
   assert 0 < dp["success"] < 1
-  # The MIL chain's PPGuide is measured whatever it gives (the report's finding), not asserted.
+  # The MIL chain's PPGuide is measured whatever it gives (the report's finding), not asserted; but
+  # it must be guided at all: its correction moves the first chunk (a runner shared with DP once
+  # kept DP's empty step mask, and PPGuide's rows equalled DP's).
   assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
+  assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0, rows["PPGuide w_fr=0.25"]
