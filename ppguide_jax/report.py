@@ -47,24 +47,54 @@ def _num(r, key) -> float:
   return float(f"{float(r[key]):.6g}") if key in r else float("nan")
 
 
+def _pooled_row(cfg, name: str, r: dict, test: np.ndarray, base: np.ndarray | None) -> dict:
+  """The "all" row of a method: (C, E) outcomes on the same E seeds at C checkpoints, each seed one
+  cluster (its outcomes correlate across checkpoints): the success interval and the difference to
+  DP from the per-seed means (``stats.clustered_difference``), its p from the same z statistic."""
+  m = test.astype(np.float64).mean(0)
+  se = float(m.std(ddof=1) / math.sqrt(m.size)) if m.size > 1 else float("nan")
+  row = {"task": cfg.task, "epoch": "all", "method": name, "success": float(test.mean()),
+         "ci_low": max(0.0, float(m.mean()) - stats.Z95 * se), "ci_high": min(1.0, float(m.mean()) + stats.Z95 * se),
+         "episodes": int(test.size), "z": _num(r, "z"), "w_sr": _num(r, "w_sr"), "w_fr": _num(r, "w_fr"),
+         "shift": _num(r, "shift")}
+  if "val" in r:
+    v = np.asarray(r["val"])
+    row["val_success"] = float(v.mean(axis=(0, 2)).max() if v.ndim == 3 else v.mean())
+  if name == "DP":
+    row["diff_vs_dp"] = 0.0
+  elif base is not None and base.shape == test.shape and test.shape[1] >= 2:
+    cd = stats.clustered_difference(base, test)
+    d = test.astype(np.float64).mean(0) - base.astype(np.float64).mean(0)
+    sd = max(float(d.std(ddof=1)), math.sqrt(0.05) / math.sqrt(test.shape[0]))
+    p = 1.0 if cd["se"] == 0 else float(2 * scipy.stats.norm.sf(abs(cd["diff"]) / cd["se"]))
+    row.update(diff_vs_dp=cd["diff"], diff_low=cd["ci_low"], diff_high=cd["ci_high"],
+               mde=(stats.Z95 + stats.Z80) * sd / math.sqrt(d.size), p_vs_dp=p)
+  return row
+
+
 def table_rows(cfg, results) -> list[dict]:
   """Table I rows: per evaluation checkpoint and pooled over them ("all"), per method.
 
   Each row: success with its 95% Wilson interval; against DP on the same test seeds the paired
   difference with its 95% interval (``stats.paired_difference``), the exact McNemar p and its Holm
   adjustment over the methods compared at that checkpoint, and the minimum detectable difference
-  (80% power) at this number of episodes; the chosen cell.
+  (80% power) at this number of episodes; the chosen cell. The pooled rows ("all") cluster by seed
+  (``_pooled_row``): the checkpoints' outcomes on one seed are not independent.
   """
   rows = []
   base = results.get("DP")
   epochs = [int(e) for e in cfg.eval.epochs]
   groups = [(str(e), lambda a, ci=ci: np.asarray(a[ci], bool)) for ci, e in enumerate(epochs)]
   if len(epochs) > 1:
-    groups.append(("all", lambda a: np.asarray(a, bool).reshape(-1)))
+    groups.append(("all", lambda a: np.asarray(a, bool)))
   for label, pick in groups:
     group = []
     for name, r in results.items():
       test = pick(r["test"])
+      if label == "all":
+        rows_all = _pooled_row(cfg, name, r, test, pick(base["test"]) if base is not None else None)
+        group.append(rows_all)
+        continue
       lo, hi = wilson_interval(int(test.sum()), test.size)
       row = {"task": cfg.task, "epoch": label, "method": name, "success": float(test.mean()),
              "ci_low": lo, "ci_high": hi, "episodes": int(test.size),
@@ -252,7 +282,9 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
            "vs DP: the paired difference on the same test seeds with its 95% interval; p: exact McNemar test "
            "against DP, Holm-adjusted over the methods of the checkpoint; MDE: the paired difference this "
            "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
-           "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints.", ""]
+           "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints by seed: each test "
+           "seed's outcomes averaged over the checkpoints (they share the seed's initial state, so they are not "
+           "independent), the intervals and a z-test p from those per-seed means (not Wilson or McNemar).", ""]
   lines += _size_lines(cfg)
   missing = [m for m in cfg.eval.methods if m not in results]
   if missing:

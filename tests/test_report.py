@@ -176,3 +176,36 @@ def test_report_size_line_flags_a_smoke_run_and_not_a_powered_one():
   assert "smoke check of the pipeline" in ci and "not a finding" in ci
   full = " ".join(report._size_lines(load_task_config("square", "full")))
   assert "smoke check" not in full and full.startswith("Size: ")
+
+
+def _pooled_rows(base, other):
+  import ml_collections
+  from ppguide_jax import report
+  cfg = ml_collections.ConfigDict({"task": "toy", "eval": {"epochs": (1, 2)}})
+  results = {"DP": {"test": base}, "PPGuide": {"test": other}}
+  return {(r["epoch"], r["method"]): r for r in report.table_rows(cfg, results)}
+
+
+def test_pooled_rows_cluster_by_seed():
+  """Two checkpoints with the same outcome on every seed carry one checkpoint's information: the
+  pooled interval must be as wide as one checkpoint's (not narrower by sqrt(2)); with independent
+  checkpoints it is the pooled paired interval; on correlated draws it covers the truth ~95%."""
+  rng = np.random.default_rng(7)
+  b1, o1 = rng.random(600) < 0.5, rng.random(600) < 0.6
+  rows = _pooled_rows(np.stack([b1, b1]), np.stack([o1, o1]))
+  one, pooled = rows[("1", "PPGuide")], rows[("all", "PPGuide")]
+  assert pooled["diff_vs_dp"] == pytest.approx(one["diff_vs_dp"])
+  assert pooled["diff_high"] - pooled["diff_low"] == pytest.approx(one["diff_high"] - one["diff_low"], rel=1e-3)
+  assert pooled["ci_high"] - pooled["ci_low"] == pytest.approx(one["ci_high"] - one["ci_low"], rel=0.02)
+  b2, o2 = rng.random((2, 600)) < 0.5, rng.random((2, 600)) < 0.6
+  ind = _pooled_rows(b2, o2)[("all", "PPGuide")]
+  naive = stats.paired_difference(b2.reshape(-1), o2.reshape(-1))
+  assert ind["diff_high"] - ind["diff_low"] == pytest.approx(naive["ci_high"] - naive["ci_low"], rel=0.1)
+  hits = 0
+  for _ in range(300):  # each seed's state sets p for both checkpoints; the method adds +0.05
+    p = rng.uniform(0.1, 0.8, 300)
+    base = rng.random((2, 300)) < p
+    other = rng.random((2, 300)) < p + 0.05
+    r = _pooled_rows(base, other)[("all", "PPGuide")]
+    hits += r["diff_low"] <= 0.05 <= r["diff_high"]
+  assert 0.92 <= hits / 300 <= 0.98, hits / 300
