@@ -47,6 +47,12 @@ def _num(r, key) -> float:
   return float(f"{float(r[key]):.6g}") if key in r else float("nan")
 
 
+def _val_success(val) -> float:
+  """The chosen cell's validation success: val (C, G, E) over G cells -> the best cell's mean; DP's (C, E) mean."""
+  v = np.asarray(val)
+  return float(v.mean(axis=(0, 2)).max() if v.ndim == 3 else v.mean())
+
+
 def _pooled_row(cfg, name: str, r: dict, test: np.ndarray, base: np.ndarray | None) -> dict:
   """The "all" row of a method: (C, E) outcomes on the same E seeds at C checkpoints, each seed one
   cluster (its outcomes correlate across checkpoints): the success interval and the difference to
@@ -58,8 +64,7 @@ def _pooled_row(cfg, name: str, r: dict, test: np.ndarray, base: np.ndarray | No
          "episodes": int(test.size), "z": _num(r, "z"), "w_sr": _num(r, "w_sr"), "w_fr": _num(r, "w_fr"),
          "shift": _num(r, "shift")}
   if "val" in r:
-    v = np.asarray(r["val"])
-    row["val_success"] = float(v.mean(axis=(0, 2)).max() if v.ndim == 3 else v.mean())
+    row["val_success"] = _val_success(r["val"])
   if name == "DP":
     row["diff_vs_dp"] = 0.0
   elif base is not None and base.shape == test.shape and test.shape[1] >= 2:
@@ -100,8 +105,7 @@ def table_rows(cfg, results) -> list[dict]:
              "ci_low": lo, "ci_high": hi, "episodes": int(test.size),
              "z": _num(r, "z"), "w_sr": _num(r, "w_sr"), "w_fr": _num(r, "w_fr"), "shift": _num(r, "shift")}
       if "val" in r:
-        row["val_success"] = float(np.asarray(r["val"]).mean(axis=(0, 2)).max() if np.asarray(r["val"]).ndim == 3
-                                   else np.asarray(r["val"]).mean())
+        row["val_success"] = _val_success(r["val"])
       if base is not None and name != "DP":
         b = pick(base["test"])
         if b.shape == test.shape and test.size >= 2:
@@ -244,7 +248,7 @@ def _size_lines(cfg) -> list[str]:
   """The run's size, and a warning when its test episodes are too few for a finding."""
   n, c = int(cfg.eval.test_episodes), len(tuple(cfg.eval.epochs))
   need = stats.episodes_for_mde(FINDING_MDE)
-  mde = (stats.Z95 + stats.Z80) * math.sqrt(1 / 3) / math.sqrt(max(n, 1))
+  mde = stats.expected_mde(n)
   line = (f"Size: {n} test episodes per cell and checkpoint at {c} checkpoint(s), {int(cfg.eval.val_episodes)} "
           f"validation episodes per cell; a paired difference of about {100 * mde:.0f} points per checkpoint is "
           "detectable (80% power, a third of the pairs discordant).")

@@ -45,6 +45,13 @@ def paired_difference(base: np.ndarray, other: np.ndarray, z: float = Z95) -> di
           "n_better": int(np.sum(other & ~base)), "n_worse": int(np.sum(~other & base)), "mde": mde}
 
 
+def expected_mde(n: int, discordance: float = 1 / 3) -> float:
+  """The MDE of ``paired_difference`` (5% two-sided, 80% power) expected at n paired episodes when
+  a share ``discordance`` of the pairs is discordant and the difference is small:
+  (1.96 + 0.84) sqrt(discordance) / sqrt(n). ``episodes_for_mde`` is its inverse."""
+  return (Z95 + Z80) * math.sqrt(discordance) / math.sqrt(max(int(n), 1))
+
+
 def episodes_for_mde(target: float, discordance: float = 1 / 3) -> int:
   """Paired episodes at which the MDE of ``paired_difference`` (5% two-sided, 80% power) is
   ``target``, when a share ``discordance`` of the pairs is discordant and the difference is small
