@@ -1,1 +1,1 @@
-"""Timed figures of ppguide_jax (issue 6); see benchmarks/README.md for the commands."""
+"""Timed figures of ppguide_jax; see benchmarks/README.md for the commands."""

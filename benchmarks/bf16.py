@@ -1,4 +1,4 @@
-"""Issue 19, part 1: the sampler in bfloat16 against float32, and both against the card's limit.
+"""The sampler in bfloat16 against float32, and both against the card's limit.
 
     python -m benchmarks.bf16 --out=$OUT/bf16.json
 

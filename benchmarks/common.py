@@ -1,6 +1,6 @@
 """Shared helpers of the benchmarks: flags, environment header, interleaved timing, tables, JSON.
 
-Timing protocol (issue 6): every variant is called ``warmup`` times first (the first call
+Timing protocol: every variant is called ``warmup`` times first (the first call
 compiles; MJX code may recompile on the second), then ``repeats`` rounds run every variant once
 per round, in an order rotated each round, so drift (clocks, thermals, other tenants) hits all
 variants alike. Every call ends in ``jax.block_until_ready``. A jitted variant whose compile
@@ -321,9 +321,10 @@ def random_cond(key: jax.Array, batch: int, cond_dim: int) -> jax.Array:
 
 def open_trained_workdir(workdir: str):
   """(config, Workdir) of a sweep whose policy stage is finished; SystemExit naming the problem otherwise."""
-  from ppguide_jax import checkpoint, pipeline
+  from ppguide_jax import checkpoint
+  from ppguide_jax.pipeline import workdir as workdir_lib
   try:
-    cfg, wd = pipeline.open_workdir(workdir)
+    cfg, wd = workdir_lib.open_workdir(workdir)
   except checkpoint.CheckpointError as e:
     raise SystemExit(f"--workdir: {e}") from e
   if wd.record("policy") is None:

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# One device call for issue 19's GPU figures, each benchmark under its own time limit:
+# The bf16 and evaluation-throughput GPU figures in one command, each benchmark under its own
+# time limit ($OUT: the folder the results are written to):
 #   gate      DP with a bf16 U-Net against the sweep's float32 DP outcomes on its test seeds
 #             (benchmarks/bf16_gate.py; needs the sweep in $WD trained, and its DP evaluated)
 #   bf16      the sampler in bfloat16 vs float32 at batch 256 / 1024 / 4096 (benchmarks/bf16.py)
 #   eval      evaluation episodes/s (a) fixed, (b) lane refill, (c) refill + bf16, random weights
 #             with synthetic success, square's horizon 200, 1024 episodes on 512 lanes
 # Everything lands in $OUT/bench.tgz (JSON + logs) and $OUT/bench.md (the printed tables),
-# rewritten after every benchmark so a call cut by its limit still brings back what finished.
+# rewritten after every benchmark so a run cut off by an outer time limit keeps what finished.
 #   bash benchmarks/device_bench.sh [parts...]   parts: gate bf16 eval (default: all three)
 #   limits: BENCH_LIMITS="gate_s bf16_s eval_s" (default "150 150 260")
 set -u

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Sourced by the device scripts that run several benchmarks in one call (device_figures.sh,
+# Sourced by the GPU scripts that run several benchmarks in one command (device_figures.sh,
 # device_bench.sh). With $d a folder under workdir/ (its name N): `bench name limit_s module args...`
 # runs `python3 -m benchmarks.<module> args --out=$d/<name>.json` under `timeout limit_s`, keeps its
-# log, appends the tail to $d/N.md and calls `save`, which copies $d/N.md and $OUT/N.tgz (the
-# whole folder) to $OUT after every benchmark, so a call cut by its limit still brings back what
-# finished.
+# log, appends the tail to $d/N.md and calls `save`, which writes $d/N.md and N.tgz (the whole
+# folder) to $OUT (the folder the results are written to) after every benchmark, so a run cut off
+# by an outer time limit keeps what finished.
 bench() {  # name limit_s module args...
   local name=$1 limit=$2 md="$d/$(basename "$d").md"; shift 2
   echo "== $name: python3 -m benchmarks.$* (limit ${limit} s)" | tee -a "$md"

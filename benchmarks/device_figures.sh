@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# One device call for the issue-6 figures that need no trained policy: reproducibility and the
+# The GPU figures that need no trained policy, in one command: reproducibility and the
 # cost of deterministic kernels (benchmarks/repro.py, one process per kernel choice), the policy
 # in the loop at 256 parallel episodes (3b, 5) and conv_impl (1c), in that order of priority,
 # each under its own time limit (the sum stays under 510 s). Everything lands in one archive,
 # $OUT/figures.tgz (JSON + logs), plus $OUT/figures.md (the printed tables), both rewritten
-# after every benchmark.
+# after every benchmark ($OUT: the folder the results are written to).
 #   bash benchmarks/device_figures.sh [parts...]   parts: repro policy256 policy4096 conv
 #   (default: repro policy256 conv; policy4096 only when named: 270 s)
 set -u
@@ -18,10 +18,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 d=workdir/figures
 mkdir -p "$d" "$OUT"
 source benchmarks/device_bench_lib.sh  # bench, save
-# Measured on 2026-12-14 (results/benchmarks/h100_2026-12-14_figures/): deterministic kernels gave
-# digest 1df7b25a6c1be682 in two processes; 4096 episodes with PPGuide. What is left, in order:
-# the default kernels (first call > ~50 s: longer than 80 s with start-up) next to one more
-# deterministic process, the policy at 256 episodes (nothing in 100 s), conv_impl.
+# Measured on one H100 on 2026-12-14 (results/benchmarks/h100_2026-12-14_figures/): deterministic
+# kernels gave digest 1df7b25a6c1be682 in two processes; the default kernels' first call took
+# more than ~50 s (longer than 80 s with start-up), and the policy at 256 episodes printed nothing
+# in 100 s: hence the limits below (default kernels next to one more deterministic process).
 if [[ $parts == *" repro "* ]]; then
   read -r lim_default lim_det <<<"${REPRO_LIMITS:-150 90}"  # e.g. REPRO_LIMITS="110 70" to fit what is left
   bench repro_default_1 "$lim_default" repro --deterministic=false

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# One device call: the full-preset square pipeline up to the guide classifiers, then
+# On a GPU machine, in one command: the full-preset square pipeline up to the guide classifiers, then
 # experiments.probe_guidance (how far PPGuide moves the chunks, the classifier's P(FR) before and
 # after, and success at larger w_fr on the sweep's 200 test seeds). probe.md, probe.json,
-# stages.json and the log to $OUT.
+# stages.json and the log to $OUT (the folder the results are written to).
 #   bash benchmarks/device_probe.sh [sweep limit_s, default 330] [probe limit_s, default 220] [probe flags...]
 # SWEEP_FLAGS (env) go to both commands, e.g. SWEEP_FLAGS=--config.deterministic=false (faster).
 set -u

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# After a finished device_sweep.sh on the same warm machine: is the GPU sweep reproducible, and
+# After a finished device_sweep.sh on the same machine (it reads the sweep's work directory, $WD,
+# default workdir/square_full): is the GPU sweep reproducible, and
 # what do deterministic kernels cost? Reruns the sweep's DP test episodes (DDPM only) in a fresh
 # process twice: with --xla_gpu_deterministic_ops=true (the sweep's default; must equal the
-# sweep's DP.npz) and with XLA's default kernels. One archive, repro.tgz, to $OUT (JSON + logs).
+# sweep's DP.npz) and with XLA's default kernels. One archive, repro.tgz, to $OUT (JSON + logs;
+# $OUT: the folder the results are written to).
 #   bash benchmarks/device_repro.sh [limit_s per run, default 120]
 set -u
 limit=${1:-120}

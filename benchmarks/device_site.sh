@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Sourced by the device scripts: puts the project's Python dependencies (those the device image
-# lacks) on PYTHONPATH from what `carry` brought in .whl/. Either a pruned, pre-installed site
-# packed by benchmarks/pack_device_site.sh (.whl/site312.tar.xz: small enough to upload with the project) or
-# plain wheels (.whl/*.whl). Installed once into workdir_site/, kept while the machine stays warm.
+# Sourced by the GPU scripts: puts the project's Python dependencies that the machine's Python
+# lacks on PYTHONPATH, from .whl/ (copied with the repository). Either a pruned, pre-installed site
+# packed by benchmarks/pack_device_site.sh (.whl/site312.tar.xz, about 42 MB) or plain wheels
+# (.whl/*.whl). Installed once into workdir_site/ and reused by later commands on the same machine.
 if [ ! -d workdir_site/flax ]; then
   mkdir -p workdir_site
   if [ -f .whl/site312.tar.xz ]; then

@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# One device call of the full square sweep: installs the carried wheels once into
-# workdir_site/ (git-ignored, kept while the machine stays warm), runs or resumes the sweep under
-# a time limit, and copies the small results to $OUT. A call cut by the limit is resumed by the
-# next call on the same warm machine (the pipeline resumes from its finished stages).
+# The full square sweep on a GPU machine: installs the wheels of .whl/ once into workdir_site/
+# (git-ignored, reused by later commands on the same machine), runs or resumes the sweep under a
+# time limit, and copies the small results to $OUT (the folder the results are written to). A run
+# cut by the limit is resumed by running the script again on the same machine (the pipeline
+# resumes from the finished stages in its work directory, $WD, default workdir/square_full).
 #   bash benchmarks/device_sweep.sh <limit_s> [extra sweep flags...]
-# The sweep gets SIGTERM at <limit_s> and SIGKILL 30 s later; packing takes about 20 s more, so give
-# the device call a limit of at least <limit_s> + 60 (a call cut before the packing returns nothing).
-# RESTORE=<dir> (a fresh machine, e.g. RESTORE=results/square/h100_2026-12-17/workdir_files):
+# The sweep gets SIGTERM at <limit_s> and SIGKILL 30 s later; packing takes about 20 s more, so
+# under an outer time limit (e.g. a batch scheduler's) allow at least <limit_s> + 90 s (an H100
+# sweep took 41 s to stop after SIGTERM; a run killed before the packing leaves nothing in $OUT).
+# RESTORE=<dir> (another machine, e.g. RESTORE=results/square/h100_2026-12-17/workdir_files):
 # rebuild the stages up to `branches`, check them against <dir>/digests.json and, if they match,
 # resume the evaluation from <dir>/evaluation.partial (benchmarks/restore_eval.py). When <dir> holds
 # the branches stage whole (branches/stage.json and its files), the rebuild stops at classifiers
@@ -30,16 +32,16 @@ timeout --kill-after=30 "$left" python3 -m experiments.sweep --config=configs/sq
 echo "sweep rc=$? after $(( $(date +%s) - start )) s"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60
 # A sweep cut by the limit: a report from the finished stages and methods (the real one comes when
-# a later call finishes the evaluation).
+# a later run finishes the evaluation).
 [ -f "$wd/report/report.md" ] || python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
   --partial_report 2>&1 | tail -n 3
 mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
 python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
 python3 -m benchmarks.sweep --workdir="$wd" --out="$OUT/sweep_figure.json" 2>&1 | grep -v -i warp  # figure 4's table
-# The small results in one archive (the device returns at most 8 files): the report, every stage's
-# stage.json, the evaluation's per-method files (a later machine resumes from them) and the
-# branches stage's outcomes and diagnostics.
+# The small results in one archive: the report, every stage's stage.json, the evaluation's
+# per-method files (another machine resumes from them with RESTORE) and the branches stage's
+# outcomes and diagnostics.
 pack=$(mktemp -d)/sweep
 mkdir -p "$pack"
 [ -d "$wd/report" ] && cp -r "$wd/report" "$pack/"

@@ -1,14 +1,14 @@
-"""Issue 19, part 3: evaluation episodes per second, today's evaluator against lane refill and bf16.
+"""Evaluation episodes per second, today's evaluator against lane refill and bf16.
 
     python -m benchmarks.evaluation --out=$OUT/evaluation.json
     python -m benchmarks.evaluation --workdir=workdir/square_full --out=$OUT/evaluation_trained.json
 
 Variants (--variants), timed side by side in interleaved rounds, each call one whole evaluation
-of --episodes items per checkpoint (the sweep's test seeds, ``pipeline.episode_keys``):
-  fixed        (a) today's evaluator: ``pipeline.make_evaluator`` through ``pipeline.run_items``
+of --episodes items per checkpoint (the sweep's test seeds, ``adapters.episode_keys``):
+  fixed        (a) today's evaluator: ``adapters.make_evaluator`` through ``chunks.run_items``
                in chunks of at most --chunk items (the sweep's ``eval.chunk``), every episode
                scanned to the full horizon;
-  refill       (b) the same evaluator with lane refill (``pipeline.make_evaluator(num_lanes=
+  refill       (b) the same evaluator with lane refill (``adapters.make_evaluator(num_lanes=
                --lanes)``, as the sweep builds it for ``eval.lanes``): one call for all items,
                a lane whose episode ended takes the next one;
   refill_bf16  (c) (b) with ``policy.inference_dtype = "bfloat16"``;
@@ -41,10 +41,11 @@ from brax.envs.base import Wrapper
 
 from benchmarks import common
 from ppguide_jax import config as config_lib
-from ppguide_jax import lanes
-from ppguide_jax import pipeline
+from ppguide_jax.rollout import lanes
+from ppguide_jax.pipeline import adapters, artifacts, chunks
+from ppguide_jax import evaluate
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams
-from ppguide_jax.methods import METHODS, get_method
+from ppguide_jax.evaluate.methods import METHODS, get_method
 from ppguide_jax.rollout import num_calls
 
 TARGET = 2.5  # (c) / (a) episodes/s
@@ -114,7 +115,7 @@ def _random_setup(args):
   norm = Normalizer(ones(c.obs_dim), zeros(c.obs_dim), ones(c.act_dim), zeros(c.act_dim))
   keys = jax.random.split(jax.random.key(args.seed), args.checkpoints)
   params = jax.tree.map(lambda *x: jnp.stack(x), *[PolicyParams(net=policy.init(k), normalizer=norm) for k in keys])
-  model = pipeline.guide_config(cfg).model()
+  model = adapters.guide_config(cfg).model()
   init = lambda k: model.init(k, jnp.zeros((1, c.obs_horizon, c.obs_dim)), jnp.zeros((1, c.pred_horizon, c.act_dim)),
                               jnp.zeros((1,), jnp.int32))
   guides = jax.vmap(init)(jax.random.split(jax.random.key(args.seed + 1), len(cfg.z_grid)))
@@ -124,10 +125,10 @@ def _random_setup(args):
 def _trained_setup(args):
   from ppguide_jax import checkpoint
   cfg, wd = common.open_trained_workdir(args.workdir)
-  env = pipeline.make_task_env(cfg)
-  policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
-  params = pipeline.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
-  guides = pipeline.guide_params_like(cfg, policy)
+  env = adapters.make_task_env(cfg)
+  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
+  params = artifacts.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
+  guides = artifacts.guide_params_like(cfg, policy)
   if get_method(args.method).guided:
     if wd.record("classifiers") is None:
       raise SystemExit(f"--method={args.method} needs the sweep's finished classifiers stage")
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
   m_steps = method.stochastic_steps(cfg.eval.ss_steps)
   mask = jnp.asarray(method.guide_mask(c.num_train_steps, c.num_inference_steps))
   n = args.episodes
-  keys = pipeline.episode_keys(cfg, 1, n)
+  keys = adapters.episode_keys(cfg, 1, n)
   z_idx = np.zeros((n,), np.int32)
   w_sr, w_fr = (np.full((n,), W_SR if method.guided else 0.0, np.float32),
                 np.full((n,), W_FR if method.guided else 0.0, np.float32))
@@ -164,17 +165,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           "(the random policy itself never succeeds; see --synthetic).", flush=True)
   print(f"fixed: chunks of at most {args.chunk} items; refill: {args.lanes} lanes, one call.\n", flush=True)
 
-  # Both kinds are the sweep's own evaluator (``pipeline.make_evaluator`` with the method's
+  # Both kinds are the sweep's own evaluator (``adapters.make_evaluator`` with the method's
   # evaluator key), the refill one with ``num_lanes`` as the sweep builds it for ``eval.lanes``.
-  _, family, guide, cands, _ = pipeline.evaluator_key(cfg, method)
-  make = lambda dtype, **kw: pipeline.make_evaluator(cfg, env, policies[dtype], m_steps, family=family, guide=guide,
+  _, family, guide, cands, _ = evaluate.evaluator_key(cfg, method)
+  make = lambda dtype, **kw: adapters.make_evaluator(cfg, env, policies[dtype], m_steps, family=family, guide=guide,
                                                      num_candidates=cands, **kw)
   fns, outs = {}, {}
   for v in args.variants:
     dtype = "bfloat16" if v.endswith("bf16") else "float32"
     if v.startswith("fixed"):
       fn = make(dtype)
-      call = lambda fn=fn, v=v: pipeline.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, args.chunk, v)
+      call = lambda fn=fn, v=v: chunks.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, args.chunk, v)
     else:
       fn = make(dtype, num_lanes=min(args.lanes, n), return_result=True)
       call = lambda fn=fn: fn(params, guides, keys, z_idx, w_sr, w_fr, mask)
@@ -216,7 +217,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
   return common.finish(args.out, result, report(result, args))
 
 
-GATE_POINTS = 3.0  # issue 19: bf16 becomes the GPU default only if the paired interval lies within +-3 points
+GATE_POINTS = 3.0  # bf16 becomes the GPU default only if the paired interval lies within +-3 points
 GATE_MIN_SEEDS = 1000  # ... on at least this many test seeds (per checkpoint)
 
 
@@ -227,7 +228,7 @@ def bf16_gate(f32: np.ndarray, bf16: np.ndarray) -> dict:
   ``passed`` needs n >= GATE_MIN_SEEDS and the 95% interval within +-GATE_POINTS points;
   ``enough_seeds`` says whether n was large enough to be a gate at all.
   """
-  from ppguide_jax import stats
+  from ppguide_jax.analysis import stats
   f32, bf16 = np.asarray(f32), np.asarray(bf16)
   d = stats.paired_difference(f32.ravel(), bf16.ravel())
   inside = -GATE_POINTS / 100 <= d["ci_low"] and d["ci_high"] <= GATE_POINTS / 100

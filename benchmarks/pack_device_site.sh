@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Run here (not on the device): packs the project's dependencies for the device's Python 3.12
-# into .whl/site312.tar.xz (about 42 MB). The plain wheels come to about 77 MiB, more than the
-# 64 MiB of files the GPU machines accept with the project, so they are installed here into a target folder for
-# CPython 3.12 / manylinux x86_64, stripped of what the project never imports (MuJoCo's studio
-# and filament renderer, MJX's test models, matplotlib's sample data and tests), and packed.
-# The device image already has jax, jaxlib, numpy, scipy, ml_dtypes, opt_einsum, typing_extensions
-# (PyTorch, JAX); viewer, server and test-only packages are left out.
+# Run on a machine with pip and network access (not on the GPU machine): packs the project's
+# dependencies for the GPU machine's Python 3.12 into .whl/site312.tar.xz (about 42 MB, against
+# about 77 MiB of plain wheels): they are installed here into a target folder for CPython 3.12 /
+# manylinux x86_64, stripped of what the project never imports (MuJoCo's studio and filament
+# renderer, MJX's test models, matplotlib's sample data and tests), and packed.
+# The GPU machine's Python is assumed to have jax, jaxlib, numpy, scipy, ml_dtypes, opt_einsum and
+# typing_extensions already (as a JAX image does); viewer, server and test-only packages are left out.
 #   bash benchmarks/pack_device_site.sh   (versions: those of the local .venv)
 set -eu
 pkgs=$(python3 -m pip freeze | grep -v -i -E '^(#|-e|ppguide|jax==|jaxlib==|numpy==|scipy==|ml_dtypes==|opt_einsum==|typing_extensions==|pytest==|pluggy==|iniconfig==|uvloop==|PyOpenGL==|glfw==|tensorboardX==|rich==|markdown-it-py==|mdurl==|Pygments==|Flask==|flask-cors==|Werkzeug==|Jinja2==|MarkupSafe==|itsdangerous==|blinker==|click==|websockets==|prometheus_client==|fsspec==|tzdata==)')

@@ -5,13 +5,13 @@ the stages before the evaluation rebuild identically on a fresh machine of the s
 earlier machine's finished per-method evaluation files stay valid, provided the rebuilt stages
 really are the same. This tool checks that by content digests and only then puts the files back:
 
-  # where the files came back (once): record the digests of the stages before the evaluation
-  python -m benchmarks.restore_eval digest --workdir=<returned workdir> --out=<dir>/digests.json
+  # on the machine that has the earlier run's files (once): record the digests of the stages before the evaluation
+  python -m benchmarks.restore_eval digest --workdir=<earlier workdir> --out=<dir>/digests.json
   # on the fresh machine, after `experiments.sweep ... --until=branches`:
   python -m benchmarks.restore_eval restore --workdir=<workdir> --source=<dir>
 
 <dir> holds digests.json and evaluation.partial/ (the returned per-method files and fingerprint).
-A finished stage of STAGES that came back whole (``<dir>/<stage>/stage.json`` and every file it
+A finished stage of STAGES that was copied whole (``<dir>/<stage>/stage.json`` and every file it
 lists, e.g. the branches stage, 200 s on an H100) need not be rebuilt: stop the rebuild before it
 (``--until=classifiers``) and ``restore`` copies it in, after checking its files against the
 sizes and sha256 in its stage.json and against digests.json, and after the stages before it

@@ -13,7 +13,7 @@ Parts (``--parts``, comma-separated):
              dp        ``ppguide_jax.rollout.rollout`` without guidance;
              ppguide   PPGuide: alternating guidance from --num_classifiers random
                        GuideClassifiers through ``make_guidance``, built per episode exactly as
-                       ``pipeline.make_evaluator`` does (episodes vmapped with their own z index
+                       ``adapters.make_evaluator`` does (episodes vmapped with their own z index
                        and weights; classifier params and the mask shared);
              dp_sweep  the same compiled evaluator with the "none" mask (how the sweep runs DP);
              ppguide_cg the same with the "constant" mask.
@@ -147,7 +147,7 @@ def make_dp(env, policy: DiffusionPolicy, batch: int, horizon: int) -> Callable:
 def make_guided_evaluator(env, policy: DiffusionPolicy, classifier_apply: Callable, horizon: int) -> Callable:
   """jit ``fn(params, guide_params (N_z,...), keys (B,), z_idx (B,), w_sr (B,), w_fr (B,), mask (S,))``.
 
-  The per-episode structure of ``pipeline.make_evaluator`` (without its checkpoint axis): every z
+  The per-episode structure of ``adapters.make_evaluator`` (without its checkpoint axis): every z
   classifier is evaluated and the episode's one selected; the mask is shared, so steps it turns
   off skip the classifier entirely.
   """

@@ -1,5 +1,5 @@
 """Figure 4: wall time of a sweep per stage, the time after base-policy training against the
-15-minute target, and the evaluation's episodes per second (issue 6).
+15-minute target, and the evaluation's episodes per second.
 
 Runs (or resumes) the sweep in a child process when asked, then reads what the work directory
 holds: every finished stage's stage.json (its wall time incl. compiles, checked against the
@@ -22,7 +22,7 @@ from typing import Any
 
 # The stages that train the base policy; the target counts everything after them.
 BASE_STAGES = ("demos", "policy")
-GPU_TARGET_MIN = 15.0  # one GPU, the full preset (issue 6)
+GPU_TARGET_MIN = 15.0  # one GPU, the full preset
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -73,9 +73,10 @@ def collect(workdir: str) -> dict[str, Any]:
   """
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
+  from ppguide_jax.pipeline import workdir as workdir_lib
 
   try:
-    cfg, wd = pipeline.open_workdir(workdir)
+    cfg, wd = workdir_lib.open_workdir(workdir)
   except checkpoint.CheckpointError as e:
     raise SystemExit(f"--workdir: {e}") from e
   stages, missing = {}, []

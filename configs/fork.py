@@ -11,11 +11,9 @@ about 3.5 min up to the branches) or "full" (more episodes per cell, for a GPU o
 """
 from ppguide_jax.config import base_config, did_you_mean
 
-PRESETS = ("smoke", "ci", "full")
 
-
-def _common(c):
-  """The fork's fields shared by every preset (the base preset is the CPU 'smoke')."""
+def _fork(c):
+  """The fork's fields at every preset, over ppguide_jax/config.py's CPU 'smoke' or 'ci'."""
   c.demos.num_episodes = 400
   c.demos.noise_std = 0.1
   c.demos.batch_size = 0
@@ -52,32 +50,51 @@ def _common(c):
   return c
 
 
+def _smoke(c):
+  """The fork's default: `_fork` as it is."""
+  return c
+
+
+def _ci(c):
+  """The end-to-end test's size."""
+  c.demos.num_episodes = 200
+  c.train.num_epochs = 60
+  c.train.checkpoint_epochs = (20, 40, 60)
+  c.rollouts.epochs = (20, 40)
+  c.rollouts.episodes_per_checkpoint = 32
+  c.mil.num_steps = 200
+  c.classifier.num_steps = 200
+  c.branches.epoch = 40
+  c.branches.num_states = 16
+  c.branches.chunk = 16
+  c.branches.value_steps = 200
+  c.eval.epochs = (40, 60)
+  c.eval.methods = ("DP", "PPGuide", "Value-shift")
+  c.eval.val_episodes = 32
+  c.eval.test_episodes = 64
+  c.eval.chunk = 64
+  return c
+
+
+def _full(c):
+  """Smoke's training, more episodes per cell."""
+  c.eval.val_episodes = 500
+  c.eval.test_episodes = 1000
+  c.eval.chunk = 1000
+  return c
+
+
+# preset -> (the ppguide_jax/config.py preset it starts from, the overrides after `_fork`).
+PRESET_TABLE = {"smoke": ("smoke", _smoke), "ci": ("ci", _ci), "full": ("smoke", _full)}
+PRESETS = tuple(PRESET_TABLE)
+
+
 def get_config(arg: str = "smoke"):
   preset = arg or "smoke"
-  if preset not in PRESETS:
+  if preset not in PRESET_TABLE:
     raise ValueError(f"unknown preset {preset!r}{did_you_mean(preset, PRESETS)} for configs/fork.py; "
                      f"expected one of {PRESETS}")
-  c = _common(base_config("fork", "smoke" if preset == "full" else preset))
+  base, overrides = PRESET_TABLE[preset]
+  c = overrides(_fork(base_config("fork", base)))
   c.preset = preset
-  if preset == "ci":
-    c.demos.num_episodes = 200
-    c.train.num_epochs = 60
-    c.train.checkpoint_epochs = (20, 40, 60)
-    c.rollouts.epochs = (20, 40)
-    c.rollouts.episodes_per_checkpoint = 32
-    c.mil.num_steps = 200
-    c.classifier.num_steps = 200
-    c.branches.epoch = 40
-    c.branches.num_states = 16
-    c.branches.chunk = 16
-    c.branches.value_steps = 200
-    c.eval.epochs = (40, 60)
-    c.eval.methods = ("DP", "PPGuide", "Value-shift")
-    c.eval.val_episodes = 32
-    c.eval.test_episodes = 64
-    c.eval.chunk = 64
-  elif preset == "full":
-    c.eval.val_episodes = 500
-    c.eval.test_episodes = 1000
-    c.eval.chunk = 1000
   return c

@@ -29,12 +29,15 @@ import jax.numpy as jnp
 import numpy as np
 from absl import flags, logging
 
-from ppguide_jax import checkpoint, pipeline, runtime, stats
+from ppguide_jax import checkpoint, runtime
+from ppguide_jax.analysis import stats
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.methods import Method, get_method
-from ppguide_jax.pipeline.evaluation import episode_keys, evaluator_key, method_policy_args
-from ppguide_jax.rollout import make_episode
+from ppguide_jax.evaluate import TEST_SPLIT, GuideItem, Method, evaluator_key, get_method
+from ppguide_jax.mil.relabel import nearest_z_index
+from ppguide_jax.pipeline import adapters, artifacts, workdir
+from ppguide_jax.pipeline.adapters import episode_keys, method_policy_args
 from ppguide_jax.pipeline.errors import run_app
+from ppguide_jax.rollout import make_episode
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A sweep's work directory (stages up to branches done).")
 _W_FR = flags.DEFINE_list("w_fr", ["0.003", "0.01", "0.03", "0.1", "0.25", "1"], "PPGuide's repulsion strengths.")
@@ -88,7 +91,7 @@ def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidat
       cfg, policy, ss, family=family, guide=guide, num_candidates=n, direction=direction))
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
-    args = (guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)
+    args = GuideItem(guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)
     return episode(params, jax.random.wrap_key_data(key_data), mask, args)
 
   over_seeds = jax.vmap(one, in_axes=(None, None, 0) + (None,) * 6)
@@ -199,18 +202,16 @@ def plot(rows: list[dict], path: str) -> None:
 
 def load_run(root: str):
   """(cfg, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory."""
-  cfg, wd = pipeline.open_workdir(root)
+  cfg, wd = workdir.open_workdir(root)
   for stage in ("policy", "classifiers"):
     if wd.record(stage) is None:
       raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
-  env = pipeline.make_task_env(cfg)
-  policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
-  params = pipeline.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
-  guides = {"mil": checkpoint.load_tree(os.path.join(wd.done_dir("classifiers"), "params.msgpack"),
-                                        pipeline.guide_params_like(cfg, policy))}
+  env = adapters.make_task_env(cfg)
+  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
+  params = artifacts.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
+  guides = {"mil": artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))}
   if wd.record("branches") is not None:
-    from ppguide_jax.pipeline.branches import load_value_guide
-    guides["value"] = load_value_guide(cfg, policy, wd.done_dir("branches"))
+    guides["value"] = artifacts.load_value_guide(cfg, policy, wd.done_dir("branches"))
   return cfg, env, policy, params, guides
 
 
@@ -223,10 +224,10 @@ def main(argv):
   if cfg.deterministic:
     runtime.request_deterministic_gpu()
   z_grid = [float(z) for z in cfg.z_grid]
-  z_idx = int(np.argmin([abs((_Z.value if _Z.value is not None else max(z_grid)) - z) for z in z_grid]))
+  z_idx = nearest_z_index(z_grid, _Z.value if _Z.value is not None else max(z_grid))
   cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
                      _CANDIDATES.value, z_idx, "value" in guides)
-  keys = episode_keys(cfg, 1, _EPISODES.value or int(cfg.eval.test_episodes))
+  keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value)
   rows = summarise(cells, results)
   out = os.path.join(root, "control")

@@ -10,9 +10,11 @@ w_fr) from the same noise, and scores every chunk with the guide classifier of -
 evaluation checkpoint, DP first, as the sweep runs them (so DP's row equals the sweep's). Writes <workdir>/probe/probe.json and probe.md (atomically) and prints
 the table. Needs the stages up to `classifiers`; it never reruns or changes them.
 """
+import dataclasses
 import json
 import os
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -20,12 +22,14 @@ import numpy as np
 from absl import flags, logging
 from ml_collections import config_flags
 
-from ppguide_jax import checkpoint, pipeline, runtime
-from ppguide_jax.data.bags import flatten_instances
+from ppguide_jax import checkpoint, runtime
 from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.evaluate import TEST_SPLIT, get_method
 from ppguide_jax.guidance.probe import guidance_effect
-from ppguide_jax.methods import get_method
+from ppguide_jax.mil.relabel import nearest_z_index
+from ppguide_jax.pipeline import adapters, artifacts, chunks, workdir
 from ppguide_jax.pipeline.errors import run_app
+from ppguide_jax.mil.bags import flatten_instances
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Task config file, e.g. configs/square.py.",
                                           lock_config=True)
@@ -45,17 +49,20 @@ _EPISODES = flags.DEFINE_integer("success_episodes", 0, "Test-seed episodes per 
 flags.mark_flags_as_required(["config", "workdir"])
 
 
-def main(argv):
-  del argv
-  if not flags.FLAGS["verbosity"].present:
-    logging.set_verbosity(logging.WARNING)
-  cfg = _CONFIG.value
-  if cfg.deterministic:
-    runtime.request_deterministic_gpu()
-  root = os.path.abspath(_WORKDIR.value)
-  if not os.path.isdir(root):
-    raise FileNotFoundError(f"--workdir {root}: no such work directory")
-  wd = pipeline.Workdir(root, pipeline.fingerprints(cfg))
+@dataclasses.dataclass(frozen=True)
+class Probe:
+  """The probe's validated inputs: checkpoint, classifier, strengths and guide mask."""
+  epoch: int
+  z_i: int
+  w_sr: np.ndarray                  # (W,) float32
+  w_fr: np.ndarray                  # (W,) float32
+  w_fr_values: list                 # (W,) as given
+  shift_values: list                # (W,) or [] (raw weights)
+  method: Any                       # evaluate.Method
+
+
+def parse_probe(cfg, wd, root: str) -> Probe:
+  """The flags checked against the work directory; raises ValueError / FileNotFoundError naming the flag."""
   for stage in ("policy", "rollouts", "classifiers"):
     if wd.record(stage) is None:
       raise FileNotFoundError(f"{root}: stage '{stage}' is not done for this config; run experiments.sweep first")
@@ -68,7 +75,7 @@ def main(argv):
   if z is None:
     ev = os.path.join(wd.done_dir("evaluation"), "PPGuide.npz")
     z = float(checkpoint.load_arrays(ev)["z"]) if wd.record("evaluation") and os.path.exists(ev) else z_grid[0]
-  z_i = int(np.argmin([abs(z - g) for g in z_grid]))
+  z_i = nearest_z_index(z_grid, z)
   if abs(z - z_grid[z_i]) > 1e-6:
     raise ValueError(f"--z {z}: not in config.z_grid {tuple(z_grid)}")
   shift_values = [float(v) for v in _SHIFT.value]
@@ -76,88 +83,110 @@ def main(argv):
     raise ValueError(f"--shift must be finite positive strengths, got {_SHIFT.value}")
   w_fr_values = [1.0] * len(shift_values) if shift_values else [float(w) for w in _W_FR.value]  # as given
   w_fr = np.asarray(w_fr_values, np.float32)
-  shifts = np.asarray(shift_values, np.float32) if shift_values else None
   if w_fr.size == 0 or np.any(w_fr < 0) or not np.all(np.isfinite(w_fr)):
     raise ValueError(f"--w_fr must be finite non-negative strengths, got {_W_FR.value}")
-  w_sr = (_W_SR_RATIO.value * w_fr).astype(np.float32)
   method = get_method(_METHOD.value)
   if not method.guided or method.stochastic_steps(cfg.eval.ss_steps) != 1:
     raise ValueError(f"--method {_METHOD.value}: expected a guided method without stochastic sampling")
+  return Probe(epoch, z_i, (_W_SR_RATIO.value * w_fr).astype(np.float32), w_fr, w_fr_values, shift_values, method)
 
-  env = pipeline.make_task_env(cfg)
-  policy = DiffusionPolicy(pipeline.policy_config(cfg, env))
+
+def probe_effect(cfg, wd, policy, probe: Probe, all_guides) -> tuple:
+  """The chunk-level effect of guidance on --num_obs observation histories: (effect, from_success
+  (O,) bool, wall seconds)."""
   c = policy.config
-  stacked = pipeline.load_policy_series(policy, wd.done_dir("policy"), (epoch,))
-  params = jax.tree.map(lambda x: x[0], stacked)
-  all_guides = checkpoint.load_tree(os.path.join(wd.done_dir("classifiers"), "params.msgpack"),
-                                    pipeline.guide_params_like(cfg, policy))
-  guide = jax.tree.map(lambda x: x[z_i], all_guides)
-  apply = pipeline.guide_config(cfg).model().apply
-  mask = jnp.asarray(method.guide_mask(c.num_train_steps, c.num_inference_steps))
-
-  bags = pipeline.load_bags(wd.done_dir("rollouts"), cfg.mil.skip_calls)
+  params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, wd.done_dir("policy"), (probe.epoch,)))
+  guide = jax.tree.map(lambda x: x[probe.z_i], all_guides)
+  apply = adapters.guide_config(cfg).model().apply
+  mask = jnp.asarray(probe.method.guide_mask(c.num_train_steps, c.num_inference_steps))
+  bags = artifacts.load_bags(wd.done_dir("rollouts"), cfg.mil.skip_calls)
   obs, _, valid = flatten_instances(bags)
   outcome = np.repeat(np.asarray(bags.success), bags.mask.shape[1])
   idx = np.flatnonzero(np.asarray(valid))
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 7)
-  key_pick, key_sample = jax.random.split(key)
+  key_pick, key_sample = jax.random.split(adapters.stage_key(cfg, "probe"))
   pick = np.sort(np.asarray(jax.random.choice(key_pick, idx, (min(_NUM_OBS.value, idx.size),), replace=False)))
   cond = jnp.asarray(np.asarray(obs)[pick].reshape(pick.size, c.cond_dim))
+  shifts = np.asarray(probe.shift_values, np.float32) if probe.shift_values else None
   start = time.time()
   # Parameters as arguments, not closed over: XLA would embed 65M weights as constants.
   effect = jax.jit(lambda p, g, cd, k, a, b, m, sh: guidance_effect(
       policy, p, apply, g, cd, k, a, b, m, scale_by_sigma=cfg.eval.scale_by_sigma, repulsion=_REPULSION.value,
-      shift=sh))(params, guide, cond, key_sample, jnp.asarray(w_sr), jnp.asarray(w_fr), mask,
+      shift=sh))(params, guide, cond, key_sample, jnp.asarray(probe.w_sr), jnp.asarray(probe.w_fr), mask,
                  None if shifts is None else jnp.asarray(shifts))
-  effect = jax.device_get(effect)
-  probe_s = time.time() - start
-  from_success = outcome[pick]
+  return jax.device_get(effect), outcome[pick], time.time() - start
 
-  rows = []
+
+def effect_result(cfg, probe: Probe, effect, from_success, probe_s: float) -> dict:
+  """probe.json's content: a row per strength and the unguided probabilities."""
+  failed = lambda p: float(p[~from_success, 1].mean()) if np.any(~from_success) else float("nan")
   base = effect.base_probs
-  for i in range(w_fr.size):
+  rows = []
+  for i in range(probe.w_fr.size):
     p = effect.probs[i]
-    rows.append({"w_sr": _W_SR_RATIO.value * w_fr_values[i], "w_fr": w_fr_values[i],
-                 "x0_shift": shift_values[i] if shift_values else float("nan"),
+    rows.append({"w_sr": _W_SR_RATIO.value * probe.w_fr_values[i], "w_fr": probe.w_fr_values[i],
+                 "x0_shift": probe.shift_values[i] if probe.shift_values else float("nan"),
                  "shift_rms": float(effect.shift_rms[i].mean()),
                  "shift_over_spread": float(effect.shift_rms[i].mean() / effect.spread_rms.mean()),
                  "shift_rms_p90": float(np.quantile(effect.shift_rms[i], 0.9)),
                  "exec_shift_rms": float(effect.exec_shift_rms[i].mean()),
-                 "p_sr": float(p[:, 0].mean()), "p_fr": float(p[:, 1].mean()),
-                 "p_fr_failed_bags": float(p[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
+                 "p_sr": float(p[:, 0].mean()), "p_fr": float(p[:, 1].mean()), "p_fr_failed_bags": failed(p),
                  "class_changed": float(np.mean(p.argmax(-1) != base.argmax(-1)))})
-  result = {"epoch": epoch, "z": z_grid[z_i], "method": method.name, "num_obs": int(pick.size),
-            "repulsion": _REPULSION.value, "spread_rms": float(effect.spread_rms.mean()),
-            "num_obs_from_failed_bags": int(np.sum(~from_success)), "scale_by_sigma": bool(cfg.eval.scale_by_sigma),
-            "base_p_sr": float(base[:, 0].mean()), "base_p_fr": float(base[:, 1].mean()),
-            "base_p_fr_failed_bags": float(base[~from_success, 1].mean()) if np.any(~from_success) else float("nan"),
-            "rows": rows, "probe_wall_s": probe_s, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+  return {"epoch": probe.epoch, "z": float(cfg.z_grid[probe.z_i]), "method": probe.method.name,
+          "num_obs": int(from_success.size), "repulsion": _REPULSION.value, "spread_rms": float(effect.spread_rms.mean()),
+          "num_obs_from_failed_bags": int(np.sum(~from_success)), "scale_by_sigma": bool(cfg.eval.scale_by_sigma),
+          "base_p_sr": float(base[:, 0].mean()), "base_p_fr": float(base[:, 1].mean()),
+          "base_p_fr_failed_bags": failed(base), "rows": rows, "probe_wall_s": probe_s,
+          "device": jax.devices()[0].device_kind, "jax": jax.__version__}
 
+
+def success_rates(cfg, wd, env, policy, probe: Probe, all_guides, n: int) -> dict:
+  """DP and each strength on the sweep's first ``n`` test seeds, as the sweep runs them.
+
+  Every evaluation checkpoint stacked in one call, DP with the "none" mask. Closed-loop episodes
+  turn last-bit differences of another program (one checkpoint instead of two, a zero-weight
+  guided step instead of none) into other episodes, so only this form gives the sweep's DP row back.
+  """
+  c = policy.config
+  w = probe.w_fr.size
+  eval_epochs = [int(e) for e in cfg.eval.epochs]
+  eval_params = artifacts.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
+  fn = adapters.make_evaluator(cfg, env, policy, 1)
+  keys = adapters.episode_keys(cfg, TEST_SPLIT, n)  # the sweep's test seeds
+  dp_mask = jnp.asarray(get_method("DP").guide_mask(c.num_train_steps, c.num_inference_steps))
+  mask = jnp.asarray(probe.method.guide_mask(c.num_train_steps, c.num_inference_steps))
+  start = time.time()
+  dp = chunks.run_cell(fn, eval_params, all_guides, dp_mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, "probe DP")
+  items = lambda v: np.repeat(v, n)
+  shifts = np.asarray(probe.shift_values, np.float32) if probe.shift_values else np.zeros_like(probe.w_fr)
+  guided = chunks.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w),
+                            np.full((w * n,), probe.z_i, np.int32), items(probe.w_sr), items(probe.w_fr),
+                            cfg.eval.chunk, "probe guided",
+                            extra=(items(shifts), np.full((w * n,), _REPULSION.value == "log_not_p", bool))
+                            ).reshape(len(eval_epochs), w, n)
+  rate = np.concatenate([dp.mean(axis=1)[:, None], guided.mean(axis=2)], axis=1)  # (C, 1 + W)
+  return {"epochs": eval_epochs, "w_fr": [0.0] + probe.w_fr_values, "rate": rate.tolist(), "episodes": n,
+          "wall_s": time.time() - start}
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)
+  cfg = _CONFIG.value
+  if cfg.deterministic:
+    runtime.request_deterministic_gpu()
+  root = os.path.abspath(_WORKDIR.value)
+  if not os.path.isdir(root):
+    raise FileNotFoundError(f"--workdir {root}: no such work directory")
+  wd = workdir.Workdir(root, workdir.fingerprints(cfg))
+  probe = parse_probe(cfg, wd, root)
+  env = adapters.make_task_env(cfg)
+  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
+  all_guides = artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))
+  result = effect_result(cfg, probe, *probe_effect(cfg, wd, policy, probe, all_guides))
   write(root, result)  # before the episodes: a run cut short keeps the probe itself
   if _EPISODES.value > 0:
-    # As the sweep runs its test episodes: every evaluation checkpoint stacked in one call, DP with
-    # the "none" mask. Closed-loop episodes turn last-bit differences of another program (one
-    # checkpoint instead of two, a zero-weight guided step instead of none) into other episodes,
-    # so only this form gives the sweep's DP row back.
-    n = _EPISODES.value
-    eval_epochs = [int(e) for e in cfg.eval.epochs]
-    eval_params = pipeline.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
-    fn = pipeline.make_evaluator(cfg, env, policy, 1)
-    keys = pipeline.episode_keys(cfg, 1, n)  # the sweep's test seeds
-    dp_mask = jnp.asarray(get_method("DP").guide_mask(c.num_train_steps, c.num_inference_steps))
-    start = time.time()
-    dp = pipeline.run_cell(fn, eval_params, all_guides, dp_mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, "probe DP")
-    items = lambda v: np.repeat(v, n)
-    guided = pipeline.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w_fr.size),
-                                np.full((w_fr.size * n,), z_i, np.int32), items(w_sr), items(w_fr), cfg.eval.chunk,
-                                "probe guided",
-                                extra=(items(np.zeros_like(w_fr) if shifts is None else shifts),
-                                       np.full((w_fr.size * n,), _REPULSION.value == "log_not_p", bool))
-                                ).reshape(len(eval_epochs), w_fr.size, n)
-    rate = np.concatenate([dp.mean(axis=1)[:, None], guided.mean(axis=2)], axis=1)  # (C, 1 + W)
-    result["success"] = {"epochs": eval_epochs, "w_fr": [0.0] + w_fr_values, "rate": rate.tolist(), "episodes": n,
-                         "wall_s": time.time() - start}
-
+    result["success"] = success_rates(cfg, wd, env, policy, probe, all_guides, _EPISODES.value)
   write(root, result)
 
 

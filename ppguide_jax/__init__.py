@@ -12,7 +12,7 @@ Public API (pure functions and linen modules; see DESIGN.md):
   make_env, list_envs, get_expert                           -- envs/
   rollout, RolloutResult, Bags                              -- rollout.py, data/bags.py
 """
-from ppguide_jax.data.bags import Bags
+from ppguide_jax.mil.bags import Bags
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.diffusion.sampler import make_guide_mask, sample
 from ppguide_jax.diffusion.schedule import NoiseSchedule, ddim_step, ddpm_step, make_schedule
@@ -21,7 +21,7 @@ from ppguide_jax.diffusion.unet import ConditionalUnet1D
 from ppguide_jax.envs import get_expert, list_envs, make_env
 from ppguide_jax.guidance.classifier import GuideClassifier, GuideTrainConfig, train_guide_classifiers
 from ppguide_jax.guidance.steer import make_guidance
-from ppguide_jax.methods import METHODS, get_method
+from ppguide_jax.evaluate.methods import METHODS, get_method
 from ppguide_jax.mil.model import GatedAttentionMIL
 from ppguide_jax.mil.relabel import FR, IR, SR, class_counts, relabel
 from ppguide_jax.mil.train import MILConfig, MILHistory, fit_mil, mil_attention, train_mil

@@ -10,7 +10,8 @@ import jax
 import numpy as np
 import scipy.stats
 
-from ppguide_jax import checkpoint, stats
+from ppguide_jax import checkpoint
+from ppguide_jax.analysis import stats
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -157,43 +158,19 @@ def _load_mil_outputs(dirs) -> tuple[np.ndarray, dict, np.ndarray]:
   return att, bags, labels
 
 
-def _plots(cfg, results, mil_outputs, out) -> list[str]:
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-  import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
-  written = []
-  guided = {m: r for m, r in results.items() if "val" in r and "cell_values" in r and m not in ("DP", "DP-SS")}
-  dp = results.get("DP")
-  z_grid = np.asarray(cfg.z_grid)
-  dp_val = float(np.asarray(dp["val"]).mean()) if dp is not None and "val" in dp else None
+def _strength(values: np.ndarray) -> np.ndarray:
+  """A method's strength per cell: values (G, 4) rows (z, w_sr, w_fr, shift) -> (G,) its shift or,
+  for raw weights, w_fr."""
+  return np.where(values[:, 3] > 0, values[:, 3], values[:, 2])
 
-  def sensitivity_plot(curves, xlabel, title, name):
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for label, x, y in curves:
-      ax.plot(x, y, "o-", label=label)
-    if dp_val is not None:
-      ax.axhline(dp_val, color="k", ls="--", label="DP (same validation seeds)")
-    ax.set_xscale("symlog", linthresh=0.01)
-    # Ticks at the grid's own values (symlog alone labels none between 0.25 and 0.35, or 1.5 and 2).
-    ticks = np.unique(np.concatenate([np.asarray(x, np.float64) for _, x, _ in curves]))
-    ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
-    ax.xaxis.set_major_formatter(matplotlib.ticker.FixedFormatter([f"{t:g}" for t in ticks]))
-    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
-    ax.tick_params(axis="x", labelsize=7, labelrotation=60)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("success rate (validation)")
-    ax.set_title(f"{cfg.task}: {title}")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, name), dpi=120)
-    plt.close(fig)
-    written.append(name)
 
-  # Per cell: (z, w_sr, w_fr, shift); a method's strength is its shift or, for raw weights, w_fr.
-  def strength(values):
-    return np.where(values[:, 3] > 0, values[:, 3], values[:, 2])
+def _sensitivity_curves(guided: dict) -> tuple[list, list]:
+  """The guided methods' validation success (mean over checkpoints and episodes) per cell.
 
+  Returns (curves, zcurves): curves [(label, strengths, success)] over the cells at the chosen
+  cell's z and w_sr (and the same kind of strength), sorted by strength; zcurves [(method, zs,
+  success)], the mean over strengths at each finite z of the grid (none for guides without a z).
+  """
   curves, zcurves = [], []
   for m, r in guided.items():
     values, val = np.asarray(r["cell_values"], np.float64), np.asarray(r["val"]).mean(axis=(0, 2))
@@ -202,7 +179,7 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
     same = (np.isclose(values[:, 0], values[best, 0], equal_nan=True)
             & np.isclose(values[:, 1], values[best, 1], equal_nan=True)
             & ((values[:, 3] > 0) == (values[best, 3] > 0)))
-    x = strength(values)[same]
+    x = _strength(values)[same]
     order = np.argsort(x)
     unit = "shift" if values[best, 3] > 0 else "w_fr"
     z_note = f"; z={values[best, 0]:g}" if np.isfinite(values[best, 0]) else ""
@@ -211,14 +188,41 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
     zs = zs[np.isfinite(zs)]
     if zs.size:  # guides without a z threshold (the value guide) have no z curve
       zcurves.append((m, zs, np.array([val[values[:, 0] == z].mean() for z in zs])))
-  if curves:
-    sensitivity_plot(curves, "guidance strength (w_fr, or the x0 shift for shift methods)",
-                     "success vs guidance strength", "success_vs_strength.png")
-  if zcurves:
-    sensitivity_plot(zcurves, "z-score threshold", "success vs z threshold (mean over strengths)",
-                     "success_vs_z.png")
-  # MIL attention along a few successful and failed trajectories, SR / FR instances marked.
+  return curves, zcurves
+
+
+def _sensitivity_plot(cfg, curves: list, dp_val, xlabel: str, title: str, out: str, name: str) -> None:
+  """Writes ``out/name``: success (validation) against the x of each (label, x, y) curve, with DP's
+  validation success ``dp_val`` (None: no line) for reference."""
+  import matplotlib.pyplot as plt
+  import matplotlib.ticker
+  fig, ax = plt.subplots(figsize=(5.5, 3.6))
+  for label, x, y in curves:
+    ax.plot(x, y, "o-", label=label)
+  if dp_val is not None:
+    ax.axhline(dp_val, color="k", ls="--", label="DP (same validation seeds)")
+  ax.set_xscale("symlog", linthresh=0.01)
+  # Ticks at the grid's own values (symlog alone labels none between 0.25 and 0.35, or 1.5 and 2).
+  ticks = np.unique(np.concatenate([np.asarray(x, np.float64) for _, x, _ in curves]))
+  ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
+  ax.xaxis.set_major_formatter(matplotlib.ticker.FixedFormatter([f"{t:g}" for t in ticks]))
+  ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+  ax.tick_params(axis="x", labelsize=7, labelrotation=60)
+  ax.set_xlabel(xlabel)
+  ax.set_ylabel("success rate (validation)")
+  ax.set_title(f"{cfg.task}: {title}")
+  ax.legend(fontsize=6)
+  fig.tight_layout()
+  fig.savefig(os.path.join(out, name), dpi=120)
+  plt.close(fig)
+
+
+def _mil_attention_plot(cfg, mil_outputs, out: str, name: str) -> None:
+  """Writes ``out/name``: the MIL attention (B, L) along a few successful and failed trajectories,
+  their SR / FR instances (labels (Z, B, L) at the z nearest 2) marked."""
+  import matplotlib.pyplot as plt
   att, bags, labels = mil_outputs
+  z_grid = np.asarray(cfg.z_grid)
   zi = int(np.argmin(np.abs(z_grid - 2.0)))
   fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), sharey=True)
   for ax, want, title in ((axes[0], True, "successful"), (axes[1], False, "failed")):
@@ -234,8 +238,31 @@ def _plots(cfg, results, mil_outputs, out) -> list[str]:
     ax.set_xlabel("policy call")
   axes[0].set_ylabel("MIL attention")
   fig.tight_layout()
-  fig.savefig(os.path.join(out, "mil_attention.png"), dpi=120)
+  fig.savefig(os.path.join(out, name), dpi=120)
   plt.close(fig)
+
+
+def _plots(cfg, results, mil_outputs, out) -> list[str]:
+  """Writes the report's PNG plots into ``out``; their file names."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # noqa: F401  (the helpers draw with it)
+  written = []
+  guided = {m: r for m, r in results.items() if "val" in r and "cell_values" in r and m not in ("DP", "DP-SS")}
+  dp = results.get("DP")
+  dp_val = float(np.asarray(dp["val"]).mean()) if dp is not None and "val" in dp else None
+  # Per cell: (z, w_sr, w_fr, shift); a method's strength is its shift or, for raw weights, w_fr.
+  curves, zcurves = _sensitivity_curves(guided)
+  if curves:
+    _sensitivity_plot(cfg, curves, dp_val, "guidance strength (w_fr, or the x0 shift for shift methods)",
+                      "success vs guidance strength", out, "success_vs_strength.png")
+    written.append("success_vs_strength.png")
+  if zcurves:
+    _sensitivity_plot(cfg, zcurves, dp_val, "z-score threshold", "success vs z threshold (mean over strengths)",
+                      out, "success_vs_z.png")
+    written.append("success_vs_z.png")
+  # MIL attention along a few successful and failed trajectories, SR / FR instances marked.
+  _mil_attention_plot(cfg, mil_outputs, out, "mil_attention.png")
   written.append("mil_attention.png")
   return written
 
@@ -259,43 +286,56 @@ def _size_lines(cfg) -> list[str]:
   return [line, ""]
 
 
-def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
-  """Writes report.md, results.csv and PNG plots into ``out``."""
-  results = _load_methods(cfg, dirs.get("evaluation"))
-  rows = table_rows(cfg, results)
+def _write_csv(rows: list[dict], out: str) -> None:
+  """``out/results.csv``: the Table I rows."""
   fields = ["task", "epoch", "method", "success", "ci_low", "ci_high", "diff_vs_dp", "diff_low", "diff_high",
             "p_vs_dp", "p_holm", "mde", "episodes", "val_success", "z", "w_sr", "w_fr", "shift"]
   with open(os.path.join(out, "results.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
     w.writerows(rows)
-  mil_outputs = _load_mil_outputs(dirs)
-  plots = _plots(cfg, results, mil_outputs, out)
+
+
+def _stage_summaries(dirs: dict) -> dict:
+  """{stage: the summary of its stage.json} for the stages of ``dirs`` that wrote one."""
   stage_summaries = {}
   for stage, d in dirs.items():
     path = os.path.join(d, "stage.json")
     if os.path.exists(path):
       with open(path) as f:
         stage_summaries[stage] = json.load(f)["summary"]
+  return stage_summaries
+
+
+def _intro_lines(cfg, results: dict) -> list[str]:
+  """The report's title and the paragraph on how Table I reads (with each guided method's grid size)."""
   cells = {m: int(np.asarray(r["val"]).shape[1]) for m, r in results.items() if "val" in r and m not in ("DP", "DP-SS")}
-  lines = [f"# PPGuide on `{cfg.task}` (preset `{cfg.preset}`, seed {cfg.seed})", "",
-           "Success rate on fresh test seeds; each guided method uses its grid cell with the best validation "
-           "success (separate seeds, averaged over the evaluation checkpoints): "
-           + (", ".join(f"{m} {g} cells" for m, g in cells.items()) or "no guided method") + ", "
-           f"{int(cfg.eval.val_episodes)} validation episodes per cell and checkpoint. 95% Wilson intervals; "
-           "vs DP: the paired difference on the same test seeds with its 95% interval; p: exact McNemar test "
-           "against DP, Holm-adjusted over the methods of the checkpoint; MDE: the paired difference this "
-           "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
-           "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints by seed: each test "
-           "seed's outcomes averaged over the checkpoints (they share the seed's initial state, so they are not "
-           "independent), the intervals and a z-test p from those per-seed means (not Wilson or McNemar).", ""]
-  lines += _size_lines(cfg)
+  return [f"# PPGuide on `{cfg.task}` (preset `{cfg.preset}`, seed {cfg.seed})", "",
+          "Success rate on fresh test seeds; each guided method uses its grid cell with the best validation "
+          "success (separate seeds, averaged over the evaluation checkpoints): "
+          + (", ".join(f"{m} {g} cells" for m, g in cells.items()) or "no guided method") + ", "
+          f"{int(cfg.eval.val_episodes)} validation episodes per cell and checkpoint. 95% Wilson intervals; "
+          "vs DP: the paired difference on the same test seeds with its 95% interval; p: exact McNemar test "
+          "against DP, Holm-adjusted over the methods of the checkpoint; MDE: the paired difference this "
+          "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
+          "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints by seed: each test "
+          "seed's outcomes averaged over the checkpoints (they share the seed's initial state, so they are not "
+          "independent), the intervals and a z-test p from those per-seed means (not Wilson or McNemar).", ""]
+
+
+def _missing_lines(cfg, results: dict) -> list[str]:
+  """A line naming the configured methods without results (an evaluation cut short or not begun)."""
   missing = [m for m in cfg.eval.methods if m not in results]
-  if missing:
-    why = "the evaluation stage was cut short" if results else "the evaluation has not begun"
-    lines += [f"Not evaluated yet ({why}; rerun to resume): {', '.join(missing)}.", ""]
-  lines.append("| epoch | method | success | 95% CI | vs DP [95% CI] | p (Holm) | MDE | episodes | val | cell |")
-  lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+  if not missing:
+    return []
+  why = "the evaluation stage was cut short" if results else "the evaluation has not begun"
+  return [f"Not evaluated yet ({why}; rerun to resume): {', '.join(missing)}.", ""]
+
+
+def _table_lines(rows: list[dict]) -> list[str]:
+  """Table I in Markdown, one line per row of ``table_rows``."""
+  lines = ["| epoch | method | success | 95% CI | vs DP [95% CI] | p (Holm) | MDE | episodes | val | cell |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for r in rows:
     diff = ""
     if "diff_low" in r:
@@ -306,44 +346,82 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
     cell = ", ".join(f"{k}={r[k]:g}" for k in ("z", "w_sr", "w_fr", "shift") if not math.isnan(r[k]))
     lines.append(f"| {r['epoch']} | {r['method']} | {100 * r['success']:.1f}% | [{100 * r['ci_low']:.1f}, "
                  f"{100 * r['ci_high']:.1f}] | {diff} | {p} | {mde} | {r['episodes']} | {val} | {cell} |")
-  if results:  # each method's own time (a partial evaluation has no stage summary yet)
-    total_eps = sum(int(r["episodes"]) for r in results.values())
-    total_s = sum(float(r["wall_s"]) for r in results.values())
-    lines += ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
-              "episodes/s, compile included); per method: "
-              + ", ".join(f"{m} {float(r['wall_s']):.1f} s" for m, r in results.items())]
-  lines += ["", "## Stages", "", "| stage | wall time (s) | summary |", "| --- | --- | --- |"]
+  return lines
+
+
+def _evaluation_time_lines(results: dict) -> list[str]:
+  """The evaluation's episodes and time, each method's own (none for a partial evaluation, which
+  has no stage summary yet)."""
+  if not results:
+    return []
+  total_eps = sum(int(r["episodes"]) for r in results.values())
+  total_s = sum(float(r["wall_s"]) for r in results.values())
+  return ["", f"Evaluation: {total_eps} episodes in {total_s:.1f} s ({total_eps / max(total_s, 1e-9):.1f} "
+          "episodes/s, compile included); per method: "
+          + ", ".join(f"{m} {float(r['wall_s']):.1f} s" for m, r in results.items())]
+
+
+def _stage_lines(dirs: dict, timings: dict, stage_summaries: dict) -> list[str]:
+  """The "Stages" table: each stage's wall time and summary (the report stage left out)."""
+  lines = ["", "## Stages", "", "| stage | wall time (s) | summary |", "| --- | --- | --- |"]
   for stage in dirs:
     if stage == "report":
       continue
     summary = json.dumps(stage_summaries.get(stage, {}), default=str)
     lines.append(f"| {stage} | {timings.get(stage, float('nan')):.1f} | {summary} |")
+  return lines
+
+
+def _generalisation_line(mil_summary: dict) -> str:
+  """The MIL's bag accuracy on its training and held-out bags, from the mil stage's summary."""
+  if "val_bag_accuracy" not in mil_summary:
+    return "MIL bag accuracy: no bags held out (`mil.val_fraction` = 0)."
+  generalisation = (f"MIL bag accuracy: train {mil_summary['train_bag_accuracy']:.3f}, held-out "
+                    f"{mil_summary['val_bag_accuracy']:.3f} over {mil_summary['num_val_bags']} bags "
+                    f"(majority class {mil_summary['val_majority_accuracy']:.3f}, held-out BCE "
+                    f"{mil_summary['val_loss']:.3f}); a held-out accuracy near the majority share means "
+                    "the MIL memorised its training bags.")
+  if "val_loss_min" in mil_summary:
+    generalisation += (f" The held-out BCE was lowest ({mil_summary['val_loss_min']:.3f}) after "
+                       f"{mil_summary['val_loss_min_step']} updates; the labels come from the parameters "
+                       f"after {mil_summary['selected_step']} (`mil.select` = {mil_summary['select']}).")
+  return generalisation
+
+
+def _mil_lines(cfg, mil_outputs, mil_summary: dict) -> list[str]:
+  """The "Where the MIL looks" section: generalisation, attention on the first call and, per z,
+  where the SR / FR labels sit (``mil_diagnostics`` of the (attention, bags, labels) outputs)."""
   att, bags, labels = mil_outputs
   diag = mil_diagnostics(att, bags["mask"], bags["success"], labels, cfg.z_grid)
-  mil_summary = stage_summaries.get("mil", {})
-  if "val_bag_accuracy" in mil_summary:
-    generalisation = (f"MIL bag accuracy: train {mil_summary['train_bag_accuracy']:.3f}, held-out "
-                      f"{mil_summary['val_bag_accuracy']:.3f} over {mil_summary['num_val_bags']} bags "
-                      f"(majority class {mil_summary['val_majority_accuracy']:.3f}, held-out BCE "
-                      f"{mil_summary['val_loss']:.3f}); a held-out accuracy near the majority share means "
-                      "the MIL memorised its training bags.")
-    if "val_loss_min" in mil_summary:
-      generalisation += (f" The held-out BCE was lowest ({mil_summary['val_loss_min']:.3f}) after "
-                         f"{mil_summary['val_loss_min_step']} updates; the labels come from the parameters "
-                         f"after {mil_summary['selected_step']} (`mil.select` = {mil_summary['select']}).")
-  else:
-    generalisation = "MIL bag accuracy: no bags held out (`mil.val_fraction` = 0)."
-  lines += ["", "## Where the MIL looks", "", generalisation, "",
-            "Mean attention on the first policy call (initial observation repeated T_o times) against the "
-            "uniform share 1/length: "
-            + "; ".join(f"{k} bags {diag[f'attention_call0_{k}']:.3f} (uniform {diag[f'uniform_share_{k}']:.3f})"
-                        for k in ("successful", "failed") if f"attention_call0_{k}" in diag) + ".", "",
-            "| z | class | instances | share at call 0 | mean position (0 first call, 1 last) |",
-            "| --- | --- | --- | --- | --- |"]
+  lines = ["", "## Where the MIL looks", "", _generalisation_line(mil_summary), "",
+           "Mean attention on the first policy call (initial observation repeated T_o times) against the "
+           "uniform share 1/length: "
+           + "; ".join(f"{k} bags {diag[f'attention_call0_{k}']:.3f} (uniform {diag[f'uniform_share_{k}']:.3f})"
+                       for k in ("successful", "failed") if f"attention_call0_{k}" in diag) + ".", "",
+           "| z | class | instances | share at call 0 | mean position (0 first call, 1 last) |",
+           "| --- | --- | --- | --- | --- |"]
   for z in cfg.z_grid:
     for cname in ("SR", "FR"):
       d = diag[f"z{float(z):g}_{cname}"]
       lines.append(f"| {float(z):g} | {cname} | {d['count']} | {d['share_at_call0']:.2f} | {d['mean_position']:.2f} |")
+  return lines
+
+
+def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
+  """Writes report.md, results.csv and PNG plots into ``out``."""
+  results = _load_methods(cfg, dirs.get("evaluation"))
+  rows = table_rows(cfg, results)
+  _write_csv(rows, out)
+  mil_outputs = _load_mil_outputs(dirs)
+  plots = _plots(cfg, results, mil_outputs, out)
+  stage_summaries = _stage_summaries(dirs)
+  lines = _intro_lines(cfg, results)
+  lines += _size_lines(cfg)
+  lines += _missing_lines(cfg, results)
+  lines += _table_lines(rows)
+  lines += _evaluation_time_lines(results)
+  lines += _stage_lines(dirs, timings, stage_summaries)
+  lines += _mil_lines(cfg, mil_outputs, stage_summaries.get("mil", {}))
   if "branches" in dirs:
     lines += branches_section(dirs["branches"], out, plots)
   if "videos" in dirs:

@@ -8,7 +8,7 @@ and the other worker takes the rest; started last, it alone would decide the wal
 import os
 
 # Longest files first (durations on the 2-core CI kind); the others keep their order.
-FIRST = ("test_pipeline.py", "test_fork.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py")
+FIRST = ("test_pipeline.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py", "test_fork.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -48,10 +48,11 @@ def test_sweep_figure_counts_current_stages_and_resumed_evaluation(tmp_path):
   from benchmarks import sweep
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
+  from ppguide_jax.pipeline import workdir
 
   cfg = load_task_config("square", "ci")
-  pipeline.save_config(str(tmp_path), cfg)
-  wd = pipeline.Workdir(str(tmp_path), pipeline.fingerprints(cfg))
+  workdir.save_config(str(tmp_path), cfg)
+  wd = workdir.Workdir(str(tmp_path), workdir.fingerprints(cfg))
   walls = {"demos": 10.0, "policy": 100.0, "rollouts": 50.0, "mil": 5.0, "relabel": 1.0, "classifiers": 4.0,
            "evaluation": 30.0}
   method_walls = {name: 20.0 + i for i, name in enumerate(cfg.eval.methods)}
@@ -122,7 +123,7 @@ def test_restore_eval_checks_rebuilt_stages_before_putting_files_back(tmp_path):
   restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={tmp_path / 'source' / 'digests.json'}"])
   assert sorted(json.loads((tmp_path / "source" / "digests.json").read_text())) == [
       "mil/attention.npz", "mil/fingerprint", "mil/params.msgpack"]
-  # A rebuild with the same arrays (an .npz written at another time) matches: the files come back.
+  # A rebuild with the same arrays (an .npz written at another time) matches: the files are restored.
   stages(tmp_path / "fresh", att.copy())
   msg = restore_eval.restore(str(tmp_path / "fresh"), str(tmp_path / "source"))
   assert "restored ['DP.npz']" in msg

@@ -7,10 +7,10 @@ import pytest
 from brax.envs.base import Env, State
 
 from ppguide_jax import get_expert, make_env
-from ppguide_jax.branch import (expert_continuation, make_branch_fn, run_branches, select_states)
-from ppguide_jax.branch_stats import action_relevance, gradient_anatomy, within_state_auc
+from ppguide_jax.rollout.branch import (expert_continuation, make_branch_fn, run_branches, select_states)
+from ppguide_jax.analysis.branch_stats import action_relevance, gradient_anatomy, within_state_auc
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
-from ppguide_jax.envs.experts import OPEN
+from ppguide_jax.envs.base import OPEN
 from ppguide_jax.mil.relabel import FR, IR, SR
 from ppguide_jax.rollout import StepCarry, initial_carry, make_env_step, num_calls, rollout
 

@@ -1,5 +1,4 @@
 """Guide classifier: class-imbalance handling, vmapped training over label sets, noised training."""
-import math
 
 import jax
 import jax.numpy as jnp
@@ -11,11 +10,11 @@ from ppguide_jax.guidance.classifier import (GuideClassifier, GuideTrainConfig, 
                                              train_guide_classifiers)
 from ppguide_jax.mil.relabel import FR, IR, SR
 
+from helpers.schedules import cosine_alphas_cumprod
+
 
 def _cosine_alphas_cumprod(num_steps):
-  f = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
-  betas = [min(1 - f((i + 1) / num_steps) / f(i / num_steps), 0.999) for i in range(num_steps)]
-  return jnp.asarray(np.cumprod(1 - np.array(betas)), jnp.float32)
+  return jnp.asarray(cosine_alphas_cumprod(num_steps), jnp.float32)
 
 
 def _imbalanced(key, m):

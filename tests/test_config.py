@@ -3,8 +3,8 @@ import os
 
 import pytest
 
-from ppguide_jax.config import base_config, validate_config
-from ppguide_jax.pipeline import fingerprints
+from ppguide_jax.config import PRESET_TABLE, PRESETS, base_config, default_config, validate_config
+from ppguide_jax.pipeline.workdir import fingerprints
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -43,6 +43,17 @@ def test_square_presets_validate(preset):
     ("task", "sqaure", "task"),
     ("demos.fraction", 0.0, "demos.fraction"),
     ("train.learning_rate", -1e-4, "train.learning_rate"),
+    ("classifier.mode", "clean", "classifier.mode"),
+    ("eval.z_choices", (3.0,), "eval.z_choices"),
+    ("eval.lanes", -1, "eval.lanes"),
+    ("eval.rerank_candidates", 0, "eval.rerank_candidates"),
+    ("videos.fps", 0.0, "videos.fps"),
+    ("videos.methods", ("DP-XL",), "videos.methods"),
+    ("branches.epoch", 123, "branches.epoch"),
+    ("branches.positions", (1.0,), "branches.positions"),
+    ("branches.enabled", False, "branches.enabled"),
+    ("demos.hdf5_filter_key", "train", "demos.hdf5_filter_key"),
+    ("train.num_epochs", 500, "train.checkpoint_epochs"),
 ])
 def test_bad_config_fields_are_named(field, value, match):
   c = base_config("square", "full")
@@ -108,3 +119,27 @@ def test_cpu_presets_cut_only_square_horizon(preset):
 def test_unknown_preset():
   with pytest.raises(ValueError, match="preset"):
     base_config("square", "huge")
+  with pytest.raises(ValueError, match=r"unknown preset 'smok' \(did you mean 'smoke'\?\); expected one of"):
+    base_config("square", "smok")
+  with pytest.raises(ValueError, match=r"unknown preset 'smok' \(did you mean 'smoke'\?\) for configs/fork\.py"):
+    load_task_config("fork", "smok")
+
+
+def test_preset_table():
+  """The default is "full"; the presets only override fields of the default (the CPU ones also
+  set env.episode_length), and every preset of every config file validates."""
+  assert PRESETS == tuple(PRESET_TABLE) == ("full", "hetero", "smoke", "ci")
+  default = default_config("square").to_dict()
+  assert default == base_config("square").to_dict() == load_task_config("square", "").to_dict()
+
+  def paths(c, prefix=""):
+    return {p for k, v in c.items()
+            for p in (paths(v, f"{prefix}{k}.") if hasattr(v, "items") else {f"{prefix}{k}"})}
+  for preset in PRESETS:
+    extra = paths(base_config("square", preset)) - paths(default_config("square"))
+    assert extra <= {"env.episode_length"}, (preset, extra)
+  for task, presets in (("square", PRESETS), ("kitchen_d1", PRESETS), ("fork", ("smoke", "ci", "full"))):
+    for preset in presets:
+      c = load_task_config(task, preset)
+      assert c.preset == preset
+      validate_config(c)

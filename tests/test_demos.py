@@ -9,7 +9,7 @@ import pytest
 from brax.envs.base import Env, State
 
 from ppguide_jax.data import demos as demos_lib
-from ppguide_jax.envs.experts import Expert, ExpertState
+from ppguide_jax.envs.base import Expert, ExpertState
 
 
 class PushEnv(Env):

@@ -1,4 +1,4 @@
-"""The sweep's errors, lock, checksums and stage times (issue 21, parts 2-5).
+"""The sweep's errors, lock, checksums and stage times.
 
 Every error path prints one line naming the problem and the fix (no traceback unless asked) and
 loses nothing finished. One work directory (ci preset, stopped after the policy with --until) is

@@ -1,18 +1,16 @@
 """The fork positive control: the task's stated rates, its mechanics, the random-direction control
-and the clustered paired difference on synthetic data with a known answer, and the end-to-end
-check that a guide which knows the decision steers it (ci preset, deterministic in its seeds).
+and the clustered paired difference on synthetic data with a known answer. The end-to-end check
+that a guide which knows the decision steers it runs on the shared sweep of test_pipeline.py.
 """
-import json
 import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppguide_jax import envs, stats
+from ppguide_jax import envs
+from ppguide_jax.analysis import stats
 from ppguide_jax.data.demos import generate_demos
 from ppguide_jax.envs import fork
 from ppguide_jax.guidance.controls import make_random_direction, rms
@@ -139,40 +137,3 @@ def test_clustered_difference_on_synthetic_outcomes():
     r = stats.clustered_difference(b, o)
     hits += r["ci_low"] <= 0.1 <= r["ci_high"]
   assert 0.92 <= hits / 400 <= 0.98, hits / 400
-
-
-@pytest.fixture(scope="module")
-def control_run(tmp_path_factory):
-  """The fork's ci sweep up to the branches, then the control experiment on its test seeds."""
-  root = tmp_path_factory.mktemp("fork")
-  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(root / "cache"), PYTHONUNBUFFERED="1")
-  workdir = root / "wd"
-  for cmd in (["experiments.sweep", "--config=configs/fork.py:ci", f"--workdir={workdir}", "--until=branches"],
-              ["experiments.control", f"--workdir={workdir}", "--w_fr=0.25", "--shift=0.3", "--candidates=0"]):
-    out = subprocess.run([sys.executable, "-m", *cmd], cwd=ROOT, env=env, capture_output=True, text=True,
-                         timeout=1200)
-    assert out.returncode == 0, (out.stdout + out.stderr)[-4000:]
-  with open(workdir / "control" / "control.json") as f:
-    rows = {r["cell"]: r for r in json.load(f)["rows"]}
-  outcomes = np.load(workdir / "control" / "outcomes.npz")
-  return rows, outcomes
-
-
-def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(control_run):
-  """By construction: the value guide learnt from branch outcomes at the fork knows that route A
-  succeeds; guiding with it must move the decision toward A and raise success over DP (paired 95%
-  intervals above zero), and a random direction of the same size must not do as well."""
-  rows, outcomes = control_run
-  guided, random_, dp = rows["Value-shift shift=0.3"], rows["Value-shift-random shift=0.3"], rows["DP"]
-  assert guided["route_a_vs_dp"]["ci_low"] > 0, guided["route_a_vs_dp"]
-  assert guided["vs_dp"]["ci_low"] > 0, guided["vs_dp"]
-  assert guided["measured_shift"] > 0 and random_["measured_shift"] > 0
-  vs_random = stats.clustered_difference(outcomes["Value-shift-random shift=0.3/success"],
-                                         outcomes["Value-shift shift=0.3/success"])
-  assert vs_random["ci_low"] > 0, vs_random
-  assert 0 < dp["success"] < 1
-  # The MIL chain's PPGuide is measured whatever it gives (the report's finding), not asserted; but
-  # it must be guided at all: its correction moves the first chunk (a runner shared with DP once
-  # kept DP's empty step mask, and PPGuide's rows equalled DP's).
-  assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
-  assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0, rows["PPGuide w_fr=0.25"]

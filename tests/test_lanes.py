@@ -32,14 +32,22 @@ import pytest
 from brax.envs.base import Wrapper
 
 from ppguide_jax import config as config_lib
-from ppguide_jax import lanes
+from ppguide_jax.rollout import lanes
 from ppguide_jax import make_env
-from ppguide_jax import pipeline
+from ppguide_jax.pipeline import adapters, chunks
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.diffusion.sampler import make_guide_mask
 from ppguide_jax.rollout import make_episode, rollout
 
 from helpers.toy_env import H, Toy
+
+
+def paper_guidance_builder(cfg, policy):
+  """The sweep's guidance builder (``adapters.method_policy_args``) over the paper's four item
+  arguments (guide_params, z_idx, w_sr, w_fr): raw weights, repulsion -log P(FR)."""
+  full = adapters.method_policy_args(cfg, policy, 1)["guidance_builder"]
+  return lambda a: full((a[0], a[1], a[2], a[3], jnp.float32(0.0), jnp.asarray(False), None))
+
 
 def tiny_policy(obs_dim, act_dim, **kw):
   cfg = PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, pred_horizon=4, action_horizon=2, down_dims=(8, 16),
@@ -54,7 +62,7 @@ def stacked_params(policy, normalizer, n):
 
 def random_guides(cfg, policy, n_z):
   c = policy.config
-  model = pipeline.guide_config(cfg).model()
+  model = adapters.guide_config(cfg).model()
   init = lambda k: model.init(k, jnp.zeros((1, c.obs_horizon, c.obs_dim)), jnp.zeros((1, c.pred_horizon, c.act_dim)),
                               jnp.zeros((1,), jnp.int32))
   return jax.vmap(init)(jax.random.split(jax.random.key(99), n_z))
@@ -72,7 +80,7 @@ def guided_items(n, seed):
 
 def in_chunks(fn, arrays, n, k):
   """fn over items in chunks of k (the last padded with copies of the first item, as
-  pipeline.run_items pads), results concatenated along the item axis ``axis`` = 1."""
+  chunks.run_items pads), results concatenated along the item axis ``axis`` = 1."""
   idx = np.concatenate([np.arange(n), np.zeros((-n) % k, int)])
   outs = [jax.device_get(fn(*(a[idx[s:s + k]] for a in arrays))) for s in range(0, idx.size, k)]
   return jax.tree.map(lambda *x: np.concatenate(x, axis=1)[:, :n], *outs)
@@ -87,7 +95,7 @@ def toy():
 
 
 def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
-  """The sweep's evaluator (pipeline.make_evaluator through run_items in chunks of K) and the
+  """The sweep's evaluator (adapters.make_evaluator through run_items in chunks of K) and the
   refill evaluator with K lanes: the same success per (checkpoint, item), bitwise, and the same
   success step as make_episode's; 10 guided items of different lengths on 4 lanes."""
   env, policy, params = toy
@@ -96,15 +104,15 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   guides = random_guides(cfg, policy, 2)
   keys, z_idx, w_sr, w_fr = guided_items(n, seed=0)
   mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
-  fixed = pipeline.make_evaluator(cfg, env, policy, 1)
-  ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
+  fixed = adapters.make_evaluator(cfg, env, policy, 1)
+  ref = chunks.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
   refill = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=k,
-                                       guidance_builder=pipeline.make_guidance_builder(cfg, policy), return_result=True)
+                                       guidance_builder=paper_guidance_builder(cfg, policy), return_result=True)
   res = jax.device_get(refill(params, guides, keys, z_idx, w_sr, w_fr, mask))
   assert res.success.shape == (2, n) and res.success_step.shape == (2, n)
   np.testing.assert_array_equal(res.success, ref)
   # success_step, against make_episode in the evaluator's structure and the same chunks of k.
-  ep = make_episode(env, policy, horizon=H, guidance_builder=pipeline.make_guidance_builder(cfg, policy))
+  ep = make_episode(env, policy, horizon=H, guidance_builder=paper_guidance_builder(cfg, policy))
   one = lambda p, kd, z, a, b: ep(p, jax.random.wrap_key_data(kd), mask, (guides, z, a, b)).success_step
   steps = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, None, None, None, None)))
   np.testing.assert_array_equal(res.success_step,
@@ -226,7 +234,7 @@ def test_lane_groups(toy):
   zeros = np.zeros((n,), np.float32)
   mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   fn = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=4, num_groups=2,
-                                   guidance_builder=pipeline.make_guidance_builder(cfg, policy), return_result=True)
+                                   guidance_builder=paper_guidance_builder(cfg, policy), return_result=True)
   res = jax.device_get(fn(params, random_guides(cfg, policy, 2), keys, np.zeros((n,), np.int32), zeros, zeros, mask))
   assert res.success.shape == (2, n) and res.steps.shape == (2, 2)
   assert (res.calls > 0).all() and set(res.lane.ravel().tolist()) <= {0, 1}
@@ -236,7 +244,7 @@ def test_lane_groups(toy):
 
 @pytest.mark.parametrize("family", ["gradient", "rerank"])
 def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
-  """pipeline.make_evaluator(num_lanes=K) through run_items, as the sweep calls it (calls of 8
+  """adapters.make_evaluator(num_lanes=K) through run_items, as the sweep calls it (calls of 8
   items, the last one mostly padding, on K = 4 lanes; shift and alternative repulsion per item),
   against the fixed-batch evaluator in chunks of K: the same success per (checkpoint, item)."""
   env, policy, params = toy
@@ -247,11 +255,11 @@ def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
   extra = (np.where(np.arange(n) % 2, 0.1, 0.0).astype(np.float32), np.arange(n) % 3 == 0)
   mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
   kw = dict(family=family, num_candidates=2 if family == "rerank" else 1)
-  fixed = pipeline.make_evaluator(cfg, env, policy, 1, **kw)
-  refill = pipeline.make_evaluator(cfg, env, policy, 1, num_lanes=k, **kw)
+  fixed = adapters.make_evaluator(cfg, env, policy, 1, **kw)
+  refill = adapters.make_evaluator(cfg, env, policy, 1, num_lanes=k, **kw)
   assert fixed.num_lanes == 0 and refill.num_lanes == k
-  ref = pipeline.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed", extra=extra)
-  got = pipeline.run_items(refill, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "refill", extra=extra, batch=8)
+  ref = chunks.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed", extra=extra)
+  got = chunks.run_items(refill, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "refill", extra=extra, batch=8)
   assert got.shape == (2, n)
   np.testing.assert_array_equal(got, ref)
   assert got.any() and not got.all()

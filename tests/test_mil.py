@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppguide_jax.data.bags import Bags
+from ppguide_jax.mil.bags import Bags
 from ppguide_jax.mil.model import GatedAttentionMIL, masked_softmax
 from ppguide_jax.mil.train import MILConfig, bag_loss, fit_mil, mil_attention, mil_predict, train_mil
 

@@ -1,8 +1,12 @@
-"""End to end: the whole pipeline on `square` (ci preset), killed mid-run and resumed.
+"""End to end: the whole pipeline on the physics-free `fork` task (ci preset), its reruns, a partial
+report, a kill and resume, the guidance probe and the positive control, all on one shared sweep.
 
-The uninterrupted run goes first and fills a shared XLA compilation cache, so the killed run and
-its resumption mostly reuse compiled code (and they start from its demos and policy). The final numbers of the resumed run must equal those
-of the uninterrupted one (same config, same seed).
+The fork's episodes need no physics, so the sweep takes about 3 minutes on 2 CPU cores with real
+(neither 0 nor 1) success rates; the same pipeline on `square` (MJX physics, the GPU task) is the
+slow variant below (`python -m pytest -m slow tests/test_pipeline.py`). The uninterrupted run goes
+first and fills a shared XLA compilation cache, so the killed run and its resumption mostly reuse
+compiled code (and they start from its stages). The final numbers of the resumed run must equal
+those of the uninterrupted one (same config, same seed).
 """
 import json
 import os
@@ -17,8 +21,14 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def sweep(workdir, cache, *extra, wait=True):
-  cmd = [sys.executable, "-m", "experiments.sweep", "--config=configs/square.py:ci", f"--workdir={workdir}", *extra]
+# The paper's five methods and the value guide (the control's mechanism) on the fork's ci preset.
+METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift")
+FORK = ("--config=configs/fork.py:ci", f"--config.eval.methods={METHODS}")
+SQUARE = ("--config=configs/square.py:ci",)
+
+
+def sweep(workdir, cache, *extra, wait=True, config=FORK):
+  cmd = [sys.executable, "-m", "experiments.sweep", *config, f"--workdir={workdir}", *extra]
   env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
   proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   if not wait:
@@ -40,16 +50,24 @@ def uninterrupted(tmp_path_factory):
   return root, out
 
 
+@pytest.fixture(scope="module")
+def square_run(tmp_path_factory):
+  """The same pipeline on square (MJX physics): about 10 minutes on 2 CPU cores."""
+  root = tmp_path_factory.mktemp("square")
+  out = sweep(root / "a", root / "cache", config=SQUARE)
+  return root, out
+
+
 def test_pipeline_writes_report(uninterrupted):
   root, out = uninterrupted
   report = root / "a" / "report"
   for name in ("report.md", "results.csv", "success_vs_strength.png", "success_vs_z.png", "mil_attention.png"):
     assert (report / name).exists(), name
   text = (report / "report.md").read_text()
-  for method in ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide"):
+  for method in METHODS:
     assert f"| {method} |" in text
   rows = read_csv(report / "results.csv").strip().splitlines()
-  assert len(rows) == 1 + 3 * 5  # header + (2 eval checkpoints and their pool) x 5 methods
+  assert len(rows) == 1 + 3 * len(METHODS)  # header + (2 eval checkpoints and their pool) x the methods
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches", "evaluation", "report"):
     assert f"[{stage}] done" in out
   assert "## Does the guide rank actions?" in text and "random (control)" in text
@@ -120,7 +138,7 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
     shutil.copytree(root / "a" / stage, work / stage)
   methods = ("DP", "PPGuide-CG", "PPGuide")
   only = f"--config.eval.methods={methods}"
-  proc = sweep(work, root / "cache", only, wait=False)
+  proc = sweep(work, root / "cache", only, wait=False, config=FORK[:1])
   deadline = time.time() + 900
   first = work / "evaluation.partial" / "DP.npz"
   while not first.exists():
@@ -130,7 +148,7 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (work / "evaluation").exists() and not (work / "report").exists()
-  out = sweep(work, root / "cache", only, "--eval_order=PPGuide")
+  out = sweep(work, root / "cache", only, "--eval_order=PPGuide", config=FORK[:1])
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
     assert f"[{stage}] cached" in out
   assert "[evaluation] DP: cached" in out and "[evaluation] done" in out
@@ -151,23 +169,14 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"{m}:{name}")
 
 
-def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
-  root, _ = uninterrupted
-  # One method (one compiled evaluator) keeps the rerun short; the methods are an eval field.
-  out = sweep(root / "a", root / "cache", "--config.eval.methods=('DP',)", "--config.videos.methods=('DP',)")
-  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
-    assert f"[{stage}] cached" in out
-  assert "[evaluation] done" in out and "[report] done" in out
-
-
 @pytest.mark.slow  # a re-run, a replay and the rendering: ~100 s alone, ~140 s in the suite (2 cores)
-def test_videos_stage_renders_or_says_why(uninterrupted):
-  """videos.enabled on the finished workdir (the overrides of the test above, so only the videos
-  and report stages run): a rendered episode per method and outcome in the report, or the reason."""
-  root, _ = uninterrupted
+def test_videos_stage_renders_or_says_why(square_run):
+  """videos.enabled on the finished square workdir (DP only: the evaluation, the videos and the
+  report run): a rendered episode per method and outcome in the report, or the reason."""
+  root, _ = square_run
   out = sweep(root / "a", root / "cache", "--config.eval.methods=('DP',)", "--config.videos.methods=('DP',)",
-              "--config.videos.enabled=True")
-  assert "[evaluation] cached" in out and "[videos] done" in out and "[report] done" in out
+              "--config.videos.enabled=True", config=SQUARE)
+  assert "[videos] done" in out and "[report] done" in out
   d = json.loads((root / "a" / "videos" / "videos.json").read_text())
   text = (root / "a" / "report" / "report.md").read_text()
   assert "## Episodes" in text
@@ -186,7 +195,7 @@ def test_videos_stage_renders_or_says_why(uninterrupted):
 
 def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
   root, _ = uninterrupted
-  cmd = [sys.executable, "-m", "experiments.probe_guidance", "--config=configs/square.py:ci",
+  cmd = [sys.executable, "-m", "experiments.probe_guidance", FORK[0],
          f"--workdir={root / 'a'}", "--num_obs=8", "--w_fr=0.3,30"]
   proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -201,11 +210,110 @@ def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
 
 
 @pytest.mark.slow
-def test_bf16_gate_on_the_finished_workdir(uninterrupted, tmp_path):
-  root, _ = uninterrupted
+def test_bf16_gate_on_the_finished_workdir(square_run, tmp_path):
+  root, _ = square_run
   out = subprocess.run([sys.executable, "-m", "benchmarks.bf16_gate", f"--workdir={root / 'a'}",
                         f"--out={tmp_path / 'gate.json'}"], cwd=ROOT, capture_output=True, text=True, timeout=900)
   assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
   res = json.loads((tmp_path / "gate.json").read_text())
   assert res["runs"]["float32"]["source"].endswith("DP.npz")  # the sweep's own outcomes, not re-run
   assert res["gate"]["n"] == 2 * res["seeds"] and not res["gate"]["enough_seeds"] and "no verdict" in out.stdout
+
+
+@pytest.mark.slow  # about 10 minutes on 2 CPU cores (MJX physics and its compiles)
+def test_square_pipeline_writes_report(square_run):
+  """The whole pipeline on square, the MJX task: every stage runs and the report has every method."""
+  root, out = square_run
+  text = (root / "a" / "report" / "report.md").read_text()
+  for method in ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide"):
+    assert f"| {method} |" in text
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches", "evaluation", "report"):
+    assert f"[{stage}] done" in out
+
+
+def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
+  """A truncated per-method file of a finished evaluation: only that method runs again, to the same
+  numbers; the other methods' files are kept."""
+  import shutil
+  root, _ = uninterrupted
+  work = root / "redo"
+  shutil.copytree(root / "a", work, ignore=shutil.ignore_patterns(".jax_cache", "probe", "control"))
+  path = work / "evaluation" / "PPGuide.npz"
+  path.write_bytes(path.read_bytes()[:100])
+  out = sweep(work, root / "cache")
+  assert "[evaluation] 1 file(s) changed since the stage finished (PPGuide.npz): redoing only those" in out
+  assert "[evaluation] DP: cached" in out and "[evaluation] Value-shift: cached" in out
+  assert "method 5/6 PPGuide:" in out and out.count("[evaluation] method ") == 1
+  a, b = np.load(root / "a" / "evaluation" / "PPGuide.npz"), np.load(path)
+  for name in a.files:
+    if name != "wall_s":
+      np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+  assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
+
+
+def test_read_only_finished_workdir(uninterrupted, monkeypatch, capsys):
+  """A finished work directory whose lock cannot be created (read-only): nothing to run, the report
+  named; one with an unfinished stage: a one-line error with the fix, and nothing written."""
+  import errno
+  import shutil
+  from ppguide_jax import pipeline
+  from ppguide_jax.pipeline import workdir as workdir_lib
+  from ppguide_jax.pipeline.errors import PipelineError
+
+  root, _ = uninterrupted
+  cfg, _ = workdir_lib.open_workdir(str(root / "a"))
+
+  def refuse(self):
+    raise PermissionError(errno.EACCES, "Permission denied", self.path)
+
+  monkeypatch.setattr(workdir_lib.WorkdirLock, "__enter__", refuse)
+  res = pipeline.run(cfg, str(root / "a"))
+  printed = capsys.readouterr()
+  assert "is read-only; every stage is finished with this config" in printed.out + printed.err
+  assert res["dirs"]["report"] == str(root / "a" / "report")
+  work = root / "readonly"
+  shutil.copytree(root / "a", work, ignore=shutil.ignore_patterns(".jax_cache", "probe", "control", "report"))
+  before = sorted(os.listdir(work))
+  with pytest.raises(PipelineError, match=r"not writable .* stage 'report' is not finished with this config: copy it"):
+    pipeline.run(cfg, str(work))
+  assert sorted(os.listdir(work)) == before
+
+
+def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uninterrupted):
+  """The positive control on the shared sweep: the value guide learnt from branch outcomes at the
+  fork knows that route A succeeds; guiding with it must move the decision toward A and raise
+  success over DP (paired 95% intervals above zero), and a random direction of the same size must
+  not do as well. Deterministic in its seeds."""
+  from ppguide_jax.analysis import stats
+  root, _ = uninterrupted
+  cmd = [sys.executable, "-m", "experiments.control", f"--workdir={root / 'a'}", "--w_fr=0.25", "--shift=0.3",
+         "--candidates=0"]
+  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(root / "cache"), PYTHONUNBUFFERED="1")
+  proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+  with open(root / "a" / "control" / "control.json") as f:
+    rows = {r["cell"]: r for r in json.load(f)["rows"]}
+  outcomes = np.load(root / "a" / "control" / "outcomes.npz")
+  guided, random_, dp = rows["Value-shift shift=0.3"], rows["Value-shift-random shift=0.3"], rows["DP"]
+  assert guided["route_a_vs_dp"]["ci_low"] > 0, guided["route_a_vs_dp"]
+  assert guided["vs_dp"]["ci_low"] > 0, guided["vs_dp"]
+  assert guided["measured_shift"] > 0 and random_["measured_shift"] > 0
+  vs_random = stats.clustered_difference(outcomes["Value-shift-random shift=0.3/success"],
+                                         outcomes["Value-shift shift=0.3/success"])
+  assert vs_random["ci_low"] > 0, vs_random
+  assert 0 < dp["success"] < 1
+  # The MIL chain's PPGuide is measured whatever it gives (the report's finding), not asserted; but
+  # it must be guided at all: its correction moves the first chunk (a runner shared with DP once
+  # kept DP's empty step mask, and PPGuide's rows equalled DP's).
+  assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
+  assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0
+
+
+def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
+  root, _ = uninterrupted
+  # One method (one compiled evaluator) keeps the rerun short; the methods are an eval field.
+  out = sweep(root / "a", root / "cache", "--config.eval.methods=('DP',)", "--config.videos.methods=('DP',)",
+              config=FORK[:1])
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches"):
+    assert f"[{stage}] cached" in out
+  assert "[evaluation] done" in out and "[report] done" in out

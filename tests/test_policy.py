@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppguide_jax.data.windows import make_windows, window_indices
+from ppguide_jax.diffusion.windows import make_windows, window_indices
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 
 TINY = dict(obs_dim=3, act_dim=2, down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=10)

@@ -10,7 +10,7 @@ from ppguide_jax.data.demos import generate_demos
 from ppguide_jax.data.replay import (Replay, episode_reset_keys, executed_actions, replay_episodes,
                                      replay_rollout)
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
-from ppguide_jax.envs.experts import Expert
+from ppguide_jax.envs.base import Expert
 from ppguide_jax.rollout import rollout
 
 from helpers.random_policy import random_policy

@@ -1,7 +1,7 @@
 import pytest
 import numpy as np
 
-from ppguide_jax import stats
+from ppguide_jax.analysis import stats
 from ppguide_jax.report import mcnemar_exact, mil_diagnostics, wilson_interval
 
 
@@ -52,7 +52,7 @@ def test_mil_diagnostics_locates_attention_and_labels():
 
 
 def test_paired_difference_and_holm():
-  from ppguide_jax import stats
+  from ppguide_jax.analysis import stats
   base = np.array([1, 0, 1, 0, 1, 0, 1, 0] * 25, bool)
   other = base.copy()
   other[:20] = True  # 10 base failures turned into successes
@@ -75,7 +75,7 @@ def test_paired_difference_and_holm():
 
 
 def test_replay_summary_counts_diverged_states_by_position_and_bag():
-  from ppguide_jax.pipeline.branches import _replay_summary
+  from ppguide_jax.analysis.branch_summary import replay_summary as _replay_summary
   from ppguide_jax.report import _replay_lines
   err = np.array([0.0, 1e-7, 0.5, 30.0])
   positions = np.array([0.1, 0.1, 0.9, 0.9])
@@ -99,8 +99,8 @@ def test_replay_summary_counts_diverged_states_by_position_and_bag():
 def test_selection_headroom_of_a_decisive_and_an_irrelevant_action():
   import jax
   import pytest
-  from ppguide_jax import branch_stats
-  from ppguide_jax.pipeline.branches import _headroom_summary
+  from ppguide_jax.analysis import branch_stats
+  from ppguide_jax.analysis.branch_summary import headroom_summary as _headroom_summary
   from ppguide_jax.report import _headroom_lines
   key = jax.random.key(0)
   # Candidate 2 of every state always succeeds, the other three never: a perfect pick adds 1 - 1/4.

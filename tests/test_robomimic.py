@@ -13,7 +13,7 @@ from ppguide_jax import make_env
 from ppguide_jax.data import robomimic as rm
 from ppguide_jax.data.demos import Demos
 from ppguide_jax.data.replay import Replay
-from ppguide_jax.data.windows import make_windows
+from ppguide_jax.diffusion.windows import make_windows
 
 SQUARE_KEYS = ["eef_pos", "eef_yaw_cs", "fingers", "nut_pos", "nut_quat", "handle_rel", "nut_to_peg"]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from ppguide_jax import branch_stats, stats
+from ppguide_jax.analysis import branch_stats, stats
 from ppguide_jax.report import wilson_interval
 
 

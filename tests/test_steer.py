@@ -1,5 +1,4 @@
 """Guidance: exact zero at zero strength, finite differences, and the sign proven by sampling."""
-import math
 
 import jax
 import jax.numpy as jnp
@@ -12,16 +11,13 @@ from ppguide_jax.guidance.classifier import GuideClassifier, GuideTrainConfig, t
 from ppguide_jax.guidance.steer import make_guidance
 from ppguide_jax.mil.relabel import FR, SR
 
+from helpers.schedules import cosine_alphas_cumprod
+
 T_O, OBS_DIM, T_P, ACT_DIM = 2, 3, 4, 2
 OBS_SHAPE = (T_O, OBS_DIM)
 
 
-def _cosine_betas(num_steps):
-  f = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
-  return np.array([min(1 - f((i + 1) / num_steps) / f(i / num_steps), 0.999) for i in range(num_steps)])
-
-
-ALPHAS_CUMPROD = jnp.asarray(np.cumprod(1 - _cosine_betas(30)), jnp.float32)
+ALPHAS_CUMPROD = jnp.asarray(cosine_alphas_cumprod(30), jnp.float32)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ppguide_jax import checkpoint
-from ppguide_jax.data.windows import Windows
+from ppguide_jax.diffusion.windows import Windows
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig
 from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like, train_policy
 

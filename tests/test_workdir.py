@@ -6,7 +6,7 @@ import os
 import pytest
 
 from ppguide_jax.config import config_from_dict
-from ppguide_jax.pipeline import workdir
+from ppguide_jax.pipeline import stages, workdir
 from ppguide_jax.pipeline.workdir import Stage, fingerprints
 
 # The config.json that the single-module pipeline.py (before ppguide_jax/pipeline/ and before any
@@ -32,20 +32,19 @@ def legacy_part(fps):
   return {s: fps[s] for s in LEGACY["ci"]}
 
 
-def load_task_config(task, preset):
-  """The legacy config.json of ``preset``, read back as ``pipeline.open_workdir`` reads it."""
-  assert task == "square"
+def legacy_config(preset):
+  """The legacy square config.json of ``preset``, read back as ``workdir.open_workdir`` reads it."""
   return config_from_dict(LEGACY_CONFIGS[preset])
 
 
 @pytest.mark.parametrize("preset", sorted(LEGACY))
 def test_fingerprints_of_the_presets_are_unchanged(preset):
-  assert legacy_part(fingerprints(load_task_config("square", preset))) == LEGACY[preset]
+  assert legacy_part(fingerprints(legacy_config(preset))) == LEGACY[preset]
 
 
 @pytest.mark.parametrize("preset", sorted(LEGACY))
 def test_every_legacy_neutral_field_at_its_value_keeps_fingerprints(preset):
-  cfg = load_task_config("square", preset)
+  cfg = legacy_config(preset)
   for path, value in workdir.LEGACY_NEUTRAL.items():
     section, name = path.split(".")
     cfg[section][name] = value
@@ -57,7 +56,7 @@ def test_every_legacy_neutral_field_at_its_value_keeps_fingerprints(preset):
 def test_new_field_at_its_neutral_value_or_absent_keeps_fingerprints(monkeypatch, field, neutral):
   monkeypatch.setitem(workdir.LEGACY_NEUTRAL, field, neutral)
   section, name = field.split(".")
-  cfg = load_task_config("square", "ci")
+  cfg = legacy_config("ci")
   assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]  # absent (an old config.json)
   cfg[section][name] = neutral
   assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
@@ -79,8 +78,8 @@ def test_new_inference_field_at_its_neutral_value_keeps_fingerprints(monkeypatch
     if s.name == "rollouts":
       return dataclasses.replace(s, fields=s.fields + ("policy.fake_dtype",))
     return s
-  monkeypatch.setattr(workdir, "STAGE_TABLE", tuple(map(add, workdir.STAGE_TABLE)))
-  cfg = load_task_config("square", "ci")
+  monkeypatch.setattr(workdir, "STAGE_TABLE", tuple(map(add, stages.STAGE_TABLE)))
+  cfg = legacy_config("ci")
   assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
   cfg.policy.fake_dtype = "float32"
   assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
@@ -91,7 +90,7 @@ def test_new_inference_field_at_its_neutral_value_keeps_fingerprints(monkeypatch
 
 
 def test_policy_inference_dtype_does_not_retrain():
-  cfg = load_task_config("square", "ci")
+  cfg = legacy_config("ci")
   cfg.policy.inference_dtype = "bfloat16"
   changed = fingerprints(cfg)
   assert changed["policy"] == LEGACY["ci"]["policy"] and changed["rollouts"] != LEGACY["ci"]["rollouts"]
@@ -104,7 +103,7 @@ def with_optional_stage(monkeypatch, evaluation_reads):
   branches = Stage("branches", ("branches",), ("rollouts", "policy", "classifiers"), lambda c, out: {},
                    enabled=lambda cfg: "branches" in cfg and cfg.branches.enabled)
   table = []
-  for s in workdir.STAGE_TABLE:
+  for s in stages.STAGE_TABLE:
     if s.name == "branches":  # the real one, once there: replaced by this one
       continue
     if s.name in ("evaluation", "report"):  # the report reads what the evaluation reads, here
@@ -119,7 +118,7 @@ def with_optional_stage(monkeypatch, evaluation_reads):
 
 def test_optional_stage_changes_later_stages_only_when_they_read_it(monkeypatch):
   with_optional_stage(monkeypatch, lambda cfg: ("branches",) if "branches" in cfg.eval.methods else ())
-  cfg = load_task_config("square", "ci")
+  cfg = legacy_config("ci")
   off = fingerprints(cfg)
   assert "branches" not in off and off == LEGACY["ci"]  # no branches section: off
   cfg.branches = {"enabled": False, "num_states": 8}
@@ -138,7 +137,7 @@ def test_optional_stage_changes_later_stages_only_when_they_read_it(monkeypatch)
   assert all(a[s] == b[s] for s in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"))
   cfg.branches.enabled = False  # read but off: as if never there
   c = fingerprints(cfg)
-  legacy_cfg = load_task_config("square", "ci")
+  legacy_cfg = legacy_config("ci")
   legacy_cfg.eval.methods = cfg.eval.methods
   assert c == fingerprints(legacy_cfg)
 
@@ -152,7 +151,7 @@ def test_a_stage_cannot_read_a_later_one():
 def test_branches_section_switched_off_keeps_fingerprints():
   """The real table: an old config with the branches section added but disabled hashes as before."""
   from ppguide_jax.config import base_config
-  cfg = load_task_config("square", "ci")
+  cfg = legacy_config("ci")
   cfg.branches = base_config("square", "ci").branches
   cfg.branches.enabled = False
   assert fingerprints(cfg) == LEGACY["ci"]
@@ -208,7 +207,7 @@ def _stage_runner(tmp_path, stale=None):
 
   stage = Stage("a", (), (), fn, stale=stale)
   wd = workdir.Workdir(str(tmp_path), {"a": "fa"})
-  new_ctx = lambda: workdir.Context(cfg=None, env=None, policy=None, root=str(tmp_path), dirs={}, timings={})
+  new_ctx = lambda: stages.Context(cfg=None, env=None, policy=None, root=str(tmp_path), dirs={}, timings={})
   go = lambda ctx: run_lib._run_stage(wd, stage, ctx, 1, 1)
   return calls, wd, new_ctx, go
 
@@ -234,8 +233,8 @@ def test_a_finished_stage_is_cached_unless_its_stale_rule_gives_a_reason(tmp_pat
 def test_the_report_is_stale_once_a_stage_it_reads_ran_in_this_process():
   from ppguide_jax import config as config_lib
   cfg = config_lib.base_config("square", "ci")
-  ctx = workdir.Context(cfg=cfg, env=None, policy=None, root="", dirs={}, timings={})
-  report = workdir.STAGE_BY_NAME["report"]
+  ctx = stages.Context(cfg=cfg, env=None, policy=None, root="", dirs={}, timings={})
+  report = stages.STAGE_BY_NAME["report"]
   assert report.stale(ctx, "", {}) is None
   ctx.ran.add("policy")  # not read by the report: its inputs are the stages after it
   assert report.stale(ctx, "", {}) is None

@@ -18,7 +18,7 @@ from brax.envs.base import Env
 from flax import struct
 
 from ppguide_jax import checkpoint
-from ppguide_jax.envs.experts import Expert
+from ppguide_jax.envs.base import Expert
 from ppguide_jax.rollout import even_batches
 
 

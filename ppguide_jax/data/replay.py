@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env
 from flax import struct
 
-from ppguide_jax.data.bags import Bags
+from ppguide_jax.mil.bags import Bags
 from ppguide_jax.data.demos import Demos
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
 

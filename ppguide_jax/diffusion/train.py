@@ -19,7 +19,7 @@ import optax
 from flax import struct
 
 from ppguide_jax import checkpoint
-from ppguide_jax.data.windows import Windows
+from ppguide_jax.diffusion.windows import Windows
 from ppguide_jax.diffusion import schedule as sched_lib
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyParams, fit_normalizer
 

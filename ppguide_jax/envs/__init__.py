@@ -5,17 +5,22 @@
     state = jax.jit(env.step)(state, jnp.zeros(env.action_size))
 
 Names ending in ``_d1`` / ``_d2`` are the wider-randomisation variants (MimicGen's D1 / D2).
+Each task file also holds its scripted expert (``EXPERT``, see base.py):
+
+    expert = get_expert("square")
+    expert_state = expert.init(state)
+    expert_state, action = expert.step(expert_state, state, key, noise_std)
 """
 from __future__ import annotations
 
+import re
 from typing import Any, Callable, NamedTuple
 
 import ml_collections
 
 from ppguide_jax.envs import (base, coffee, coffee_prep, fork, kitchen, mug_cleanup, square, stack, stack_three,
                               transport)
-from ppguide_jax.envs.base import GripperEnv
-from ppguide_jax.envs.experts import Expert, ExpertState, get_expert, list_experts
+from ppguide_jax.envs.base import Expert, ExpertState, GripperEnv
 
 
 class _Entry(NamedTuple):
@@ -75,6 +80,37 @@ def make_env(name: str, **overrides: Any) -> GripperEnv:
   entry = _entry(name)
   config = base.apply_overrides(entry.config_fn(), overrides, name)
   return entry.env_class(config)
+
+
+# The scripted expert of each task; variants like ``stack_d1`` share their task's.
+_EXPERTS: dict[str, Expert] = {
+    "square": square.EXPERT,
+    "stack": stack.EXPERT,
+    "stack_three": stack_three.EXPERT,
+    "transport": transport.EXPERT,
+    "coffee": coffee.EXPERT,
+    "coffee_prep": coffee_prep.EXPERT,
+    "mug_cleanup": mug_cleanup.EXPERT,
+    "kitchen": kitchen.EXPERT,
+    "fork": fork.EXPERT,  # the physics-free control's
+}
+
+
+def list_experts() -> list[str]:
+  """Names of the tasks that have a scripted expert."""
+  return sorted(_EXPERTS)
+
+
+def get_expert(name: str) -> Expert:
+  """Returns the scripted expert of task ``name`` (variants like ``stack_d1`` share their task's).
+
+  Raises:
+    ValueError: listing the valid names, for an unknown task.
+  """
+  task = re.sub(r"_d\d+$", "", name)
+  if task not in _EXPERTS:
+    raise ValueError(f"no expert for task {name!r}; valid names: {list_experts()}")
+  return _EXPERTS[task]
 
 
 __all__ = ["Expert", "ExpertState", "GripperEnv", "get_default_config", "get_expert",

@@ -17,17 +17,29 @@ because a finger servo that jumps tunnels through thin handles and ejects the ob
 Physics (found on the square prototype): 5 ms steps, 10 per 20 Hz control step; Newton solver
 with 10 iterations and 4 line-search iterations; pyramidal cones; implicitfast. 10 ms x 5
 flipped the nut; CG and elliptic cones failed or were 3x slower.
+
+The scripted experts (one per task file, ``EXPERT``; ``envs.get_expert`` finds them) are pure-JAX,
+vmappable state machines over the env's named features: they read ``env_state.info['features']``
+(object poses, relative positions, constants), never body ids, so one expert serves any config
+override of its task. Each phase computes a pose target; the action is a proportional step toward
+it, clipped to [-1, 1], plus Gaussian action noise (std in action units) and clipped again, as the
+paper's noisy demonstrators. The phase-machine primitives they share are at the end of this file.
+
+    expert = get_expert("square")
+    expert_state = expert.init(env_state)
+    expert_state, action = expert.step(expert_state, env_state, key, noise_std)
 """
 from __future__ import annotations
 
 import abc
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import mujoco
 from brax.envs.base import Env, State
+from flax import struct
 from mujoco import mjx
 
 # qpos / qvel layout of the robot: it is always the first body, so these indices are fixed.
@@ -156,6 +168,33 @@ def walls_xml(names: Sequence[str], inner: Sequence[float], thickness: float, ha
            (names[2], cx, cy + iy + w, ix, w), (names[3], cx, cy - iy - w, ix, w)]
   return "".join(f'<geom name="{n}" type="box" size="{sx} {sy} {half_height}" pos="{x} {y} {z}" {attrs}/>'
                  for n, x, y, sx, sy in walls)
+
+
+def free_body_xml(name: str, pos: Sequence[float], geoms: Sequence[str]) -> str:
+  """MJCF of a worldbody-level body ``name`` with a free joint ``{name}_free``, starting at ``pos``
+  (x, y, z), made of ``geoms`` (geom elements or fragments, one line each, in order)."""
+  x, y, z = pos
+  lines = "".join(f"\n      {g}" for g in geoms)
+  return f'<body name="{name}" pos="{x} {y} {z}">\n      <freejoint name="{name}_free"/>{lines}\n    </body>'
+
+
+def free_box_xml(name: str, pos: Sequence[float], half: Sequence[float], density: float,
+                 rgba: str) -> str:
+  """A free body of one box geom (also named ``name``) of half sizes ``half`` (x, y, z)."""
+  hx, hy, hz = half
+  geom = f'<geom name="{name}" type="box" size="{hx} {hy} {hz}" density="{density}" rgba="{rgba}"/>'
+  return free_body_xml(name, pos, [geom])
+
+
+def mug_xml(pos: Sequence[float], half: Sequence[float], density: float) -> str:
+  """The free body "mug": a box of half width and half height ``half`` with a handle on its +x
+  side (massless; no task collides it)."""
+  mw, mh = half
+  rgba = 'rgba="0.9 0.9 0.95 1"'
+  return free_body_xml("mug", pos, [
+      f'<geom name="mug" type="box" size="{mw} {mw} {mh}" density="{density}" {rgba}/>',
+      f'<geom name="mug_handle" type="box" size="0.004 0.012 0.016" pos="{mw + 0.008} 0 0" density="0"'
+      f' {rgba}/>'])
 
 
 def scene_xml(name: str, c: ml_collections.ConfigDict, objects: str, contacts: str,
@@ -449,3 +488,164 @@ class GripperEnv(Env):
         # (2,) metres and radians per step at |action| = 1, for the experts' gains.
         "action_scale": jnp.array([self._config.pos_scale, self._config.yaw_scale], jnp.float32),
     }
+
+
+# --- scripted experts: types and phase-machine primitives -----------------------------------------
+
+OPEN = -1.0
+CLOSE = 1.0
+PICK_PLACE_PHASES = 7  # phases of one pick_place
+
+
+@struct.dataclass
+class ExpertState:
+  """State of a phase machine.
+
+  Attributes:
+    phase: () int32, index of the current phase.
+    phase_steps: () int32, control steps spent in the current phase (for waits and timeouts).
+  """
+  phase: jax.Array
+  phase_steps: jax.Array
+
+
+class Expert(NamedTuple):
+  """A scripted expert as a pair of pure functions."""
+  init: Callable[[State], ExpertState]
+  step: Callable[[ExpertState, State, jax.Array, jax.Array], tuple[ExpertState, jax.Array]]
+
+
+def init_expert(env_state: State) -> ExpertState:
+  """Phase 0, no steps spent: every expert's ``init``."""
+  del env_state
+  return ExpertState(phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32))
+
+
+def pose_action(f, target_pos: jax.Array, target_yaw: jax.Array, grip: float | jax.Array,
+                gain: float = 1.0) -> jax.Array:
+  """Proportional action toward a grip-point pose target; (5,) in [-1, 1]."""
+  pos_scale, yaw_scale = f["action_scale"][0], f["action_scale"][1]
+  dpos = (target_pos - f["eef_pos"]) / pos_scale
+  dyaw = wrap_angle(target_yaw - f["eef_yaw"]) / yaw_scale
+  a = jnp.concatenate([gain * dpos, jnp.atleast_1d(gain * dyaw), jnp.atleast_1d(jnp.asarray(grip, jnp.float32))])
+  return jnp.clip(a, -1.0, 1.0)
+
+
+def add_noise(action: jax.Array, key: jax.Array, noise_std: jax.Array) -> jax.Array:
+  """``action`` plus Gaussian noise of std ``noise_std``, clipped to [-1, 1]."""
+  noise = noise_std * jax.random.normal(key, action.shape)
+  return jnp.clip(action + noise, -1.0, 1.0)
+
+
+def transition(state: ExpertState, phase: jax.Array) -> ExpertState:
+  """Enters ``phase`` (resetting the step count when it changes)."""
+  phase = jnp.asarray(phase, jnp.int32)
+  steps = jnp.where(phase == state.phase, state.phase_steps + 1, 0)
+  return ExpertState(phase=phase, phase_steps=steps)
+
+
+def select(phase: jax.Array, branches: list[tuple[jax.Array, jax.Array]]):
+  """Picks the current phase's (action, next phase); every branch is computed, which is cheap."""
+  actions = jnp.stack([a for a, _ in branches])
+  nexts = jnp.stack([jnp.asarray(n, jnp.int32) for _, n in branches])
+  idx = jnp.clip(phase, 0, len(branches) - 1)
+  return actions[idx], nexts[idx]
+
+
+def step_phases(state: ExpertState, branches: list[tuple[jax.Array, jax.Array]], key: jax.Array,
+                noise_std: jax.Array) -> tuple[ExpertState, jax.Array]:
+  """The end of every expert's step: the current phase's branch, its transition and noisy action.
+
+  Args:
+    state: the expert's state.
+    branches: one (action (5,), next phase ()) per phase, in phase order.
+    key: a PRNG key for the action noise.
+    noise_std: () std of the action noise (action units).
+
+  Returns:
+    The next ExpertState and the (5,) action in [-1, 1].
+  """
+  action, nxt = select(state.phase, branches)
+  return transition(state, nxt), add_noise(action, key, noise_std)
+
+
+def stay_or(cond: jax.Array, phase: int, target: int | jax.Array) -> jax.Array:
+  """``target`` where ``cond`` holds, else ``phase`` (stay)."""
+  return jnp.where(cond, target, phase)
+
+
+def nearest_parallel_yaw(yaw: jax.Array, reference: jax.Array, period: float) -> jax.Array:
+  """The angle equal to ``yaw`` modulo ``period`` that is nearest to ``reference``."""
+  d = yaw - reference
+  return reference + d - period * jnp.round(d / period)
+
+
+def wrap_period(a: jax.Array, period: float) -> jax.Array:
+  """Wraps ``a`` to [-period / 2, period / 2]."""
+  return a - period * jnp.round(a / period)
+
+
+def idle(f, phase: int):
+  """Hold still with the gripper open: the last phase of every expert."""
+  return (pose_action(f, f["eef_pos"], f["eef_yaw"], OPEN), jnp.asarray(phase))
+
+
+def pick_place(f, state: ExpertState, offset: int, obj: str, place_pos: jax.Array,
+               place_yaw: jax.Array | None, carry_z: jax.Array, yaw_period: float,
+               grasp_dz: float = 0.0, place_tol: float = 0.003, lower_rate: float = 0.01,
+               placed_xy: float | jax.Array = 0.015):
+  """The seven phases (from ``offset``) that move object ``obj`` until its centre is at ``place_pos``.
+
+  approach above it, descend, close, lift to ``carry_z``, carry (the object's centre over the
+  goal, its yaw aligned with ``place_yaw`` modulo ``yaw_period`` if given), lower until it stops,
+  release and back off; then phase ``offset + 7`` if the object stayed at its goal, else back
+  to ``offset`` (it toppled or slid off more than ``placed_xy``). Losing the object also sends it
+  back to ``offset``.
+  Positions are steered by the object's error, not the gripper's, so a grasp that is off centre
+  or has slipped still places correctly.
+  """
+  eef = f["eef_pos"]
+  pos = f[f"{obj}_pos"]
+  rel = f[f"{obj}_rel"]
+  half = f[f"{obj}_half"]
+  t = state.phase_steps
+  o = offset
+  grasp_yaw = nearest_parallel_yaw(f[f"{obj}_yaw"], f["eef_yaw"], yaw_period)
+  if place_yaw is None:
+    align_err = jnp.zeros(())
+  else:
+    align_err = wrap_period(f[f"{obj}_yaw"] - place_yaw, yaw_period)
+  carry_yaw = f["eef_yaw"] - align_err
+  grasp_z = jnp.maximum(pos[2] + grasp_dz, 0.011)
+  hover_z = pos[2] + half + 0.05
+  xy_err = jnp.linalg.norm(pos[:2] - eef[:2])
+  lost = (jnp.abs(rel[2] + grasp_dz) > 0.03) | (jnp.linalg.norm(rel[:2]) > 0.03)
+  steer = eef + (place_pos - pos)  # grip-point target that brings the object to place_pos
+  place_err = jnp.linalg.norm(place_pos[:2] - pos[:2])
+
+  # Travel at the current height (never lower) until above the object, so that the fingers do
+  # not sweep through a tower or a wall on the way.
+  approach_z = jnp.where(xy_err > 0.02, jnp.maximum(hover_z, eef[2]), hover_z)
+  a0 = pose_action(f, jnp.stack([pos[0], pos[1], approach_z]), grasp_yaw, OPEN)
+  n0 = stay_or((xy_err < 0.004) & (jnp.abs(wrap_angle(grasp_yaw - f["eef_yaw"])) < 0.05)
+               & (jnp.abs(eef[2] - hover_z) < 0.02), o, o + 1)
+  a1 = pose_action(f, jnp.stack([pos[0], pos[1], grasp_z]), grasp_yaw, OPEN)
+  n1 = jnp.where(xy_err > 0.01, o, stay_or((jnp.abs(eef[2] - grasp_z) < 0.003) | (t > 20), o + 1, o + 2))
+  a2 = pose_action(f, jnp.stack([pos[0], pos[1], grasp_z]), grasp_yaw, CLOSE)
+  n2 = stay_or(t >= 5, o + 2, o + 3)
+  a3 = pose_action(f, jnp.stack([eef[0], eef[1], carry_z]), carry_yaw, CLOSE)
+  n3 = jnp.where(lost & (t > 3), o, stay_or(eef[2] > carry_z - 0.015, o + 3, o + 4))
+  # Half gain while steering by the held object: the pose target integrates the action and the
+  # object lags the servo, so gain 1 can ring around a millimetre tolerance (seen on the pod).
+  a4 = pose_action(f, jnp.stack([steer[0], steer[1], carry_z]), carry_yaw, CLOSE, gain=0.5)
+  n4 = jnp.where(lost, o, stay_or((place_err < place_tol) & (jnp.abs(align_err) < 0.05) & (t > 2),
+                                  o + 4, o + 5))
+  # Lower at most lower_rate a step; the object stops on its support, which ends the phase.
+  lower_z = eef[2] + jnp.clip(place_pos[2] - pos[2], -lower_rate, 0.0)
+  a5 = pose_action(f, jnp.stack([steer[0], steer[1], lower_z]), carry_yaw, CLOSE, gain=0.5)
+  n5 = jnp.where(lost, o, stay_or((pos[2] - place_pos[2] < 0.004) | (t > 30), o + 5, o + 6))
+  a6 = pose_action(f, jnp.stack([eef[0], eef[1], jnp.where(t > 4, hover_z + 0.02, eef[2])]),
+                   f["eef_yaw"], OPEN)
+  placed = (place_err < placed_xy) & (jnp.abs(pos[2] - place_pos[2]) < 0.01)
+  n6 = stay_or(t > 8, o + 6, jnp.where(placed, o + 7, o))
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3), (a4, n4), (a5, n5), (a6, n6)]

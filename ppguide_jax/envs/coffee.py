@@ -13,6 +13,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base
@@ -108,10 +109,7 @@ class Coffee(base.GripperEnv):
         <geom name="lid" type="box" size="{plate} {a + t + 0.004} 0.004" pos="{-plate} 0 0.004" density="500" rgba="0.6 0.1 0.1 1"/>
       </body>
     </body>
-    <body name="pod" pos="-0.1 0 {rz}">
-      <freejoint name="pod_free"/>
-      <geom name="pod" type="box" size="{rx} {rx} {rz}" density="{c.pod_density}" rgba="0.6 0.4 0.2 1"/>
-    </body>"""
+    {base.free_box_xml("pod", (-0.1, 0, rz), (rx, rx, rz), c.pod_density, "0.6 0.4 0.2 1")}"""
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -167,3 +165,55 @@ class Coffee(base.GripperEnv):
     d = features["pod_to_holder"]
     in_holder = (jnp.linalg.norm(d[:2]) < c.success_xy) & (d[2] < c.pod_half[1] + 0.004)
     return in_holder & (features["lid_angle"] < c.lid_closed)
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+LID_PHASES = 5  # phases of close_lid
+
+
+def pod_into_holder(f, state: base.ExpertState, offset: int):
+  """The pick and place (seven phases from ``offset``) of the pod into the holder."""
+  place = f["holder_floor"] + jnp.array([0.0, 0.0, 1.0]) * f["pod_half"]
+  # The holder leaves 3.5 mm around the pod: line up finer and go down slower than for a stack.
+  # Grasp 5 mm above the pod's centre so that the pads stay above the holder's rim.
+  return base.pick_place(f, state, offset, "pod", place, jnp.zeros(()), f["hinge_pos"][2] + 0.03,
+                         jnp.pi / 2, grasp_dz=0.005, place_tol=0.0015, lower_rate=0.006)
+
+
+def close_lid(f, state: base.ExpertState, o: int, repick: int):
+  """Five phases from ``o``: rise above the lid, go behind it, come down and push it past
+  vertical (gravity shuts it), back off; then ``o + 5``. Fingers closed make a compact paddle.
+  A pod that missed the holder sends the expert to ``repick``; a lid still open, back to ``o``."""
+  eef = f["eef_pos"]
+  hinge = f["hinge_pos"]
+  t = state.phase_steps
+  p2h = f["pod_to_holder"]
+  in_holder = (jnp.linalg.norm(p2h[:2]) < 0.006) & (p2h[2] < f["pod_half"] + 0.006)
+  high = hinge[2] + f["lid_length"] + 0.03
+  behind = jnp.stack([hinge[0] + 0.035, hinge[1], high])
+  low = hinge[2] + 0.035
+  yaw = f["eef_yaw"]
+  a0 = base.pose_action(f, jnp.stack([eef[0], eef[1], high]), yaw, base.CLOSE)
+  n0 = jnp.where(~in_holder & (t > 2), repick, base.stay_or(eef[2] > high - 0.01, o, o + 1))
+  a1 = base.pose_action(f, behind, yaw, base.CLOSE)
+  n1 = base.stay_or(jnp.linalg.norm(behind[:2] - eef[:2]) < 0.005, o + 1, o + 2)
+  a2 = base.pose_action(f, behind.at[2].set(low), yaw, base.CLOSE)
+  n2 = base.stay_or(eef[2] < low + 0.005, o + 2, o + 3)
+  a3 = base.pose_action(f, jnp.stack([hinge[0] - 0.05, hinge[1], low]), yaw, base.CLOSE)
+  n3 = base.stay_or((f["lid_angle"] < 0.3) | (t > 25), o + 3, o + 4)
+  a4 = base.pose_action(f, jnp.stack([eef[0], eef[1], high]), yaw, base.CLOSE)
+  n4 = jnp.where((t > 10) & (f["lid_angle"] > 0.2), o, base.stay_or(t > 10, o + 4, o + 5))
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3), (a4, n4)]
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """Pod into the holder, close the lid, idle."""
+  f = env_state.info["features"]
+  o = base.PICK_PLACE_PHASES
+  branches = (pod_into_holder(f, state, 0) + close_lid(f, state, o, 0)
+              + [base.idle(f, o + LID_PHASES)])
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

@@ -11,6 +11,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base, coffee
@@ -65,7 +66,7 @@ class CoffeePrep(coffee.Coffee):
 
   def _objects_xml(self) -> str:
     c = self.config
-    mw, mh = c.mug_half
+    mh = c.mug_half[1]
     ts, tz = c.tray_half
     ox, oy = c.tray_offset
     # The tray is a child of the machine, so it moves with it in the D2-style placements.
@@ -73,12 +74,7 @@ class CoffeePrep(coffee.Coffee):
         '<body name="lid"',
         f'<geom name="tray" type="box" size="{ts} {ts} {tz}" pos="{ox} {oy} {tz}" rgba="0.3 0.3 0.3 1"/>\n'
         '      <body name="lid"', 1)
-    return machine + f"""
-    <body name="mug" pos="-0.1 -0.12 {mh}">
-      <freejoint name="mug_free"/>
-      <geom name="mug" type="box" size="{mw} {mw} {mh}" density="{c.mug_density}" rgba="0.9 0.9 0.95 1"/>
-      <geom name="mug_handle" type="box" size="0.004 0.012 0.016" pos="{mw + 0.008} 0 0" density="0" rgba="0.9 0.9 0.95 1"/>
-    </body>"""
+    return machine + f"\n    {base.mug_xml((-0.1, -0.12, mh), c.mug_half, c.mug_density)}"
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -119,3 +115,55 @@ class CoffeePrep(coffee.Coffee):
     mug_ok = ((jnp.linalg.norm(d[:2]) < c.mug_success_xy) & (jnp.abs(d[2] - c.mug_half[1]) < 0.01)
               & (features["mug_up"] > 0.95))
     return mug_ok & super()._success(data, features)
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+OPEN_LID_PHASES = 4  # phases of _open_lid
+
+
+def _open_lid(f, state: base.ExpertState, o: int):
+  """Four phases from ``o``: come down in front of the lid's lip, slide the closed fingers under
+  it, push it up along its arc (tracking the measured angle) until past vertical, back off."""
+  eef = f["eef_pos"]
+  hinge = f["hinge_pos"]
+  t = state.phase_steps
+  yaw = f["eef_yaw"]
+  r = f["lid_reach"]
+  under_z = hinge[2] - 0.034  # finger tops 4 mm below the closed lid
+  front = jnp.stack([hinge[0] - f["lid_length"] - 0.025, hinge[1], under_z])
+  xy_err = jnp.linalg.norm(front[:2] - eef[:2])
+  front_z = jnp.where(xy_err > 0.02, jnp.maximum(under_z, eef[2]), under_z)
+  a0 = base.pose_action(f, front.at[2].set(front_z), yaw, base.CLOSE)
+  n0 = base.stay_or((xy_err < 0.005) & (jnp.abs(eef[2] - under_z) < 0.005), o, o + 1)
+  under = jnp.stack([hinge[0] - r, hinge[1], under_z])
+  a1 = base.pose_action(f, under, yaw, base.CLOSE)
+  n1 = base.stay_or(jnp.abs(eef[0] - under[0]) < 0.004, o + 1, o + 2)
+  # Aim the finger tops a little ahead of the lid's current angle on its arc.
+  phi = jnp.clip(f["lid_angle"] + 0.3, 0.0, 1.9)
+  arc = hinge + jnp.stack([-r * jnp.cos(phi), 0.0, r * jnp.sin(phi) - 0.03])
+  a2 = base.pose_action(f, arc, yaw, base.CLOSE)
+  n2 = jnp.where(t > 40, o, base.stay_or(f["lid_angle"] > 1.65, o + 2, o + 3))
+  a3 = base.pose_action(f, jnp.stack([eef[0] - 0.06, eef[1], eef[2] + 0.02]), yaw, base.CLOSE)
+  n3 = base.stay_or(t > 5, o + 3, o + 4)
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3)]
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """Mug onto the tray, open the lid, pod into the holder, close the lid (a missed pod is picked
+  again), idle."""
+  f = env_state.info["features"]
+  tray = f["tray_top"]
+  mug_place = tray + jnp.array([0.0, 0.0, 1.0]) * f["mug_half"]
+  branches = base.pick_place(f, state, 0, "mug", mug_place, None, tray[2] + 2 * f["mug_half"] + 0.03,
+                             jnp.pi / 2)
+  o = base.PICK_PLACE_PHASES
+  branches += _open_lid(f, state, o)
+  o_pod = o + OPEN_LID_PHASES
+  branches += coffee.pod_into_holder(f, state, o_pod)
+  o_lid = o_pod + base.PICK_PLACE_PHASES
+  branches += coffee.close_lid(f, state, o_lid, o_pod) + [base.idle(f, o_lid + coffee.LID_PHASES)]
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

@@ -29,7 +29,7 @@ import ml_collections
 import numpy as np
 from brax.envs.base import Env, State
 
-from ppguide_jax.envs.experts import Expert, ExpertState
+from ppguide_jax.envs.base import Expert, ExpertState, init_expert
 
 ROUTE_A = 1.0
 ROUTE_B = -1.0
@@ -145,11 +145,6 @@ class Fork(Env):
                          metrics=dict(state.metrics, success=success, route=route), info=info)
 
 
-def _expert_init(env_state: State) -> ExpertState:
-  del env_state
-  return ExpertState(phase=jnp.zeros((), jnp.int32), phase_steps=jnp.zeros((), jnp.int32))
-
-
 def _expert_step(state: ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
   """Heads for its mode's lane at the fork, then along the corridor to the goal: a proportional
   step toward the target, clipped to [-1, 1], plus Gaussian action noise (clipped again)."""
@@ -163,7 +158,7 @@ def _expert_step(state: ExpertState, env_state: State, key: jax.Array, noise_std
   return ExpertState(phase=before.astype(jnp.int32), phase_steps=state.phase_steps + 1), action
 
 
-EXPERT = Expert(init=_expert_init, step=_expert_step)
+EXPERT = Expert(init=init_expert, step=_expert_step)
 
 
 def decision_labels(obs_chunks: np.ndarray, mask: np.ndarray, config: ml_collections.ConfigDict,

@@ -128,6 +128,15 @@ class Kitchen(base.GripperEnv):
                                attrs=f'density="{c.pot_density}" rgba="0.5 0.5 0.55 1"')
     hr, hl = c.handle_size
     br, bl = c.bread_size
+    pot = base.free_body_xml("pot", (-0.12, 0.1, fh), [
+        f'<geom name="pot_floor" type="box" size="{outer} {outer} {fh}" density="{c.pot_density}"'
+        ' rgba="0.5 0.5 0.55 1"/>',
+        walls_xml,
+        f'<geom name="pot_handle" type="capsule" size="{hr} {hl}" pos="{-outer - hl - hr} 0 {self._handle_z()}"'
+        f' euler="0 1.5707963 0" density="{c.pot_density}" rgba="0.2 0.2 0.2 1"/>'])
+    bread = base.free_body_xml("bread", (-0.12, -0.1, br), [
+        f'<geom name="bread" type="capsule" size="{br} {bl}" euler="0 1.5707963 0" density="{c.bread_density}"'
+        ' rgba="0.85 0.6 0.3 1"/>'])
     return f"""
     <geom name="stove" type="box" size="{s} {s} {sh}" pos="{sx} {sy} {sh}" rgba="0.15 0.15 0.15 1"/>
     <geom name="burner" type="box" size="{0.6 * s} {0.6 * s} 0.0005" pos="{sx} {sy} {2 * sh}" rgba="0.8 0.2 0.1 1"/>
@@ -137,16 +146,8 @@ class Kitchen(base.GripperEnv):
       <joint name="switch_slide" type="slide" axis="1 0 0" range="0 {c.switch_travel}" damping="{c.switch_damping}" armature="0.05"/>
       <geom name="knob" type="capsule" size="{kr} {kh}" mass="0.02" rgba="0.9 0.1 0.1 1"/>
     </body>
-    <body name="pot" pos="-0.12 0.1 {fh}">
-      <freejoint name="pot_free"/>
-      <geom name="pot_floor" type="box" size="{outer} {outer} {fh}" density="{c.pot_density}" rgba="0.5 0.5 0.55 1"/>
-      {walls_xml}
-      <geom name="pot_handle" type="capsule" size="{hr} {hl}" pos="{-outer - hl - hr} 0 {self._handle_z()}" euler="0 1.5707963 0" density="{c.pot_density}" rgba="0.2 0.2 0.2 1"/>
-    </body>
-    <body name="bread" pos="-0.12 -0.1 {br}">
-      <freejoint name="bread_free"/>
-      <geom name="bread" type="capsule" size="{br} {bl}" euler="0 1.5707963 0" density="{c.bread_density}" rgba="0.85 0.6 0.3 1"/>
-    </body>"""
+    {pot}
+    {bread}"""
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -252,3 +253,74 @@ class Kitchen(base.GripperEnv):
     success = jnp.maximum(state.metrics["success"], now)
     return nxt.replace(reward=success, metrics=dict(nxt.metrics, success=success),
                        info=dict(nxt.info, cooked=cooked))
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+EXPERT_HOVER = 0.09  # grip height of the closed-finger paddle travelling to the switch (m)
+SWITCH_PHASES = 4  # phases of _push_switch
+
+
+def _push_switch(f, state: base.ExpertState, o: int, turn_on: bool):
+  """Four phases from ``o``: above the knob's -x (on) or +x (off) side with the fingers shut,
+  down, push the knob to the end of its slide, back off and up; then ``o + 4``, or ``o`` again
+  if the switch did not stay on (off)."""
+  eef = f["eef_pos"]
+  knob = f["knob_pos"]
+  q = f["switch"]
+  t = state.phase_steps
+  side = -1.0 if turn_on else 1.0
+  yaw = f["eef_yaw"] - base.wrap_period(f["eef_yaw"], jnp.pi / 2)  # nearest quarter turn
+  pre = knob + jnp.array([side * 0.035, 0.0, 0.0])
+  xy_err = jnp.linalg.norm(pre[:2] - eef[:2])
+  travel_z = jnp.where(xy_err > 0.01, jnp.maximum(EXPERT_HOVER, eef[2]), EXPERT_HOVER)
+  a0 = base.pose_action(f, pre.at[2].set(travel_z), yaw, base.CLOSE)
+  n0 = base.stay_or((xy_err < 0.005) & jnp.all(f["fingers"] < 0.01), o, o + 1)
+  a1 = base.pose_action(f, pre, yaw, base.CLOSE)
+  n1 = jnp.where(xy_err > 0.01, o,
+                 base.stay_or((jnp.abs(eef[2] - knob[2]) < 0.004) | (t > 25), o + 1, o + 2))
+  if turn_on:
+    remaining, done, ok = f["switch_travel"] - q, q > f["switch_travel"] - 0.004, f["stove_on"]
+  else:
+    remaining, done, ok = q, q < 0.004, f["stove_off"]
+  push = jnp.stack([eef[0] - side * (remaining + 0.01), knob[1], knob[2]])
+  a2 = base.pose_action(f, push, yaw, base.CLOSE)
+  n2 = base.stay_or(done | (t > 30), o + 2, o + 3)
+  back = jnp.stack([eef[0] + side * 0.03, eef[1], jnp.where(t > 3, EXPERT_HOVER, eef[2])])
+  a3 = base.pose_action(f, back, yaw, base.CLOSE)
+  n3 = base.stay_or(t > 8, o + 3, jnp.where(ok, o + 4, o))
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3)]
+
+
+def _pot_to(f, state: base.ExpertState, o: int, pot_goal: jax.Array):
+  """Pick and place (seven phases from ``o``) of the pot by its handle, until the pot's centre is
+  at ``pot_goal``: the handle's goal is the pot's plus the handle's current offset."""
+  place = pot_goal + (f["handle_pos"] - f["pot_pos"])
+  # The pot's bottom clears the stove by 3 cm while carried.
+  carry_z = f["stove_rest"][2] + (f["handle_pos"][2] - f["pot_pos"][2]) + 0.03
+  return base.pick_place(f, state, o, "handle", place, None, carry_z, jnp.pi, place_tol=0.005)
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """MimicGen's sequence: switch on, pot onto the stove, bread into the pot, pot to the serving
+  region, switch off, idle."""
+  f = env_state.info["features"]
+  branches = _push_switch(f, state, 0, turn_on=True)
+  o = SWITCH_PHASES
+  branches += _pot_to(f, state, o, f["stove_rest"])
+  o += base.PICK_PLACE_PHASES
+  bread_place = f["pot_floor_top"] + jnp.array([0.0, 0.0, 1.0]) * f["bread_half"]
+  # Carry height from the stove, not the pot's rim: a roll wedged in the pot lifts the pot with it,
+  # and a target that follows the rim would then climb to the ceiling. The roll may roll on the
+  # pot's floor after the release: anywhere on it counts as placed.
+  carry_z = f["stove_rest"][2] + f["pot_depth"] + f["bread_half"] + 0.03
+  branches += base.pick_place(f, state, o, "bread", bread_place, None, carry_z, jnp.pi,
+                              placed_xy=f["pot_inner"])
+  o += base.PICK_PLACE_PHASES
+  branches += _pot_to(f, state, o, f["serving_rest"])
+  o += base.PICK_PLACE_PHASES
+  branches += _push_switch(f, state, o, turn_on=False) + [base.idle(f, o + SWITCH_PHASES)]
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

@@ -11,6 +11,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base
@@ -81,7 +82,6 @@ class MugCleanup(base.GripperEnv):
     w = 0.004
     hz = c.drawer_wall_height / 2
     wz = FLOOR_Z + w + hz
-    mw, mh = c.mug_half
     walls = [("drawer_front", -ix - w, 0, w, iy + 2 * w), ("drawer_back", ix + w, 0, w, iy + 2 * w),
              ("drawer_left", 0, iy + w, ix, w), ("drawer_right", 0, -iy - w, ix, w)]
     walls_xml = "".join(f'<geom name="{n}" type="box" size="{sx} {sy} {hz}" pos="{x} {y} {wz}" '
@@ -99,11 +99,7 @@ class MugCleanup(base.GripperEnv):
         <geom name="drawer_handle" type="box" size="0.015 0.008 0.006" pos="{-ix - 2 * w - 0.015} 0 {wz + hz - 0.008}" mass="0.02" rgba="0.2 0.2 0.2 1"/>
       </body>
     </body>
-    <body name="mug" pos="-0.1 -0.1 {mh}">
-      <freejoint name="mug_free"/>
-      <geom name="mug" type="box" size="{mw} {mw} {mh}" density="{c.mug_density}" rgba="0.9 0.9 0.95 1"/>
-      <geom name="mug_handle" type="box" size="0.004 0.012 0.016" pos="{mw + 0.008} 0 0" density="0" rgba="0.9 0.9 0.95 1"/>
-    </body>"""
+    {base.mug_xml((-0.1, -0.1, c.mug_half[1]), c.mug_half, c.mug_density)}"""
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -149,3 +145,72 @@ class MugCleanup(base.GripperEnv):
     closed = features["drawer_open"] < c.drawer_closed
     released = jnp.all(features["fingers"] > c.mug_half[0] + c.release_margin)
     return inside & closed & released
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+DRAWER_PHASES = 5  # phases of _open_drawer (and 4 + idle of _close_drawer)
+
+
+def _open_drawer(f, state: base.ExpertState, grasp_yaw: jax.Array, high: jax.Array):
+  """Five phases from 0: grasp the tab handle (fingers across it), pull until the slide is nearly
+  out, release and rise to ``high``; then 5. A lost handle starts over."""
+  eef = f["eef_pos"]
+  handle = f["handle_pos"]
+  opened = f["drawer_open"]
+  t = state.phase_steps
+  xy_err = jnp.linalg.norm(handle[:2] - eef[:2])
+  grasp_z = jnp.maximum(handle[2] + 0.002, 0.011)
+  approach_z = jnp.where(xy_err > 0.02, jnp.maximum(handle[2] + 0.05, eef[2]), handle[2] + 0.05)
+  lost = jnp.linalg.norm(f["handle_rel"]) > 0.03
+  a0 = base.pose_action(f, jnp.stack([handle[0], handle[1], approach_z]), grasp_yaw, base.OPEN)
+  n0 = base.stay_or((xy_err < 0.004) & (jnp.abs(eef[2] - approach_z) < 0.02)
+                    & (jnp.abs(base.wrap_angle(grasp_yaw - f["eef_yaw"])) < 0.05), 0, 1)
+  a1 = base.pose_action(f, jnp.stack([handle[0], handle[1], grasp_z]), grasp_yaw, base.OPEN)
+  n1 = base.stay_or((jnp.abs(eef[2] - grasp_z) < 0.003) | (t > 20), 1, 2)
+  a2 = base.pose_action(f, jnp.stack([handle[0], handle[1], grasp_z]), grasp_yaw, base.CLOSE)
+  n2 = base.stay_or(t >= 5, 2, 3)
+  pull = eef.at[0].add(-(f["drawer_travel"] - opened))
+  a3 = base.pose_action(f, pull.at[2].set(grasp_z), grasp_yaw, base.CLOSE)
+  n3 = jnp.where(lost, 0, base.stay_or(opened > f["drawer_travel"] - 0.01, 3, 4))
+  a4 = base.pose_action(f, jnp.stack([eef[0], eef[1], jnp.where(t > 3, high, eef[2])]), grasp_yaw,
+                        base.OPEN)
+  n4 = base.stay_or(t > 8, 4, 5)
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3), (a4, n4)]
+
+
+def _close_drawer(f, state: base.ExpertState, o: int, grasp_yaw: jax.Array, high: jax.Array):
+  """Four phases from ``o`` and the idle one: come down in front of the handle with the fingers
+  shut, push the drawer home, back off and up, idle."""
+  eef = f["eef_pos"]
+  handle = f["handle_pos"]
+  opened = f["drawer_open"]
+  t = state.phase_steps
+  front = jnp.stack([handle[0] - 0.035, handle[1], high])
+  a0 = base.pose_action(f, front, grasp_yaw, base.CLOSE)
+  n0 = base.stay_or(jnp.linalg.norm(front[:2] - eef[:2]) < 0.005, o, o + 1)
+  a1 = base.pose_action(f, front.at[2].set(handle[2]), grasp_yaw, base.CLOSE)
+  n1 = base.stay_or(jnp.abs(eef[2] - handle[2]) < 0.004, o + 1, o + 2)
+  a2 = base.pose_action(f, jnp.stack([eef[0] + opened + 0.01, handle[1], handle[2]]), grasp_yaw,
+                        base.CLOSE)
+  n2 = base.stay_or((opened < 0.004) | (t > 30), o + 2, o + 3)
+  a3 = base.pose_action(f, jnp.stack([eef[0] - 0.03, eef[1], high]), grasp_yaw, base.OPEN)
+  n3 = base.stay_or(t > 6, o + 3, o + 4)
+  return [(a0, n0), (a1, n1), (a2, n2), (a3, n3), base.idle(f, o + 4)]
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """Open the drawer, mug into it, close it, idle."""
+  f = env_state.info["features"]
+  high = f["wall_top"] + 2 * f["mug_half"] + 0.03
+  grasp_yaw = base.nearest_parallel_yaw(jnp.zeros(()), f["eef_yaw"], jnp.pi)
+  branches = _open_drawer(f, state, grasp_yaw, high)
+  o = DRAWER_PHASES
+  place = f["drawer_floor"] + jnp.array([0.0, 0.0, 1.0]) * f["mug_half"]
+  branches += base.pick_place(f, state, o, "mug", place, jnp.zeros(()),
+                              f["wall_top"] + f["mug_half"] + 0.03, jnp.pi / 2)
+  branches += _close_drawer(f, state, o + base.PICK_PLACE_PHASES, grasp_yaw, high)
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base
@@ -87,18 +88,22 @@ class Square(base.GripperEnv):
     spots += [(outer + 2 * hl - r, 0.0, sz * (hz - r)) for sz in (1, -1)]
     feet = "".join(f'<geom name="nut_foot{i}" type="sphere" size="{r}" pos="{x} {y} {z}" density="0"/>'
                    for i, (x, y, z) in enumerate(spots))
+    nut = base.free_body_xml("nut", (0, 0, hz), [
+        f'<geom name="nut_wall_px" type="box" size="{t / 2} {outer} {hz}" pos="{h + t / 2} 0 0"'
+        f' density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>',
+        f'<geom name="nut_wall_nx" type="box" size="{t / 2} {outer} {hz}" pos="{-h - t / 2} 0 0"'
+        f' density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>',
+        f'<geom name="nut_wall_py" type="box" size="{h} {t / 2} {hz}" pos="0 {h + t / 2} 0"'
+        f' density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>',
+        f'<geom name="nut_wall_ny" type="box" size="{h} {t / 2} {hz}" pos="0 {-h - t / 2} 0"'
+        f' density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>',
+        f'<geom name="handle" type="box" size="{hl} {hw} {hz}" pos="{outer + hl} 0 0"'
+        f' density="{c.nut_density}" rgba="0.7 0.5 0.2 1"/>',
+        feet])
     return f"""
     <geom name="peg" type="box" size="{c.peg_half} {c.peg_half} {c.peg_height / 2}"
           pos="{px} {py} {c.peg_height / 2}" rgba="0.4 0.4 0.45 1"/>
-    <body name="nut" pos="0 0 {hz}">
-      <freejoint name="nut_free"/>
-      <geom name="nut_wall_px" type="box" size="{t / 2} {outer} {hz}" pos="{h + t / 2} 0 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
-      <geom name="nut_wall_nx" type="box" size="{t / 2} {outer} {hz}" pos="{-h - t / 2} 0 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
-      <geom name="nut_wall_py" type="box" size="{h} {t / 2} {hz}" pos="0 {h + t / 2} 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
-      <geom name="nut_wall_ny" type="box" size="{h} {t / 2} {hz}" pos="0 {-h - t / 2} 0" density="{c.nut_density}" rgba="0.6 0.4 0.2 1"/>
-      <geom name="handle" type="box" size="{hl} {hw} {hz}" pos="{outer + hl} 0 0" density="{c.nut_density}" rgba="0.7 0.5 0.2 1"/>
-      {feet}
-    </body>"""
+    {nut}"""
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -201,3 +206,71 @@ def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
       w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
   ])
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+EXPERT_HOVER = 0.07  # grip height above the table while lining up on the handle (m)
+EXPERT_CLEAR = 0.07  # grip height above the peg's top while carrying: the nut's bottom clears it (m)
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """Grasp the handle across, lift, carry the hole over the peg (turned to a quarter turn), lower
+  it down the peg, release; a lost handle or a nut stuck on the peg's top starts over."""
+  f = env_state.info["features"]
+  eef = f["eef_pos"]
+  handle = f["handle_pos"]
+  nut = f["nut_pos"]
+  peg = f["peg_top"]
+  t = state.phase_steps
+  carry_z = peg[2] + EXPERT_CLEAR
+  # Grasp yaw: the fingers close across the handle, i.e. along the nut's y axis.
+  grasp_yaw = base.nearest_parallel_yaw(f["nut_yaw"], f["eef_yaw"], jnp.pi)
+  # Carry yaw: turn the nut to the nearest multiple of 90 degrees, the peg's symmetry.
+  align_err = f["nut_yaw"] - (jnp.pi / 2) * jnp.round(f["nut_yaw"] / (jnp.pi / 2))
+  carry_yaw = f["eef_yaw"] - align_err
+  grasp_z = jnp.maximum(handle[2] + 0.002, 0.01)
+  hover_z = jnp.maximum(EXPERT_HOVER, handle[2] + 0.05)
+  xy_err_handle = jnp.linalg.norm(handle[:2] - eef[:2])
+  # Moving the grip point by (peg - nut) puts the hole over the peg whatever the grasp offset.
+  over_peg = eef + jnp.concatenate([peg[:2] - nut[:2], jnp.zeros(1)])
+  xy_err_peg = jnp.linalg.norm(peg[:2] - nut[:2])
+  # The handle has left the fingers (dropped, or knocked away): start again from the approach.
+  lost = (jnp.abs(f["handle_rel"][2]) > 0.025) | (jnp.linalg.norm(f["handle_rel"][:2]) > 0.045)
+
+  approach_z = jnp.where(xy_err_handle > 0.02, jnp.maximum(hover_z, eef[2]), hover_z)
+  approach = jnp.stack([handle[0], handle[1], approach_z])
+  a0 = base.pose_action(f, approach, grasp_yaw, base.OPEN)
+  n0 = base.stay_or((xy_err_handle < 0.004) & (jnp.abs(base.wrap_angle(grasp_yaw - f["eef_yaw"])) < 0.05)
+                    & (jnp.abs(eef[2] - hover_z) < 0.02), 0, 1)
+
+  descend = jnp.stack([handle[0], handle[1], grasp_z])
+  a1 = base.pose_action(f, descend, grasp_yaw, base.OPEN)
+  n1 = jnp.where(xy_err_handle > 0.01, 0,
+                 base.stay_or((jnp.abs(eef[2] - grasp_z) < 0.003) | (t > 20), 1, 2))
+
+  a2 = base.pose_action(f, descend, grasp_yaw, base.CLOSE)
+  n2 = base.stay_or(t >= 5, 2, 3)
+
+  lift = jnp.stack([eef[0], eef[1], carry_z])
+  a3 = base.pose_action(f, lift, carry_yaw, base.CLOSE)
+  n3 = jnp.where(lost & (t > 3), 0, base.stay_or(eef[2] > carry_z - 0.015, 3, 4))
+
+  carry = over_peg.at[2].set(carry_z)
+  a4 = base.pose_action(f, carry, carry_yaw, base.CLOSE)
+  n4 = jnp.where(lost, 0, base.stay_or((xy_err_peg < 0.003) & (jnp.abs(align_err) < 0.05) & (t > 2), 4, 5))
+
+  insert = over_peg.at[2].set(eef[2] - 0.01)
+  a5 = base.pose_action(f, insert, carry_yaw, base.CLOSE)
+  # Stuck on the peg's top (misaligned): lift and line up again.
+  n5 = jnp.where(nut[2] < f["nut_rest_z"] + 0.01, 6, jnp.where(lost, 0, base.stay_or(t > 30, 5, 3)))
+
+  a6 = base.pose_action(f, jnp.stack([eef[0], eef[1], jnp.where(t > 4, carry_z, eef[2])]),
+                        f["eef_yaw"], base.OPEN)
+  n6 = jnp.asarray(6)
+
+  branches = [(a0, n0), (a1, n1), (a2, n2), (a3, n3), (a4, n4), (a5, n5), (a6, n6)]
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

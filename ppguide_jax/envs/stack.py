@@ -11,6 +11,7 @@ from typing import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base
@@ -79,12 +80,8 @@ class Stack(base.GripperEnv):
 
   def _objects_xml(self) -> str:
     c = self.config
-    return "".join(
-        f"""
-    <body name="{n}" pos="0 0 {h}">
-      <freejoint name="{n}_free"/>
-      <geom name="{n}" type="box" size="{h} {h} {h}" density="{c.cube_density}" rgba="{rgba}"/>
-    </body>""" for n, h, rgba in zip(self._cubes, c.cube_half, CUBE_RGBA))
+    return "".join(f"\n    {base.free_box_xml(n, (0, 0, h), (h, h, h), c.cube_density, rgba)}"
+                   for n, h, rgba in zip(self._cubes, c.cube_half, CUBE_RGBA))
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -143,3 +140,25 @@ def sample_separated(key: jax.Array, num: int, half: float, min_sep: float,
   fallback = jnp.stack([jnp.linspace(-half, half, num), jnp.zeros(num)], axis=-1)
   idx = jnp.argmax(valid)
   return jnp.where(valid[idx], cand[idx], fallback)
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+
+def stack_onto(f, state: base.ExpertState, offset: int, upper: str, lower: str):
+  """The pick and place (seven phases from ``offset``) of cube ``upper`` onto cube ``lower``,
+  turned to ``lower``'s yaw modulo a quarter turn."""
+  top = f[f"{lower}_pos"][2] + f[f"{lower}_half"]
+  place = f[f"{lower}_pos"].at[2].set(top + f[f"{upper}_half"])
+  carry_z = top + 2 * f[f"{upper}_half"] + 0.03
+  return base.pick_place(f, state, offset, upper, place, f[f"{lower}_yaw"], carry_z, jnp.pi / 2)
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """A on B, then idle."""
+  f = env_state.info["features"]
+  branches = stack_onto(f, state, 0, "cube_a", "cube_b") + [base.idle(f, base.PICK_PLACE_PHASES)]
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

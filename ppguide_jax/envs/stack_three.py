@@ -5,9 +5,11 @@ gripper released from the top cube.
 """
 from __future__ import annotations
 
+import jax
 import ml_collections
+from brax.envs.base import State
 
-from ppguide_jax.envs import stack
+from ppguide_jax.envs import base, stack
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -32,3 +34,15 @@ class StackThree(stack.Stack):
   """Three-cube tower."""
 
   name = "stack_three"
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """A on B, C on A, then idle."""
+  f = env_state.info["features"]
+  branches = (stack.stack_onto(f, state, 0, "cube_a", "cube_b")
+              + stack.stack_onto(f, state, base.PICK_PLACE_PHASES, "cube_c", "cube_a")
+              + [base.idle(f, 2 * base.PICK_PLACE_PHASES)])
+  return base.step_phases(state, branches, key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

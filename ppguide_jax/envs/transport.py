@@ -31,6 +31,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 import ml_collections
+from brax.envs.base import State
 from mujoco import mjx
 
 from ppguide_jax.envs import base
@@ -142,25 +143,20 @@ class Transport(base.GripperEnv):
                       "0.3 0.5 0.3 1")
     cx, cy = c.container_pos
     bx, by = c.bin_pos
+    rod = base.free_box_xml("rod", (cx, cy, rz), (rx, ry, rz), c.rod_density, "0.8 0.5 0.1 1")
+    lid = base.free_body_xml("lid", (cx, cy, self._lid_rest_z()), [
+        f'<geom name="lid" type="box" size="{lx} {ly} {lz}" density="{c.lid_density}" rgba="0.55 0.45 0.35 1"/>',
+        f'<geom name="lid_handle" type="box" size="{hx} {hy} {hz}" pos="0 0 {lz + hz}" density="{c.lid_density}"'
+        '\n            rgba="0.2 0.2 0.2 1"/>'])
+    trash = base.free_box_xml("trash", (bx, by, s), (s, s, s), c.trash_density, "0.2 0.6 0.2 1")
     return f"""
     <geom name="barrier" type="box" size="{bt} {bl} {bh / 2}" pos="0 0 {bh / 2}" rgba="0.5 0.5 0.5 1"/>
     {container}
     {target}
     {trash_bin}
-    <body name="rod" pos="{cx} {cy} {rz}">
-      <freejoint name="rod_free"/>
-      <geom name="rod" type="box" size="{rx} {ry} {rz}" density="{c.rod_density}" rgba="0.8 0.5 0.1 1"/>
-    </body>
-    <body name="lid" pos="{cx} {cy} {self._lid_rest_z()}">
-      <freejoint name="lid_free"/>
-      <geom name="lid" type="box" size="{lx} {ly} {lz}" density="{c.lid_density}" rgba="0.55 0.45 0.35 1"/>
-      <geom name="lid_handle" type="box" size="{hx} {hy} {hz}" pos="0 0 {lz + hz}" density="{c.lid_density}"
-            rgba="0.2 0.2 0.2 1"/>
-    </body>
-    <body name="trash" pos="{bx} {by} {s}">
-      <freejoint name="trash_free"/>
-      <geom name="trash" type="box" size="{s} {s} {s}" density="{c.trash_density}" rgba="0.2 0.6 0.2 1"/>
-    </body>"""
+    {rod}
+    {lid}
+    {trash}"""
 
   def _contacts_xml(self) -> str:
     c = self.config
@@ -241,3 +237,51 @@ class Transport(base.GripperEnv):
                 & (e[2] < c.trash_bin_wall_height))
     released = jnp.all(features["fingers"] > max(c.rod_half[1], c.trash_half) + c.release_margin)
     return rod_in & trash_in & released
+
+
+# --- scripted expert ------------------------------------------------------------------------------
+
+EXPERT_TRANSIT = 0.05  # grip height above the barrier's top when crossing it (m)
+
+
+def _rise(f, o: int, z: jax.Array):
+  """One phase at ``o``: straight up (gripper open) to height ``z``, then ``o + 1``."""
+  eef = f["eef_pos"]
+  a = base.pose_action(f, jnp.stack([eef[0], eef[1], z]), f["eef_yaw"], base.OPEN)
+  return (a, base.stay_or(eef[2] > z - 0.01, o, o + 1))
+
+
+def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, noise_std: jax.Array):
+  """Phases: 0-6 lid, 7 rise, 8-14 trash, 15 rise, 16-22 rod, 23 idle. A failed grasp or
+  placement retries that object's pick and place, not the rise before it."""
+  f = env_state.info["features"]
+  up = jnp.array([0.0, 0.0, 1.0])
+  transit_z = f["barrier_top"] + EXPERT_TRANSIT
+  # Lid: by its handle (as the kitchen's pot), to its put-down spot on the table, turned square
+  # (yaw 0 modulo a half turn) on the way; the plate's bottom clears the container's walls by 3 cm.
+  handle_dz = f["handle_pos"][2] - f["lid_pos"][2]
+  lid_place = f["lid_goal"] + (f["handle_pos"] - f["lid_pos"])
+  lid_carry = f["container_top"] + f["lid_goal"][2] + handle_dz + 0.03
+  branches = base.pick_place(f, state, 0, "handle", lid_place, jnp.zeros(()), lid_carry, jnp.pi,
+                             grasp_dz=0.002, place_tol=0.005, placed_xy=0.03)
+  o = base.PICK_PLACE_PHASES
+  # Trash: over the barrier, out of the target bin into the trash bin (anywhere inside counts).
+  branches.append(_rise(f, o, transit_z))
+  o += 1
+  trash_place = f["trash_floor"] + up * f["trash_half"]
+  trash_carry = f["bin_top"] + 2 * f["trash_half"] + 0.03
+  branches += base.pick_place(f, state, o, "trash", trash_place, None, trash_carry, jnp.pi / 2,
+                              place_tol=0.005, placed_xy=f["trash_bin_inner"] - f["trash_half"])
+  o += base.PICK_PLACE_PHASES
+  # Rod: back over the barrier, out of the container, over the barrier into the target bin.
+  branches.append(_rise(f, o, transit_z))
+  o += 1
+  rod_place = f["bin_floor"] + up * f["rod_half"]
+  rod_carry = f["barrier_top"] + f["rod_half"] + 0.04
+  # The bin's long axis is world x; the rod is symmetric under half a turn.
+  branches += base.pick_place(f, state, o, "rod", rod_place, jnp.zeros(()), rod_carry, jnp.pi)
+  o += base.PICK_PLACE_PHASES
+  return base.step_phases(state, branches + [base.idle(f, o)], key, noise_std)
+
+
+EXPERT = base.Expert(init=base.init_expert, step=_expert_step)

@@ -22,7 +22,7 @@ augmentation, no class weights); "noise_aware" is this library's earlier default
 chunks at random k with k as an input and inverse-frequency class weights.
 
 Action-value guide (``train_value_guide``): the same network trained on counterfactual branch
-outcomes (``ppguide_jax.branch``): for a state's candidate chunk, the soft target is (success
+outcomes (``ppguide_jax.rollout.branch``): for a state's candidate chunk, the soft target is (success
 rate, 1 - success rate, 0) over (SR, FR, IR), so log P(SR) is the log success probability and
 every guidance form of ``steer`` and ``rerank`` applies unchanged.
 

@@ -1,7 +1,7 @@
 """Re-ranking without gradients: sample N chunks, execute the one a scorer rates best.
 
 The control that separates "the guide's signal is uninformative" from "the gradient step is the
-problem": if the classifier ranks candidate chunks well (see ``ppguide_jax.branch_stats``), picking
+problem": if the classifier ranks candidate chunks well (see ``ppguide_jax.analysis.branch_stats``), picking
 its favourite of N policy samples should help even when gradient guidance cannot move the chunks.
 With N = 1 the single candidate is drawn with the call's own key and batch shape, so re-ranking
 with N = 1 is DP exactly (bitwise).

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 SR = 0
 FR = 1
@@ -23,6 +24,15 @@ CLASS_NAMES = ("SR", "FR", "IR")
 # A bag whose attention spread is below this fraction of its mean is treated as flat
 # (std = 0): float32 rounding of equal weights (e.g. 1/3 each) must not make relevant instances.
 _FLAT_RTOL = 1e-5
+
+
+
+REFERENCE_Z = 2.0  # the threshold whose classifier one-line summaries name (the paper's default)
+
+
+def nearest_z_index(z_grid, z: float) -> int:
+  """Index of the ``z_grid`` value closest to ``z`` (the first of ties)."""
+  return int(np.argmin(np.abs(np.asarray(z_grid, np.float64) - float(z))))
 
 
 def attention_zscore(attention: jax.Array, mask: jax.Array) -> jax.Array:

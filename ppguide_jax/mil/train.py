@@ -16,7 +16,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppguide_jax.data.bags import Bags, check_bags
+from ppguide_jax.mil.bags import Bags, check_bags
 from ppguide_jax.mil.model import GatedAttentionMIL
 
 

@@ -1,13 +1,16 @@
-"""Config sections -> library objects, and the pipeline's one printing function.
+"""Config sections -> library objects, the PRNG streams, and the pipeline's one printing function.
 
 Every stage builds its library objects (PolicyConfig, TrainConfig, MILConfig, GuideTrainConfig,
-the task env) from the config through these, so a config field means the same in every stage.
+the task env, the evaluator) from the config through these, so a config field means the same in
+every stage; every stage draws its randomness from its own named stream of ``cfg.seed``.
 """
 from __future__ import annotations
 
+import jax
 import ml_collections
+import numpy as np
 
-from ppguide_jax import envs
+from ppguide_jax import envs, evaluate
 from ppguide_jax.diffusion.policy import PolicyConfig
 from ppguide_jax.diffusion.train import TrainConfig
 from ppguide_jax.guidance.classifier import GuideTrainConfig, classifier_mode_config
@@ -58,3 +61,43 @@ def value_guide_config(cfg) -> GuideTrainConfig:
 
 def make_task_env(cfg):
   return envs.make_env(cfg.task, **dict(cfg.env))
+
+
+# The named PRNG streams of a sweep: stream i is fold_in(key(cfg.seed), i). The random-direction
+# controls and the guidance probe share stream 7 (neither feeds another stage).
+STREAMS = {"demos": 0, "policy": 1, "rollouts": 2, "mil": 3, "classifiers": 4, "episodes": 5, "branches": 6,
+           "controls": 7, "probe": 7}
+
+
+def stage_key(cfg, name: str) -> jax.Array:
+  """The PRNG key of stream ``name`` (see STREAMS) of the sweep's seed."""
+  return jax.random.fold_in(jax.random.key(cfg.seed), STREAMS[name])
+
+
+def episode_keys(cfg, split: int, n: int) -> np.ndarray:
+  """(n, 2) uint32 raw keys of the sweep's episodes of ``split`` (0 validation, 1 test): episode i
+  of a split gets the same key in every method and cell (paired evaluation)."""
+  return evaluate.episode_keys(stage_key(cfg, "episodes"), split, n)
+
+
+def _guide_apply(cfg, guide: str):
+  return (guide_config(cfg) if guide == "mil" else value_guide_config(cfg)).model().apply
+
+
+def method_policy_args(cfg, policy, stochastic_steps: int, *, family: str = "gradient", guide: str = "mil",
+                       num_candidates: int = 1, direction: str = "guide") -> dict:
+  """``evaluate.policy_args`` with the config's guide ("mil": the z classifiers, "value": the
+  action-value guide), sigma scaling and control stream."""
+  return evaluate.policy_args(policy, stochastic_steps, guide_apply=_guide_apply(cfg, guide),
+                              scale_by_sigma=cfg.eval.scale_by_sigma, control_key=stage_key(cfg, "controls"),
+                              family=family, num_candidates=num_candidates, direction=direction)
+
+
+def make_evaluator(cfg, env, policy, stochastic_steps: int, *, family: str = "gradient", guide: str = "mil",
+                   num_candidates: int = 1, num_lanes: int = 0, num_groups: int = 1, return_result: bool = False,
+                   direction: str = "guide"):
+  """``evaluate.make_evaluator`` with the config's guide, sigma scaling and control stream."""
+  return evaluate.make_evaluator(env, policy, stochastic_steps, guide_apply=_guide_apply(cfg, guide),
+                                 scale_by_sigma=cfg.eval.scale_by_sigma, control_key=stage_key(cfg, "controls"),
+                                 family=family, num_candidates=num_candidates, num_lanes=num_lanes,
+                                 num_groups=num_groups, return_result=return_result, direction=direction)

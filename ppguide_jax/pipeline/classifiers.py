@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppguide_jax import checkpoint
-from ppguide_jax.data.bags import flatten_instances
+from ppguide_jax.mil.bags import flatten_instances
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.guidance.classifier import train_guide_classifiers
-from ppguide_jax.pipeline.adapters import guide_config
-from ppguide_jax.pipeline.rollouts import load_bags
+from ppguide_jax.pipeline.adapters import guide_config, stage_key
+from ppguide_jax.pipeline.artifacts import load_bags
 
 
 def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
@@ -21,7 +21,7 @@ def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_d
   obs, act, _ = flatten_instances(bags)
   labels = labels.reshape(labels.shape[0], -1)
   gc = guide_config(cfg)
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 4)
+  key = stage_key(cfg, "classifiers")
   params, losses = train_guide_classifiers(key, obs, act, labels, gc,
                                            alphas_cumprod=policy.schedule.alphas_cumprod,
                                            learning_rate=cfg.classifier.learning_rate)
@@ -35,15 +35,6 @@ def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_d
                        for c in range(3)]
   checkpoint.save_arrays(os.path.join(out, "losses.npz"), {"loss": losses})
   return {"final_loss": float(np.asarray(losses)[:, -1].mean()), "train_recall_SR_FR_IR": recall}
-
-
-def guide_params_like(cfg, policy: DiffusionPolicy):
-  gc = guide_config(cfg)
-  c = policy.config
-  one = jax.eval_shape(lambda: gc.model().init(jax.random.key(0), jnp.zeros((1, c.obs_horizon, c.obs_dim)),
-                                               jnp.zeros((1, c.pred_horizon, c.act_dim)), jnp.zeros((1,), jnp.int32)))
-  z = len(cfg.z_grid)
-  return jax.tree.map(lambda s: jnp.zeros((z,) + s.shape, s.dtype), one)
 
 
 def about(cfg, env) -> str:

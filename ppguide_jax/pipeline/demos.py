@@ -17,6 +17,7 @@ import numpy as np
 
 from ppguide_jax import envs
 from ppguide_jax.data import demos as demos_lib
+from ppguide_jax.pipeline.adapters import log, stage_key
 
 
 def hdf5_path(cfg) -> str:
@@ -47,7 +48,7 @@ def _sha256(path: str) -> str:
 
 
 def stage_demos(cfg, env, out: str) -> dict:
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 0)
+  key = stage_key(cfg, "demos")
   key_gen, key_subset = jax.random.split(key)
   extra = {}
   if hdf5_path(cfg):
@@ -55,6 +56,8 @@ def stage_demos(cfg, env, out: str) -> dict:
     extra = {"source": hdf5_path(cfg), "source_sha256": _sha256(hdf5_path(cfg))}
   else:
     expert = envs.get_expert(cfg.task)
+    log(f"[demos] compiling the expert's episode, then {cfg.demos.num_episodes} episodes in batches of at most "
+        f"{cfg.demos.batch_size} (no progress until they finish)")
     demos = demos_lib.generate_demos(env, expert, key_gen, cfg.demos.num_episodes, cfg.demos.noise_std,
                                      batch_size=cfg.demos.batch_size)
   ok = demos_lib.keep_successful(demos)

@@ -9,8 +9,8 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.mil.train import bag_loss, fit_mil, mil_predict
-from ppguide_jax.pipeline.adapters import log, mil_config
-from ppguide_jax.pipeline.rollouts import load_bags
+from ppguide_jax.pipeline.adapters import log, mil_config, stage_key
+from ppguide_jax.pipeline.artifacts import load_bags
 
 
 def mil_split(num_bags: int, val_fraction: float, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
@@ -40,7 +40,7 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
         f"{'successful' if n_success == minority else 'failed'}: too few for the MIL's attention (and its "
         f"labels) to mean anything; use more rollout episodes or better checkpoints")
   mc = mil_config(cfg)
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 3)
+  key = stage_key(cfg, "mil")
   key_train, key_split = jax.random.split(key)
   train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split)
   select = str(cfg.mil.select)

@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import os
 
-import jax
 import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.data import demos as demos_lib
-from ppguide_jax.data.windows import make_windows
-from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
-from ppguide_jax.diffusion.train import policy_params_like, train_policy
-from ppguide_jax.pipeline.adapters import train_config
+from ppguide_jax.diffusion.windows import make_windows
+from ppguide_jax.diffusion.policy import DiffusionPolicy
+from ppguide_jax.diffusion.train import train_policy
+from ppguide_jax.pipeline.adapters import stage_key, train_config
 
 
 def stage_policy(cfg, policy: DiffusionPolicy, demos_dir: str, out: str) -> dict:
@@ -19,15 +18,11 @@ def stage_policy(cfg, policy: DiffusionPolicy, demos_dir: str, out: str) -> dict
   c = policy.config
   windows = make_windows(train.obs, train.actions, train.length, c.obs_horizon, c.pred_horizon, c.action_horizon)
   losses = []
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 1)
+  key = stage_key(cfg, "policy")
   epochs = train_policy(policy, windows, train_config(cfg), out, key, log_fn=lambda e, l: losses.append(l))
   checkpoint.save_arrays(os.path.join(out, "losses.npz"), {"loss": np.asarray(losses, np.float32)})
   return {"epochs": epochs, "num_windows": int(windows.size),
           "final_loss": float(losses[-1]) if losses else float("nan")}
-
-
-def load_policy_series(policy: DiffusionPolicy, policy_dir: str, epochs) -> PolicyParams:
-  return checkpoint.restore_stacked(os.path.join(policy_dir, "series"), list(epochs), policy_params_like(policy))
 
 
 def about(cfg, env) -> str:

@@ -8,7 +8,7 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.mil.relabel import class_counts, relabel
-from ppguide_jax.pipeline.rollouts import load_bags
+from ppguide_jax.pipeline.artifacts import load_bags
 
 
 def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:

@@ -1,4 +1,4 @@
-"""The runner: runs (or resumes) the stages of workdir.STAGE_TABLE in a locked work directory.
+"""The runner: runs (or resumes) the stages of stages.STAGE_TABLE in a locked work directory.
 
 It says what it does while it works: a line when a stage starts (``stage i/N [name] what it does,
 its size``), progress bars in episodes for the evaluation, a line when a stage ends with its time
@@ -9,6 +9,8 @@ training, the run stops and says what to delete).
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import math
 import os
 import shutil
@@ -21,11 +23,11 @@ import ml_collections
 from ppguide_jax import checkpoint
 from ppguide_jax import config as config_lib
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.methods import get_method
+from ppguide_jax.evaluate import get_method, method_episodes
 from ppguide_jax.pipeline.adapters import log, make_task_env, policy_config
 from ppguide_jax.pipeline.errors import PipelineError
-from ppguide_jax.pipeline.workdir import (STAGE_TABLE, STAGES, Context, Stage, Workdir, fingerprints,
-                                          save_config)
+from ppguide_jax.pipeline.stages import STAGE_TABLE, STAGES, Context, Stage
+from ppguide_jax.pipeline.workdir import Workdir, fingerprints, save_config
 
 # Reference U-Net, DDPM 100 steps, batch 28, on 2 CPU cores (benchmarks/RESULTS.md, "CPU reference").
 _CPU_CHUNKS_PER_S = 1.9
@@ -60,21 +62,17 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
   warning = gpu_preset_on_cpu_warning(cfg, env)
   if warning:
     log(warning)
-  _enable_compilation_cache(root)
   wd = Workdir(root, fingerprints(cfg))
-  with wd.lock():
-    save_config(wd.root, cfg)
-    timings: dict[str, float] = {}
-    d: dict[str, str] = {}
-    ctx = Context(cfg=cfg, env=env, policy=policy, root=wd.root, dirs=d, timings=timings, eval_order=eval_order)
-    start = time.time()
-    for i, stage in enumerate(plan, 1):
-      d[stage.name] = _run_stage(wd, stage, ctx, i, len(plan))
-    log("summary (stage times summed over every run that worked on them):")
-    for stage in d:
-      rec = wd.record(stage) or {}
-      log(f"  {stage:<12} {timings[stage]:8.1f} s  {_short(rec.get('summary', {}))}")
-    log(f"  {'total':<12} {sum(timings.values()):8.1f} s  (this process: {time.time() - start:.1f} s)")
+  with contextlib.ExitStack() as held:
+    try:
+      held.enter_context(wd.lock())
+    except OSError as e:  # a read-only work directory (its .lock cannot be created)
+      if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+        raise
+      return _read_only(wd, plan, e)
+    _enable_compilation_cache(root)
+    d, timings = _run_plan(wd, plan, Context(cfg=cfg, env=env, policy=policy, root=wd.root, dirs={}, timings={},
+                                             eval_order=eval_order))
   if "report" in d:
     log(f"report: {os.path.join(d['report'], 'report.md')}")
   else:
@@ -85,7 +83,7 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
 def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   """Writes ``<workdir>/report_partial/`` from what is finished, running nothing; returns its path.
 
-  For a sweep cut short (a GPU stint's time limit): the finished stages and the methods the
+  For a sweep cut short (e.g. by a batch scheduler's time limit): the finished stages and the methods the
   evaluation has finished so far (its partial folder, if begun with the current config). The
   report lists the methods still missing (all of them if only the branch diagnostics are done).
   Raises PipelineError if neither the branches stage nor any method of the evaluation is finished.
@@ -140,6 +138,38 @@ def _plan(cfg, until: str | None) -> list[Stage]:
   return plan
 
 
+def _run_plan(wd: Workdir, plan: list[Stage], ctx: Context) -> tuple[dict, dict]:
+  """Runs or finds every stage of ``plan`` (the lock held); prints the stage times."""
+  save_config(wd.root, ctx.cfg)
+  start = time.time()
+  for i, stage in enumerate(plan, 1):
+    ctx.dirs[stage.name] = _run_stage(wd, stage, ctx, i, len(plan))
+  log("summary (stage times summed over every run that worked on them):")
+  for stage in ctx.dirs:
+    rec = wd.record(stage) or {}
+    log(f"  {stage:<12} {ctx.timings[stage]:8.1f} s  {_short(rec.get('summary', {}))}")
+  log(f"  {'total':<12} {sum(ctx.timings.values()):8.1f} s  (this process: {time.time() - start:.1f} s)")
+  return ctx.dirs, ctx.timings
+
+
+def _read_only(wd: Workdir, plan: list[Stage], error: OSError) -> dict:
+  """A work directory that cannot be written: fine when every stage of the plan is finished with
+  this config and its files are intact (nothing to run; the report is where it was); else the
+  one-line error naming the first stage left and the fix."""
+  for stage in plan:
+    rec = wd.record(stage.name)
+    if rec is None or wd.changed_files(stage.name, rec):
+      raise PipelineError(f"work directory {wd.root} is not writable ({error.strerror}) and stage '{stage.name}' "
+                          f"is not finished with this config: copy it to a writable place (cp -r {wd.root} NEW) "
+                          f"and run with --workdir=NEW") from None
+  d = {stage.name: wd.done_dir(stage.name) for stage in plan}
+  timings = {stage.name: wd.record(stage.name)["wall_s"] for stage in plan}
+  log(f"work directory {wd.root} is read-only; every stage is finished with this config, nothing to run")
+  if "report" in d:
+    log(f"report: {os.path.join(d['report'], 'report.md')}")
+  return {"timings": timings, "dirs": d}
+
+
 def _check_workdir_path(workdir: str) -> str:
   root = os.path.abspath(workdir)
   if os.path.exists(root) and not os.path.isdir(root):
@@ -172,7 +202,11 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
       if not stage.rerun_if_changed:
         raise PipelineError(f"stage '{name}': {len(changed)} file(s) changed since it finished ({listed}): delete "
                             f"{wd.done_dir(name)} and rerun the same command to redo the stage")
-      log(f"[{name}] {len(changed)} file(s) changed since the stage finished ({listed}): re-running it")
+      if stage.redo_changed_only:
+        log(f"[{name}] {len(changed)} file(s) changed since the stage finished ({listed}): redoing only those")
+        wd.reopen(name, rec, changed)
+      else:
+        log(f"[{name}] {len(changed)} file(s) changed since the stage finished ({listed}): re-running it")
   log(f"stage {i}/{n} [{name}] {stage.about(ctx.cfg, ctx.env) if stage.about else ''}".rstrip())
   part = wd.begin(name)
   runs = wd.earlier_runs(name)
@@ -227,10 +261,9 @@ def gpu_preset_on_cpu_warning(cfg, env) -> str | None:
   preset = cfg.get("preset")
   if preset not in _GPU_PRESETS or jax.default_backend() != "cpu":
     return None
-  from ppguide_jax.pipeline.evaluation import _method_episodes
   calls = math.ceil(env.episode_length / cfg.policy.action_horizon)
   episodes = len(tuple(cfg.rollouts.epochs)) * cfg.rollouts.episodes_per_checkpoint
-  episodes += sum(_method_episodes(cfg, get_method(m)) for m in cfg.eval.methods)
+  episodes += sum(method_episodes(cfg, get_method(m)) for m in cfg.eval.methods)
   steps = cfg.policy.num_inference_steps or cfg.policy.num_train_steps
   chunks = episodes * calls * steps / 100  # in 100-step reference chunks
   hours, gpu_min = chunks / _CPU_CHUNKS_PER_S / 3600, chunks / _H100_CHUNKS_PER_S / 60

@@ -29,11 +29,9 @@ import numpy as np
 from ppguide_jax import checkpoint
 from ppguide_jax import video as video_lib
 from ppguide_jax.data.replay import executed_actions, replay_episodes
-from ppguide_jax.methods import get_method
-from ppguide_jax.pipeline.adapters import log
-from ppguide_jax.pipeline.classifiers import guide_params_like
-from ppguide_jax.pipeline.evaluation import evaluator_key, episode_keys, method_cells, method_policy_args
-from ppguide_jax.pipeline.policy import load_policy_series
+from ppguide_jax.evaluate import TEST_SPLIT, GuideItem, evaluator_key, get_method, method_cells
+from ppguide_jax.pipeline import artifacts
+from ppguide_jax.pipeline.adapters import episode_keys, log, method_policy_args
 from ppguide_jax.rollout import make_episode
 
 VIDEOS_FILE = "videos.json"
@@ -69,17 +67,15 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
       rows.extend({"method": name, "episode": int(i), "eval_success": bool(r["test"][0, i]), "rerun_success": None,
                    "steps": None, "file": None} for i in idx)
     return _write(out, epoch, no_gl, rows)
-  params = jax.tree.map(lambda x: x[0], load_policy_series(policy, policy_dir, (epoch,)))
-  guides = {"mil": checkpoint.load_tree(os.path.join(classifiers_dir, "params.msgpack"), guide_params_like(cfg, policy))}
-  test_keys = episode_keys(cfg, 1, cfg.eval.test_episodes)
+  params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, (epoch,)))
+  methods = [get_method(name) for name in _methods(cfg)]
+  guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, methods)
+  test_keys = episode_keys(cfg, TEST_SPLIT, cfg.eval.test_episodes)
   horizon = int(env.episode_length)
   episodes_fns = {}
   rows, qpos, lengths, fields = [], [], [], []
   for name in _methods(cfg):
     method = get_method(name)
-    if method.guide == "value" and "value" not in guides:
-      from ppguide_jax.pipeline.branches import load_value_guide
-      guides["value"] = load_value_guide(cfg, policy, branches_dir)
     r, idx = _picked(cfg, evaluation_dir, name)
     if not idx.size:
       continue
@@ -88,7 +84,7 @@ def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evalua
     if ek not in episodes_fns:
       episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
           cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3], direction=ek[4]))
-      run = lambda p, kd, m, a, episode=episode: episode(p, jax.random.wrap_key_data(kd), m, a + (p.net,))
+      run = lambda p, kd, m, a, episode=episode: episode(p, jax.random.wrap_key_data(kd), m, GuideItem(*a, p.net))
       episodes_fns[ek] = jax.jit(jax.vmap(run, in_axes=(None, 0, None, None)))
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
     args = (guides[method.guide], jnp.int32(zi), jnp.float32(w_sr), jnp.float32(w_fr), jnp.float32(shift),

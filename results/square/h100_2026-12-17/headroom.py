@@ -2,7 +2,7 @@
 
 Reads workdir_files/branches/branches.npz (the branches stage of this run: success of each of 8
 candidate chunks at 200 states under 4 continuation seeds) and prints
-`ppguide_jax.branch_stats.selection_headroom` of it (this run's report predates it):
+`ppguide_jax.analysis.branch_stats.selection_headroom` of it (this run's report predates it):
 - a variance decomposition of the branch outcome: between states, between the candidates of a
   state, and continuation noise, with the between-candidate variance that noise alone gives;
 - a split-half oracle: pick each state's best candidate on 2 of the 4 continuation seeds and score
@@ -20,7 +20,7 @@ import os
 import jax
 import numpy as np
 
-from ppguide_jax import branch_stats
+from ppguide_jax.analysis import branch_stats
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

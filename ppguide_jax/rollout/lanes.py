@@ -46,10 +46,10 @@ import jax.numpy as jnp
 from brax.envs.base import Env
 from flax import struct
 
-from ppguide_jax.data.bags import Bags
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.rollout import (GuidanceBuilder, StepCarry, check_env_policy, initial_carry, make_env_step,
-                                 make_policy_call, num_calls)
+from ppguide_jax.mil.bags import Bags
+from ppguide_jax.rollout.episode import (GuidanceBuilder, StepCarry, check_env_policy, initial_carry, make_env_step,
+                                         make_policy_call, num_calls)
 
 # build_call(params, guide_mask, guide_args) -> policy_call(carry: StepCarry, key_call) ->
 # (carry, (obs_chunk (T_o, obs_dim), chunk (T_p, act_dim), valid ())): one lane's policy call and
@@ -134,6 +134,125 @@ def _lane_axes(axes: Any) -> Any:
   return jax.tree.map(lambda ax: None if ax is None else 0, axes, is_leaf=lambda x: x is None)
 
 
+def _guide_axes(guide_axes: Any, guide_args: Any) -> Any:
+  """``make_refill``'s ``guide_axes``, with None (all shared) spelled out over ``guide_args``."""
+  if guide_axes is None:
+    return jax.tree.map(lambda _: None, guide_args)
+  return guide_axes
+
+
+def _load(lanes: _Lanes, take: jax.Array, reset: jax.Array, episode: jax.Array, starts: tuple) -> _Lanes:
+  """Lanes where ``reset``: a fresh start of ``episode`` (idle where not ``take``).
+
+  Args:
+    lanes: the K lanes.
+    take, reset: (K,) bool; episode: (K,) int32, the episode each taking lane loads.
+    starts: (carry (E, ...), key_policy (E,)), every episode's start.
+  """
+  carry_all, key_all = starts
+  e = key_all.shape[0]
+  row = jnp.clip(episode, 0, e - 1)
+  carry, key_policy = jax.tree.map(lambda x: x[row], (carry_all, key_all))
+  pick = lambda new, old: jax.tree.map(
+      lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+  return _Lanes(episode=jnp.where(reset, jnp.where(take, episode, e), lanes.episode),
+                call=jnp.where(reset, 0, lanes.call), key_policy=pick(key_policy, lanes.key_policy),
+                carry=pick(carry, lanes.carry))
+
+
+def _initial_lanes(starts: tuple, lane_ids: jax.Array, e_valid: jax.Array) -> _Lanes:
+  """Episodes 0..K-1 (K <= E) in lanes 0..K-1, idle where beyond ``e_valid``.
+
+  Args:
+    starts: (carry (E, ...), key_policy (E,)), every episode's start.
+    lane_ids: (K,) int32, 0..K-1.
+    e_valid: () int32, the episodes that run.
+  """
+  carry_all, key_all = starts
+  e, k = key_all.shape[0], lane_ids.shape[0]
+  carry0, key0 = jax.tree.map(lambda x: x[:k], (carry_all, key_all))
+  return _Lanes(episode=jnp.where(lane_ids < e_valid, lane_ids, e), call=jnp.zeros((k,), jnp.int32),
+                key_policy=key0, carry=carry0)
+
+
+def _empty_bags(rec: Any, num_episodes: int, calls: int) -> tuple:
+  """Zero bags (obs (E, L, T_o, obs_dim), act (E, L, T_p, act_dim), mask (E, L) False) shaped like
+  one lane step's record ``rec`` ((K, T_o, obs_dim), (K, T_p, act_dim), ...; shapes suffice)."""
+  e = num_episodes
+  return (jnp.zeros((e, calls) + rec[0].shape[1:], rec[0].dtype),
+          jnp.zeros((e, calls) + rec[1].shape[1:], rec[1].dtype), jnp.zeros((e, calls), bool))
+
+
+def _initial_loop(lanes0: _Lanes, bags0: Any, num_episodes: int, e_valid: jax.Array, horizon: int) -> _Loop:
+  """The loop before its first step: lanes ``lanes0`` (K,) started at step 0, the E per-episode
+  outputs empty (success_step horizon + 1, calls 0, lane and start -1 where not started)."""
+  e, k = num_episodes, lanes0.episode.shape[0]
+  started = jnp.arange(e) < jnp.minimum(k, e_valid)
+  return _Loop(lanes=lanes0, next_episode=jnp.minimum(jnp.int32(k), e_valid), step=jnp.int32(0),
+               success_step=jnp.full((e,), horizon + 1, jnp.int32), calls=jnp.zeros((e,), jnp.int32),
+               lane=jnp.where(started, jnp.arange(e), -1).astype(jnp.int32),
+               start=jnp.where(started, 0, -1).astype(jnp.int32), bags=bags0)
+
+
+def _record_bags(bags: tuple, rec: Any, active: jax.Array, lanes: _Lanes) -> tuple:
+  """Writes the K lanes' call records into their episodes' bags (E, L, ...) at each lane's call.
+
+  Args:
+    bags: (obs (E, L, T_o, obs_dim), act (E, L, T_p, act_dim), mask (E, L)).
+    rec: (obs_chunk (K, T_o, obs_dim), chunk (K, T_p, act_dim), ...), the step's records.
+    active: (K,) bool, lanes with an episode (idle lanes' records are dropped).
+    lanes: the lanes before the step (their episode and call index).
+  """
+  obs, act_, mask = bags
+  row = jnp.where(active, lanes.episode, obs.shape[0])  # out of range: dropped
+  return (obs.at[row, lanes.call].set(rec[0], mode="drop"),
+          act_.at[row, lanes.call].set(rec[1], mode="drop"),
+          mask.at[row, lanes.call].set(True, mode="drop"))
+
+
+def _advance(loop: _Loop, lanes: _Lanes, active: jax.Array, bags: Any, starts: tuple, lane_ids: jax.Array,
+             e_valid: jax.Array) -> _Loop:
+  """After a step's calls: finished episodes write their outcome, their lanes take the next ones.
+
+  Args:
+    loop: the loop before the step (its per-episode outputs are (E,)).
+    lanes: the K lanes after the step (carry updated, call counted).
+    active: (K,) bool, the lanes that had an episode during the step.
+    bags: the bags with the step recorded (or None).
+    starts: (carry (E, ...), key_policy (E,)), every episode's start.
+    lane_ids: (K,) int32, 0..K-1.
+    e_valid: () int32, the episodes that run.
+  """
+  e = loop.success_step.shape[0]
+  carry = lanes.carry
+  finished = active & carry.done
+  row = jnp.where(finished, lanes.episode, e)
+  out_step = loop.success_step.at[row].set(carry.success_step, mode="drop")
+  out_calls = loop.calls.at[row].set(lanes.call, mode="drop")
+  # The finished lanes, in lane order, take the next pending episodes.
+  rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
+  episode = loop.next_episode + rank
+  take = finished & (episode < e_valid)
+  lanes = _load(lanes, take, finished | ~active, episode, starts)
+  new_row = jnp.where(take, episode, e)
+  out_lane = loop.lane.at[new_row].set(lane_ids, mode="drop")
+  out_start = loop.start.at[new_row].set(loop.step + 1, mode="drop")
+  next_episode = jnp.minimum(loop.next_episode + jnp.sum(finished.astype(jnp.int32)), e_valid)
+  return _Loop(lanes=lanes, next_episode=next_episode, step=loop.step + 1, success_step=out_step,
+               calls=out_calls, lane=out_lane, start=out_start, bags=bags)
+
+
+def _refill_result(loop: _Loop, horizon: int) -> RefillResult:
+  """The finished loop's per-episode outputs (E,) as a RefillResult (bags where recorded)."""
+  success = loop.success_step <= horizon
+  bags = None
+  if loop.bags is not None:
+    obs, act_, mask = loop.bags
+    bags = Bags(obs_chunks=obs, act_chunks=act_, mask=mask, success=success)
+  return RefillResult(success=success, success_step=loop.success_step, calls=loop.calls, lane=loop.lane,
+                      start=loop.start, steps=loop.step, bags=bags)
+
+
 def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon: int, action_horizon: int,
                 num_lanes: int, guide_axes: Any = None, record_bags: bool = False) -> Callable:
   """Builds the pure lane-refill run of E episodes (E is the length of the key array).
@@ -176,84 +295,30 @@ def make_refill(env: Env, build_call: CallBuilder, *, horizon: int, obs_horizon:
     k = min(num_lanes, e)
     e_valid = jnp.int32(e) if num_valid is None else jnp.clip(jnp.asarray(num_valid, jnp.int32), 0, e)
     budget = step_budget(e, k, calls)
-    axes = guide_axes
-    if axes is None:
-      axes = jax.tree.map(lambda _: None, guide_args)
-    lane_axes = _lane_axes(axes)
-    fresh = jax.vmap(start)
-    over_lanes = jax.vmap(lane_call, in_axes=(None, None, lane_axes, 0, 0, 0))
+    axes = _guide_axes(guide_axes, guide_args)
+    vmapped = jax.vmap(lane_call, in_axes=(None, None, _lane_axes(axes), 0, 0, 0))
+    over_lanes = lambda lanes, lane_args: vmapped(params, guide_mask, lane_args, lanes.carry, lanes.key_policy,
+                                                  lanes.call)
     lane_ids = jnp.arange(k, dtype=jnp.int32)
-
     # Every episode's start (env.reset and its observation history), computed once for all E
     # episodes: a lane that takes an episode gathers its row, so no loop step runs env.reset.
-    carry_all, key_all = fresh(keys)
-
-    def load(lanes: _Lanes, take: jax.Array, reset: jax.Array, episode: jax.Array) -> _Lanes:
-      """Lanes where ``reset``: a fresh start of ``episode`` (idle where not ``take``)."""
-      row = jnp.clip(episode, 0, e - 1)
-      carry, key_policy = jax.tree.map(lambda x: x[row], (carry_all, key_all))
-      pick = lambda new, old: jax.tree.map(
-          lambda a, b: jnp.where(reset.reshape(reset.shape + (1,) * (a.ndim - 1)), a, b), new, old)
-      return _Lanes(episode=jnp.where(reset, jnp.where(take, episode, e), lanes.episode),
-                    call=jnp.where(reset, 0, lanes.call), key_policy=pick(key_policy, lanes.key_policy),
-                    carry=pick(carry, lanes.carry))
-
-    # Initial lanes: episodes 0..K-1 (K <= E), idle where beyond num_valid.
-    carry0, key0 = jax.tree.map(lambda x: x[:k], (carry_all, key_all))
-    lanes0 = _Lanes(episode=jnp.where(lane_ids < e_valid, lane_ids, e), call=jnp.zeros((k,), jnp.int32),
-                    key_policy=key0, carry=carry0)
+    starts = jax.vmap(start)(keys)
+    lanes0 = _initial_lanes(starts, lane_ids, e_valid)
     bags0 = None
     if record_bags:
-      _, rec = jax.eval_shape(lambda: over_lanes(params, guide_mask, _gather(guide_args, axes, lane_ids),
-                                                 carry0, key0, lanes0.call))
-      bags0 = (jnp.zeros((e, calls) + rec[0].shape[1:], rec[0].dtype),
-               jnp.zeros((e, calls) + rec[1].shape[1:], rec[1].dtype), jnp.zeros((e, calls), bool))
-    started = jnp.arange(e) < jnp.minimum(k, e_valid)
-    loop0 = _Loop(lanes=lanes0, next_episode=jnp.minimum(jnp.int32(k), e_valid), step=jnp.int32(0),
-                  success_step=jnp.full((e,), horizon + 1, jnp.int32), calls=jnp.zeros((e,), jnp.int32),
-                  lane=jnp.where(started, jnp.arange(e), -1).astype(jnp.int32),
-                  start=jnp.where(started, 0, -1).astype(jnp.int32), bags=bags0)
-
-    def cond_fn(loop: _Loop):
-      return (loop.step < budget) & jnp.any(loop.lanes.episode < e)
+      _, rec = jax.eval_shape(lambda: over_lanes(lanes0, _gather(guide_args, axes, lane_ids)))
+      bags0 = _empty_bags(rec, e, calls)
 
     def body(loop: _Loop) -> _Loop:
       lanes = loop.lanes
       active = lanes.episode < e
-      lane_args = _gather(guide_args, axes, jnp.clip(lanes.episode, 0, e - 1))
-      carry, rec = over_lanes(params, guide_mask, lane_args, lanes.carry, lanes.key_policy, lanes.call)
-      bags = loop.bags
-      if record_bags:
-        row = jnp.where(active, lanes.episode, e)  # out of range: dropped
-        obs, act_, mask = bags
-        bags = (obs.at[row, lanes.call].set(rec[0], mode="drop"),
-                act_.at[row, lanes.call].set(rec[1], mode="drop"),
-                mask.at[row, lanes.call].set(True, mode="drop"))
-      lanes = lanes.replace(carry=carry, call=lanes.call + 1)
-      finished = active & carry.done
-      row = jnp.where(finished, lanes.episode, e)
-      out_step = loop.success_step.at[row].set(carry.success_step, mode="drop")
-      out_calls = loop.calls.at[row].set(lanes.call, mode="drop")
-      # The finished lanes, in lane order, take the next pending episodes.
-      rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
-      episode = loop.next_episode + rank
-      take = finished & (episode < e_valid)
-      lanes = load(lanes, take, finished | ~active, episode)
-      new_row = jnp.where(take, episode, e)
-      out_lane = loop.lane.at[new_row].set(lane_ids, mode="drop")
-      out_start = loop.start.at[new_row].set(loop.step + 1, mode="drop")
-      next_episode = jnp.minimum(loop.next_episode + jnp.sum(finished.astype(jnp.int32)), e_valid)
-      return _Loop(lanes=lanes, next_episode=next_episode, step=loop.step + 1, success_step=out_step,
-                   calls=out_calls, lane=out_lane, start=out_start, bags=bags)
+      carry, rec = over_lanes(lanes, _gather(guide_args, axes, jnp.clip(lanes.episode, 0, e - 1)))
+      bags = _record_bags(loop.bags, rec, active, lanes) if record_bags else loop.bags
+      return _advance(loop, lanes.replace(carry=carry, call=lanes.call + 1), active, bags, starts, lane_ids, e_valid)
 
-    loop = jax.lax.while_loop(cond_fn, body, loop0)
-    success = loop.success_step <= horizon
-    bags = None
-    if record_bags:
-      obs, act_, mask = loop.bags
-      bags = Bags(obs_chunks=obs, act_chunks=act_, mask=mask, success=success)
-    return RefillResult(success=success, success_step=loop.success_step, calls=loop.calls, lane=loop.lane,
-                        start=loop.start, steps=loop.step, bags=bags)
+    loop = jax.lax.while_loop(lambda loop: (loop.step < budget) & jnp.any(loop.lanes.episode < e), body,
+                              _initial_loop(lanes0, bags0, e, e_valid, horizon))
+    return _refill_result(loop, horizon)
 
   return run
 

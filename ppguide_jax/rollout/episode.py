@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env
 from flax import struct
 
-from ppguide_jax.data.bags import Bags
+from ppguide_jax.mil.bags import Bags
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
 
 # guidance_builder(guide_args) -> guidance(cond, x_k, k) -> delta_eps, or None for no guidance.
@@ -47,19 +47,6 @@ class RolloutResult:
 def num_calls(horizon: int, action_horizon: int) -> int:
   """Policy calls per episode: ceil(horizon / T_a)."""
   return math.ceil(horizon / action_horizon)
-
-
-def even_batches(n: int, max_size: int, multiple: int = 1) -> tuple[int, int]:
-  """Splits n parallel episodes into ceil(n / max_size) equal batches (one compiled shape).
-
-  Returns (batch size, padded total): the batch size is rounded up to a multiple of
-  ``multiple`` (e.g. the device count), so 1200 with max_size 1024 gives (600, 1200), not 2 x 1024
-  with 848 padded; max_size <= 0 or >= n gives one batch of n (rounded up).
-  """
-  max_size = n if max_size <= 0 else min(max_size, n)
-  size = -(-n // -(-n // max(1, max_size)))
-  size = max(multiple, -(-size // multiple) * multiple)
-  return size, -(-n // size) * size
 
 
 @struct.dataclass

@@ -47,8 +47,9 @@ from brax.envs.base import Env
 from flax import struct
 
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
-from ppguide_jax.rollout import (StepCarry, check_env_policy, even_batches, execute_actions, initial_carry,
-                                 make_env_step, make_policy_call, num_calls)
+from ppguide_jax.rollout.batching import even_batches
+from ppguide_jax.rollout.episode import (StepCarry, check_env_policy, execute_actions, initial_carry, make_env_step,
+                                         make_policy_call, num_calls)
 
 
 @struct.dataclass
@@ -107,7 +108,7 @@ def policy_continuation(policy: DiffusionPolicy, *, stochastic_steps: int = 1) -
 
 def expert_continuation(expert, *, noise_std: float = 0.0,
                         init: Optional[Callable[[Any], Any]] = None) -> Continuation:
-  """A scripted expert (``envs.experts``) as the continuation, closed loop at every env step.
+  """A scripted expert (``envs`` (each task's ``EXPERT``)) as the continuation, closed loop at every env step.
 
   Args:
     expert: an ``Expert`` (``get_expert(name)``).
@@ -171,6 +172,131 @@ def _check_concrete_call(call, num_calls_: int, name: str = "call") -> None:
                      f"(L = ceil(horizon / T_a) = {num_calls_})")
 
 
+class _Setup(NamedTuple):
+  """What ``make_branch_fn`` fixes for all its functions (static)."""
+  env: Env
+  policy: DiffusionPolicy
+  env_step: Callable  # ``rollout.make_env_step(env, horizon=horizon)``
+  cont: Continuation
+  horizon: int
+  num_calls: int  # L = ceil(horizon / T_a)
+  num_candidates: int  # N
+  num_continuations: int  # R
+  stochastic_steps: int
+  no_guide: jax.Array  # (num_sampling_steps,) bool, all False
+
+
+def _replay(s: _Setup, params: PolicyParams, episode_key: jax.Array, call,
+            prefix_chunks: Optional[jax.Array] = None) -> StepCarry:
+  """``BranchFn.replay``: the episode's state before call ``call``.
+
+  The prefix re-samples each chunk with the episode's keys, or executes ``prefix_chunks`` (L, T_p,
+  act_dim), the bag's normalised ``act_chunks``.
+  """
+  c, L = s.policy.config, s.num_calls
+  _check_concrete_call(call, L)
+  if prefix_chunks is not None and prefix_chunks.shape != (L, c.pred_horizon, c.act_dim):
+    raise ValueError(f"prefix_chunks must be the bag's act_chunks (L={L}, T_p={c.pred_horizon}, "
+                     f"act_dim={c.act_dim}), got {prefix_chunks.shape}")
+  key_reset, key_policy = jax.random.split(episode_key)
+  carry = initial_carry(s.env, key_reset, obs_horizon=c.obs_horizon, horizon=s.horizon)
+  keys = jax.random.split(key_policy, L)[:L - 1]
+  policy_call = make_policy_call(s.policy, s.env_step, params, guide_mask=s.no_guide,
+                                 stochastic_steps=s.stochastic_steps)
+
+  def body(cr, xs):
+    j, k, chunk = xs
+    if chunk is None:
+      new, _ = policy_call(cr, k)
+    else:
+      new = execute_actions(s.env_step, cr, s.policy.executed(params, chunk))
+    return jax.tree.map(lambda a, b: jnp.where(j < call, a, b), new, cr), None
+
+  # A scan of static length L - 1, frozen after call c: on CPU a scan compiled alone replayed the
+  # rollout bit for bit and a while_loop did not; one prefix call per state is small next to
+  # the N x R branch lanes anyway.
+  # Calls go on after success as in make_episode (the env keeps stepping), so no done test.
+  stored = None if prefix_chunks is None else prefix_chunks[:L - 1]
+  carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys, stored))
+  return carry
+
+
+def _check_chunks(s: _Setup, cand_chunks: jax.Array) -> None:
+  c, N = s.policy.config, s.num_candidates
+  if cand_chunks.shape != (N, c.pred_horizon, c.act_dim):
+    raise ValueError(f"cand_chunks must be (num_candidates={N}, T_p={c.pred_horizon}, "
+                     f"act_dim={c.act_dim}), got {cand_chunks.shape}")
+
+
+def _continue_lane(s: _Setup, params: PolicyParams, carry: StepCarry, call: jax.Array, ctrl0: Any,
+                   actions: jax.Array, key_r: jax.Array) -> StepCarry:
+  """One branch from ``carry`` at call ``call`` (() int32): the candidate's ``actions`` (T_a,
+  act_dim) raw at that call, then the continuation (controller state ``ctrl0``, keys from
+  ``key_r``) call by call until the episode is done or L calls are reached; the final carry."""
+  c, L, cont = s.policy.config, s.num_calls, s.cont
+
+  def body(x):
+    j, cs, cr = x
+    key_begin, key_steps = jax.random.split(jax.random.fold_in(key_r, j))
+    is_cand = j == call
+    cs_new, plan = cont.begin(params, cs, cr, key_begin)
+
+    def step(y, xs):
+      cs_i, cr_i = y
+      i, k = xs
+      cs_i, a = cont.act(params, cs_i, plan, cr_i, i, k)
+      cr_i, _ = s.env_step(cr_i, jnp.where(is_cand, actions[i], a))
+      return (cs_i, cr_i), None
+
+    (cs_new, cr), _ = jax.lax.scan(step, (cs_new, cr),
+                                   (jnp.arange(c.action_horizon), jax.random.split(key_steps, c.action_horizon)))
+    cs = jax.tree.map(lambda old, new: jnp.where(is_cand, old, new), cs, cs_new)
+    return j + 1, cs, cr
+
+  _, _, final = jax.lax.while_loop(lambda x: (x[0] < L) & ~x[2].done, body, (call, ctrl0, carry))
+  return final
+
+
+def _from_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, cand_chunks: jax.Array,
+                key_cont: jax.Array) -> BranchResult:
+  """``BranchFn.from_state``: the N x R branches of ``cand_chunks`` (N, T_p, act_dim) from ``carry``."""
+  _check_chunks(s, cand_chunks)
+  _check_concrete_call(call, s.num_calls)
+  c = s.policy.config
+  call = jnp.asarray(call, jnp.int32)
+  cond = s.policy.cond_from_obs(params, carry.history[None])
+  ctrl0 = s.cont.init(params, carry.state)
+  cand_actions = s.policy.executed(params, cand_chunks)  # (N, T_a, act_dim) raw
+
+  def lane(actions: jax.Array, r: jax.Array):
+    final = _continue_lane(s, params, carry, call, ctrl0, actions, jax.random.fold_in(key_cont, r))
+    return final.success_step, final.history[-1]
+
+  over_r = jax.vmap(lane, in_axes=(None, 0))
+  success_step, final_obs = jax.vmap(over_r, in_axes=(0, None))(cand_actions, jnp.arange(s.num_continuations))
+  return BranchResult(success=success_step <= s.horizon, success_step=success_step, cand_chunks=cand_chunks,
+                      obs=cond.reshape(c.obs_horizon, c.obs_dim), valid=~carry.done, final_obs=final_obs)
+
+
+def _from_chunks(s: _Setup, params: PolicyParams, episode_key: jax.Array, call, cand_chunks: jax.Array,
+                 key: jax.Array, prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
+  """``BranchFn.from_chunks``: the replayed state's branches of the given candidates."""
+  _check_chunks(s, cand_chunks)
+  _check_concrete_call(call, s.num_calls)
+  _, key_cont = jax.random.split(key)
+  return _from_state(s, params, _replay(s, params, episode_key, call, prefix_chunks), call, cand_chunks, key_cont)
+
+
+def _at_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, key: jax.Array) -> BranchResult:
+  """``BranchFn.at_state``: N candidates (N, T_p, act_dim) sampled at ``carry``, then their branches."""
+  key_cand, key_cont = jax.random.split(key)
+  cond = s.policy.cond_from_obs(params, carry.history[None])
+  keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key_cand, jnp.arange(s.num_candidates))
+  chunks = jax.vmap(lambda k: s.policy.sample_chunk(params, cond, k, guide_mask=s.no_guide,
+                                                    stochastic_steps=s.stochastic_steps)[0])(keys)
+  return _from_state(s, params, carry, call, chunks, key_cont)
+
+
 def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candidates: int,
                    num_continuations: int, continuation: Optional[Continuation] = None,
                    stochastic_steps: int = 1) -> BranchFn:
@@ -194,103 +320,34 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
   check_env_policy(env, policy, horizon)
   c = policy.config
   L = num_calls(horizon, c.action_horizon)
-  N, R = num_candidates, num_continuations
   env_step = make_env_step(env, horizon=horizon)
   cont = policy_continuation(policy, stochastic_steps=stochastic_steps) if continuation is None else continuation
-  no_guide = jnp.zeros((c.num_sampling_steps,), bool)
+  s = _Setup(env=env, policy=policy, env_step=env_step, cont=cont, horizon=horizon, num_calls=L,
+             num_candidates=num_candidates, num_continuations=num_continuations, stochastic_steps=stochastic_steps,
+             no_guide=jnp.zeros((c.num_sampling_steps,), bool))
 
   def replay(params: PolicyParams, episode_key: jax.Array, call,
              prefix_chunks: Optional[jax.Array] = None) -> StepCarry:
-    _check_concrete_call(call, L)
-    if prefix_chunks is not None and prefix_chunks.shape != (L, c.pred_horizon, c.act_dim):
-      raise ValueError(f"prefix_chunks must be the bag's act_chunks (L={L}, T_p={c.pred_horizon}, "
-                       f"act_dim={c.act_dim}), got {prefix_chunks.shape}")
-    key_reset, key_policy = jax.random.split(episode_key)
-    carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=horizon)
-    keys = jax.random.split(key_policy, L)[:L - 1]
-    policy_call = make_policy_call(policy, env_step, params, guide_mask=no_guide,
-                                   stochastic_steps=stochastic_steps)
-
-    def body(cr, xs):
-      j, k, chunk = xs
-      if chunk is None:
-        new, _ = policy_call(cr, k)
-      else:
-        new = execute_actions(env_step, cr, policy.executed(params, chunk))
-      return jax.tree.map(lambda a, b: jnp.where(j < call, a, b), new, cr), None
-
-    # A scan of static length L - 1, frozen after call c: on CPU a scan compiled alone replayed the
-    # rollout bit for bit and a while_loop did not; one prefix call per state is small next to
-    # the N x R branch lanes anyway.
-    # Calls go on after success as in make_episode (the env keeps stepping), so no done test.
-    stored = None if prefix_chunks is None else prefix_chunks[:L - 1]
-    carry, _ = jax.lax.scan(body, carry, (jnp.arange(L - 1), keys, stored))
-    return carry
-
-  def check_chunks(cand_chunks):
-    if cand_chunks.shape != (N, c.pred_horizon, c.act_dim):
-      raise ValueError(f"cand_chunks must be (num_candidates={N}, T_p={c.pred_horizon}, "
-                       f"act_dim={c.act_dim}), got {cand_chunks.shape}")
+    return _replay(s, params, episode_key, call, prefix_chunks)
 
   def from_state(params: PolicyParams, carry: StepCarry, call, cand_chunks: jax.Array,
                  key_cont: jax.Array) -> BranchResult:
-    check_chunks(cand_chunks)
-    _check_concrete_call(call, L)
-    call = jnp.asarray(call, jnp.int32)
-    cond = policy.cond_from_obs(params, carry.history[None])
-    ctrl0 = cont.init(params, carry.state)
-    cand_actions = policy.executed(params, cand_chunks)  # (N, T_a, act_dim) raw
-
-    def lane(actions: jax.Array, r: jax.Array):
-      key_r = jax.random.fold_in(key_cont, r)
-
-      def body(x):
-        j, cs, cr = x
-        key_begin, key_steps = jax.random.split(jax.random.fold_in(key_r, j))
-        is_cand = j == call
-        cs_new, plan = cont.begin(params, cs, cr, key_begin)
-
-        def step(y, xs):
-          cs_i, cr_i = y
-          i, k = xs
-          cs_i, a = cont.act(params, cs_i, plan, cr_i, i, k)
-          cr_i, _ = env_step(cr_i, jnp.where(is_cand, actions[i], a))
-          return (cs_i, cr_i), None
-
-        (cs_new, cr), _ = jax.lax.scan(step, (cs_new, cr),
-                                       (jnp.arange(c.action_horizon), jax.random.split(key_steps, c.action_horizon)))
-        cs = jax.tree.map(lambda old, new: jnp.where(is_cand, old, new), cs, cs_new)
-        return j + 1, cs, cr
-
-      _, _, final = jax.lax.while_loop(lambda x: (x[0] < L) & ~x[2].done, body, (call, ctrl0, carry))
-      return final.success_step, final.history[-1]
-
-    over_r = jax.vmap(lane, in_axes=(None, 0))
-    success_step, final_obs = jax.vmap(over_r, in_axes=(0, None))(cand_actions, jnp.arange(R))
-    return BranchResult(success=success_step <= horizon, success_step=success_step, cand_chunks=cand_chunks,
-                        obs=cond.reshape(c.obs_horizon, c.obs_dim), valid=~carry.done, final_obs=final_obs)
+    return _from_state(s, params, carry, call, cand_chunks, key_cont)
 
   def from_chunks(params: PolicyParams, episode_key: jax.Array, call, cand_chunks: jax.Array,
                   key: jax.Array, prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
-    check_chunks(cand_chunks)
-    _check_concrete_call(call, L)
-    _, key_cont = jax.random.split(key)
-    return from_state(params, replay(params, episode_key, call, prefix_chunks), call, cand_chunks, key_cont)
+    return _from_chunks(s, params, episode_key, call, cand_chunks, key, prefix_chunks)
 
   def at_state(params: PolicyParams, carry: StepCarry, call, key: jax.Array) -> BranchResult:
-    key_cand, key_cont = jax.random.split(key)
-    cond = policy.cond_from_obs(params, carry.history[None])
-    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key_cand, jnp.arange(N))
-    chunks = jax.vmap(lambda k: policy.sample_chunk(params, cond, k, guide_mask=no_guide,
-                                                    stochastic_steps=stochastic_steps)[0])(keys)
-    return from_state(params, carry, call, chunks, key_cont)
+    return _at_state(s, params, carry, call, key)
 
   def branch(params: PolicyParams, episode_key: jax.Array, call, key: jax.Array,
              prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
-    return at_state(params, replay(params, episode_key, call, prefix_chunks), call, key)
+    return _at_state(s, params, _replay(s, params, episode_key, call, prefix_chunks), call, key)
 
   return BranchFn(branch=branch, from_chunks=from_chunks, from_state=from_state, at_state=at_state,
-                  replay=replay, num_calls=L, horizon=int(horizon), num_candidates=N, num_continuations=R)
+                  replay=replay, num_calls=L, horizon=int(horizon), num_candidates=num_candidates,
+                  num_continuations=num_continuations)
 
 
 def _state_sharding():
@@ -315,6 +372,83 @@ def _key_data(keys) -> np.ndarray:
   if hasattr(keys, "dtype") and jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
     keys = jax.random.key_data(keys)
   return np.asarray(keys, np.uint32)
+
+
+def _check_states(branch_fn: BranchFn, calls, episode_keys, prefix_chunks, valid_length) -> tuple:
+  """Validates ``run_branches``' per-state arguments against each other and the horizon.
+
+  Returns:
+    (calls (S,) ints, episode_keys (S, 2) uint32 key data, prefix_chunks (S, L, T_p, act_dim)
+    float32 or None).
+  """
+  calls = np.asarray(calls)
+  episode_keys = _key_data(episode_keys)
+  S = calls.shape[0] if calls.ndim == 1 else -1
+  if calls.ndim != 1 or S == 0:
+    raise ValueError(f"calls must be a non-empty (S,) array of call indices, got shape {calls.shape}")
+  if not np.issubdtype(calls.dtype, np.integer):
+    raise ValueError(f"calls must be integers, got dtype {calls.dtype}")
+  if episode_keys.shape != (S, 2):
+    raise ValueError(f"episode_keys must be (S={S},) keys or (S, 2) key data, got {episode_keys.shape}")
+  L = branch_fn.num_calls
+  bad = np.flatnonzero((calls < 0) | (calls >= L))
+  if bad.size:
+    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
+                     f"0..{L - 1} (horizon {branch_fn.horizon})")
+  if prefix_chunks is not None:
+    prefix_chunks = np.asarray(prefix_chunks, np.float32)
+    if prefix_chunks.shape[:2] != (S, L) or prefix_chunks.ndim != 4:
+      raise ValueError(f"prefix_chunks must be (S={S}, L={L}, T_p, act_dim), got {prefix_chunks.shape}")
+  if valid_length is not None:
+    valid_length = np.asarray(valid_length)
+    if valid_length.shape != (S,):
+      raise ValueError(f"valid_length must be (S={S},), got {valid_length.shape}")
+    bad = np.flatnonzero(calls >= valid_length)
+    if bad.size:
+      raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the bag's valid calls "
+                       f"(valid_length {valid_length[bad[0]]})")
+  return calls, episode_keys, prefix_chunks
+
+
+def _checkpoint_groups(params: PolicyParams, ckpt_index, calls: np.ndarray) -> list:
+  """The states by checkpoint: [(checkpoint index, or None for shared params, state indices)], the
+  indices of each group sorted by call index (stable). ``calls`` (S,); ``ckpt_index`` (S,) or None."""
+  S = calls.shape[0]
+  if ckpt_index is None:
+    groups = [(None, np.arange(S))]
+  else:
+    ckpt_index = np.asarray(ckpt_index)
+    num_ckpt = jax.tree.leaves(params)[0].shape[0]
+    if ckpt_index.shape != (S,) or not np.issubdtype(ckpt_index.dtype, np.integer):
+      raise ValueError(f"ckpt_index must be (S={S},) integers, got {ckpt_index.shape} {ckpt_index.dtype}")
+    if ckpt_index.min() < 0 or ckpt_index.max() >= num_ckpt:
+      raise ValueError(f"ckpt_index must be in [0, {num_ckpt}) (the params' checkpoint axis), got "
+                       f"[{ckpt_index.min()}, {ckpt_index.max()}]")
+    groups = [(int(ci), np.flatnonzero(ckpt_index == ci)) for ci in np.unique(ckpt_index)]
+  # Chunks of similar call indices: a vmapped while loop runs as long as its longest lane.
+  return [(ci, idx[np.argsort(calls[idx], kind="stable")]) for ci, idx in groups]
+
+
+def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
+                num_states: int) -> BranchResult:
+  """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
+
+  Each chunk is padded to ``size`` states with copies of its first; ``per_state`` holds the
+  per-state arrays with a leading (S,) axis (episode key data, calls, branch key data[, prefix
+  chunks]). Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
+  """
+  out, last_ci, p = None, object(), None
+  for ci, idx in work:
+    if ci != last_ci:
+      p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
+      last_ci = ci
+    padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
+    args = [jax.device_put(x[padded], sharded) for x in per_state]
+    res = jax.device_get(fn(p, *args[:3], args[3] if len(args) > 3 else None))
+    if out is None:
+      out = jax.tree.map(lambda a: np.zeros((num_states,) + a.shape[1:], a.dtype), res)
+    out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)
+  return out
 
 
 def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls, key: jax.Array, *,
@@ -348,45 +482,9 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   Returns:
     BranchResult of NumPy arrays with a leading state axis S, in the order of ``calls``.
   """
-  calls = np.asarray(calls)
-  episode_keys = _key_data(episode_keys)
-  S = calls.shape[0] if calls.ndim == 1 else -1
-  if calls.ndim != 1 or S == 0:
-    raise ValueError(f"calls must be a non-empty (S,) array of call indices, got shape {calls.shape}")
-  if not np.issubdtype(calls.dtype, np.integer):
-    raise ValueError(f"calls must be integers, got dtype {calls.dtype}")
-  if episode_keys.shape != (S, 2):
-    raise ValueError(f"episode_keys must be (S={S},) keys or (S, 2) key data, got {episode_keys.shape}")
-  L = branch_fn.num_calls
-  bad = np.flatnonzero((calls < 0) | (calls >= L))
-  if bad.size:
-    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
-                     f"0..{L - 1} (horizon {branch_fn.horizon})")
-  if prefix_chunks is not None:
-    prefix_chunks = np.asarray(prefix_chunks, np.float32)
-    if prefix_chunks.shape[:2] != (S, L) or prefix_chunks.ndim != 4:
-      raise ValueError(f"prefix_chunks must be (S={S}, L={L}, T_p, act_dim), got {prefix_chunks.shape}")
-  if valid_length is not None:
-    valid_length = np.asarray(valid_length)
-    if valid_length.shape != (S,):
-      raise ValueError(f"valid_length must be (S={S},), got {valid_length.shape}")
-    bad = np.flatnonzero(calls >= valid_length)
-    if bad.size:
-      raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the bag's valid calls "
-                       f"(valid_length {valid_length[bad[0]]})")
-  if ckpt_index is None:
-    groups = [(None, np.arange(S))]
-  else:
-    ckpt_index = np.asarray(ckpt_index)
-    num_ckpt = jax.tree.leaves(params)[0].shape[0]
-    if ckpt_index.shape != (S,) or not np.issubdtype(ckpt_index.dtype, np.integer):
-      raise ValueError(f"ckpt_index must be (S={S},) integers, got {ckpt_index.shape} {ckpt_index.dtype}")
-    if ckpt_index.min() < 0 or ckpt_index.max() >= num_ckpt:
-      raise ValueError(f"ckpt_index must be in [0, {num_ckpt}) (the params' checkpoint axis), got "
-                       f"[{ckpt_index.min()}, {ckpt_index.max()}]")
-    groups = [(int(ci), np.flatnonzero(ckpt_index == ci)) for ci in np.unique(ckpt_index)]
-  # Chunks of similar call indices: a vmapped while loop runs as long as its longest lane.
-  groups = [(ci, idx[np.argsort(calls[idx], kind="stable")]) for ci, idx in groups]
+  calls, episode_keys, prefix_chunks = _check_states(branch_fn, calls, episode_keys, prefix_chunks, valid_length)
+  S = calls.shape[0]
+  groups = _checkpoint_groups(params, ckpt_index, calls)
   state_keys = np.asarray(jax.random.key_data(
       jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
   sharded, replicated, ndev = _state_sharding()
@@ -396,19 +494,8 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   if desc is not None:
     from tqdm.auto import tqdm
     work = tqdm(work, desc=desc, unit="chunk", leave=False)
-  out, last_ci, p = None, object(), None
-  for ci, idx in work:
-    if ci != last_ci:
-      p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
-      last_ci = ci
-    padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
-    per_state = (episode_keys, calls.astype(np.int32), state_keys) + (() if prefix_chunks is None else (prefix_chunks,))
-    args = [jax.device_put(x[padded], sharded) for x in per_state]
-    res = jax.device_get(fn(p, *args[:3], args[3] if prefix_chunks is not None else None))
-    if out is None:
-      out = jax.tree.map(lambda a: np.zeros((S,) + a.shape[1:], a.dtype), res)
-    out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)
-  return out
+  per_state = (episode_keys, calls.astype(np.int32), state_keys) + (() if prefix_chunks is None else (prefix_chunks,))
+  return _run_chunks(fn, params, work, per_state, size, sharded, replicated, S)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -1,0 +1,133 @@
+"""Running a method's items in equal chunks, sharded over the local devices, each finished chunk
+cached in the stage folder so that an interrupted method resumes at its last finished chunk."""
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+import time
+
+import jax
+import numpy as np
+
+from ppguide_jax import checkpoint
+from ppguide_jax.pipeline.adapters import log
+from ppguide_jax.rollout.batching import even_batches
+
+
+def _mesh_sharding():
+  devices = jax.local_devices()
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("items",))
+  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("items")), len(devices)
+
+
+def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: int, desc: str,
+              extra: tuple = (), batch: int | None = None, cache: str | None = None) -> np.ndarray:
+  """Runs items in equal chunks of at most ``chunk`` (one compile), sharded over local devices.
+
+  keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr and each array of ``extra`` (further
+  per-item arguments of ``fn``, after w_fr): (n,). Returns (C, n) bool.
+  The n items are split into ceil(n / chunk) equal chunks (rounded up to a multiple of the
+  device count), so 1200 items with chunk 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
+  a set smaller than ``chunk`` runs at its own size (one more compiled shape, cached by jit).
+  With ``batch`` every chunk has exactly that size instead (one compiled shape shared by calls
+  with different n, e.g. a method's validation and test items). The last chunk is padded with
+  copies of the first item, whose results are dropped.
+  With ``cache`` (a path prefix) each finished chunk is written to ``<cache>.<i>.npz`` (atomically,
+  with a digest of its items' arguments) and a rerun takes a chunk from there when the digest
+  matches, so an interrupted method resumes at its last finished chunk; ``clear_chunks`` removes
+  the files once the method's result is written.
+  """
+  sharding, ndev = _mesh_sharding()
+  n = keys.shape[0]
+  if batch is None:
+    chunk, n_pad = even_batches(n, chunk, ndev)
+  else:
+    chunk = -(-int(batch) // ndev) * ndev
+    n_pad = -(-n // chunk) * chunk
+  pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x
+  arrays = [pad(np.asarray(x)) for x in (keys, z_idx, w_sr, w_fr) + tuple(extra)]
+  from tqdm.auto import tqdm
+  # Counts episodes (items x checkpoints), so the ETA is in the unit a person plans with; the
+  # first chunk includes the compile.
+  leaves = jax.tree.leaves(params)
+  num_ckpt = int(leaves[0].shape[0]) if leaves and getattr(leaves[0], "ndim", 0) else None
+  bar = tqdm(total=n * num_ckpt if num_ckpt else None, desc=desc, unit="episode", leave=False)
+  outs = []
+  for i, s in enumerate(range(0, n_pad, chunk)):
+    host = [x[s:s + chunk] for x in arrays]
+    path = f"{cache}.{i:03d}.npz" if cache else None
+    digest = _chunk_digest(host, mask, min(chunk, n - s)) if cache else ""
+    cached = _load_chunk(path, digest) if cache else None
+    if cached is not None:
+      outs.append(cached)
+    else:
+      start = time.time()
+      args = [jax.device_put(x, sharding) for x in host]
+      # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
+      kw = {"num_valid": min(chunk, n - s)} if getattr(fn, "num_lanes", 0) else {}
+      outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
+      if cache:
+        checkpoint.save_arrays(path, {"success": outs[-1], "digest": np.asarray(digest),
+                                      "wall_s": np.float32(time.time() - start)})
+    if bar.total is None:
+      bar.total = n * outs[-1].shape[0]
+    bar.update(max(0, min(chunk, n - s)) * outs[-1].shape[0])
+  bar.close()
+  return np.concatenate(outs, axis=1)[:, :n]
+
+
+def _chunk_digest(host: list, mask, num_valid: int) -> str:
+  """sha256 of a chunk's per-item arguments, the guided-step mask and the count of real items."""
+  h = hashlib.sha256()
+  for x in host + ([] if mask is None else [np.asarray(mask)]):
+    x = np.ascontiguousarray(x)
+    h.update(f"{x.dtype}{x.shape}".encode())
+    h.update(x.tobytes())
+  h.update(str(num_valid).encode())
+  return h.hexdigest()
+
+
+def _load_chunk(path: str, digest: str) -> np.ndarray | None:
+  """A cached chunk's (C, chunk) success if the file exists, reads and has this digest, else None."""
+  if not os.path.exists(path):
+    return None
+  try:
+    r = checkpoint.load_arrays(path)
+  except checkpoint.CheckpointError as e:
+    log(f"[evaluation] ignoring unreadable chunk file: {e}")
+    return None
+  if str(r.get("digest", "")) != digest:
+    log(f"[evaluation] ignoring {os.path.basename(path)}: written for other items")
+    return None
+  return r["success"]
+
+
+def chunk_wall_s(cache: str) -> float:
+  """Seconds the cached chunks of ``cache`` took when they ran (0 if none)."""
+  total = 0.0
+  for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
+    try:
+      total += float(checkpoint.load_arrays(path).get("wall_s", 0.0))
+    except checkpoint.CheckpointError:
+      pass
+  return total
+
+
+def clear_chunks(cache: str) -> None:
+  for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
+    os.remove(path)
+
+
+def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, chunk: int,
+             desc: str, shift: float = 0.0, rep_alt: bool = False, batch: int | None = None,
+             cache: str | None = None) -> np.ndarray:
+  """One grid cell (z index, w_sr, w_fr[, shift, repulsion]) on every episode key, as the test split runs it.
+
+  keys: (n, 2) uint32 raw episode keys. Returns (C, n) bool success.
+  """
+  n = keys.shape[0]
+  full = lambda v, dt: np.full((n,), v, dt)
+  return run_items(fn, params, guide_params, mask, keys, full(z_i, np.int32), full(w_sr, np.float32),
+                   full(w_fr, np.float32), chunk, desc, extra=(full(shift, np.float32), full(rep_alt, bool)),
+                   batch=batch, cache=cache)

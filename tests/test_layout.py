@@ -1,0 +1,94 @@
+"""The library's layout: its parts import only the parts below them, and functions fit on a screen.
+
+Read from the source (ast), so lazy imports inside functions count too. The layers, lowest
+first; a module may import its own part and any part of a lower layer, never a higher one.
+"""
+import ast
+import os
+
+import pytest
+
+ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "ppguide_jax")
+
+LAYERS = (
+    ("runtime", "checkpoint"),
+    ("diffusion",),
+    ("mil",),
+    ("guidance",),
+    ("envs",),
+    ("rollout",),
+    ("data",),
+    ("analysis",),
+    ("evaluate",),
+    ("config",),
+    ("report", "video"),
+    ("pipeline",),
+    ("table",),
+)
+LAYER = {part: i for i, parts in enumerate(LAYERS) for part in parts}
+MAX_FUNCTION_LINES = 80
+
+
+def _modules():
+  for d, _, files in os.walk(ROOT):
+    for f in files:
+      if f.endswith(".py"):
+        path = os.path.join(d, f)
+        rel = os.path.relpath(path, ROOT)
+        yield rel, ast.parse(open(path).read(), path)
+
+
+def _part(rel: str) -> str:
+  """The library part of a module path relative to ppguide_jax/ ("rollout/lanes.py" -> "rollout")."""
+  return rel.split(os.sep)[0].removesuffix(".py")
+
+
+def _imported_parts(tree) -> set:
+  parts = set()
+  for node in ast.walk(tree):
+    names = []
+    if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+      if node.module == "ppguide_jax":
+        names = [f"ppguide_jax.{a.name}" for a in node.names]
+      else:
+        names = [node.module]
+    elif isinstance(node, ast.Import):
+      names = [a.name for a in node.names]
+    parts.update(n.split(".")[1] for n in names if n.startswith("ppguide_jax.") and len(n.split(".")) > 1)
+  return parts
+
+
+def test_every_part_has_a_layer():
+  parts = {_part(rel) for rel, _ in _modules()} - {"__init__"}
+  assert parts <= set(LAYER), f"parts without a layer: {sorted(parts - set(LAYER))}"
+
+
+def test_no_upward_imports():
+  """No module imports a part of a higher layer (so the parts' import graph has no cycle)."""
+  upward = []
+  for rel, tree in _modules():
+    part = _part(rel)
+    if part == "__init__":  # the package root re-exports the public API from every part
+      continue
+    for other in _imported_parts(tree):
+      if other != part and other in LAYER and LAYER[other] > LAYER[part]:
+        upward.append(f"{rel} imports {other}")
+  assert not upward, "\n".join(upward)
+
+
+def test_the_check_sees_an_upward_import():
+  tree = ast.parse("def f():\n  from ppguide_jax.pipeline import adapters\n")
+  assert _imported_parts(tree) == {"pipeline"} and LAYER["pipeline"] > LAYER["rollout"]
+  assert _imported_parts(ast.parse("from ppguide_jax import config as c")) == {"config"}
+
+
+@pytest.mark.parametrize("limit", [MAX_FUNCTION_LINES])
+def test_functions_fit_on_a_screen(limit):
+  long = []
+  for rel, tree in _modules():
+    for node in ast.walk(tree):
+      if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+        n = node.end_lineno - node.lineno + 1
+        if n > limit:
+          long.append(f"{rel}:{node.lineno} {node.name} ({n} lines)")
+  assert not long, "\n".join(long)
