@@ -113,7 +113,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   import numpy as np
 
   from ppguide_jax import checkpoint
-  from ppguide_jax import pipeline
+  from ppguide_jax.diffusion.policy import DiffusionPolicy
   from ppguide_jax.pipeline import adapters, artifacts, chunks
   from ppguide_jax import report as report_lib
   from ppguide_jax.evaluate.methods import get_method
@@ -134,7 +134,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
     name = f"DDPM {cfg.policy.num_train_steps}" if sampler == "ddpm" else f"DDIM {steps}"
     with cfg.unlocked():
       cfg.policy.sampler, cfg.policy.num_inference_steps = sampler, steps
-    policy = pipeline.DiffusionPolicy(adapters.policy_config(cfg, env))
+    policy = DiffusionPolicy(adapters.policy_config(cfg, env))
     params = artifacts.load_policy_series(policy, wd.done_dir("policy"), epochs)
     guide = artifacts.guide_params_like(cfg, policy)  # zeros: DP never calls the classifier
     fn = adapters.make_evaluator(cfg, env, policy, 1)

@@ -349,6 +349,26 @@ def _table_lines(rows: list[dict]) -> list[str]:
   return lines
 
 
+def _identical_lines(results: dict) -> list[str]:
+  """A sentence for each group of methods whose test outcomes are equal episode for episode (on
+  the same paired seeds): their rows are then identical, and that is why."""
+  groups: list[list[str]] = []
+  for name, r in results.items():
+    for g in groups:
+      if np.array_equal(np.asarray(results[g[0]]["test"]), np.asarray(r["test"])):
+        g.append(name)
+        break
+    else:
+      groups.append([name])
+  lines = []
+  for g in (g for g in groups if len(g) > 1):
+    dp = " (DP included: guidance changed no episode's outcome)" if "DP" in g else ""
+    lines.append(f"{', '.join(g)}: the same outcome on every test episode{dp}. On the same seeds, methods whose "
+                 f"corrections are too small to move any chunk across a decision give identical rows; the guidance "
+                 f"probe (experiments/probe_guidance.py) measures how far they move the chunks.")
+  return [""] + lines if lines else []
+
+
 def _evaluation_time_lines(results: dict) -> list[str]:
   """The evaluation's episodes and time, each method's own (none for a partial evaluation, which
   has no stage summary yet)."""
@@ -419,6 +439,7 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   lines += _size_lines(cfg)
   lines += _missing_lines(cfg, results)
   lines += _table_lines(rows)
+  lines += _identical_lines(results)
   lines += _evaluation_time_lines(results)
   lines += _stage_lines(dirs, timings, stage_summaries)
   lines += _mil_lines(cfg, mil_outputs, stage_summaries.get("mil", {}))

@@ -191,7 +191,7 @@ def test_fit_mil_bad_select_and_val_bags_raise():
 
 
 def test_mil_split_is_seeded_disjoint_and_complete():
-  from ppguide_jax.pipeline import mil_split
+  from ppguide_jax.pipeline.mil import mil_split
   key = jax.random.key(3)
   train, val = mil_split(50, 0.2, key)
   assert val.size == 10 and train.size == 40
@@ -207,13 +207,31 @@ def test_mil_split_is_seeded_disjoint_and_complete():
   assert tr.size == 1 and va.size == 1
 
 
+def test_mil_split_keeps_an_episode_seed_on_one_side():
+  """The rollouts' bags of one seed (5 checkpoints x 10 seeds, bag i = seed i % 10) share their
+  initial state: the split holds out whole seeds, 2 of 10 at 0.2; without groups it splits bags
+  as before (the grouped split with one group per bag is the same split)."""
+  from ppguide_jax.pipeline.mil import mil_split
+  key = jax.random.key(3)
+  seeds = np.arange(50) % 10
+  train, val = mil_split(50, 0.2, key, groups=seeds)
+  assert val.size == 10 and train.size == 40
+  assert not set(seeds[train]) & set(seeds[val]) and len(set(seeds[val])) == 2
+  np.testing.assert_array_equal(np.sort(np.concatenate([train, val])), np.arange(50))
+  ungrouped = mil_split(50, 0.2, key)
+  one_each = mil_split(50, 0.2, key, groups=np.arange(50))
+  np.testing.assert_array_equal(ungrouped[1], one_each[1])
+  # An ungrouped split of the same bags mixes seeds (what the grouping prevents).
+  assert set(seeds[ungrouped[0]]) & set(seeds[ungrouped[1]])
+
+
 @pytest.mark.parametrize("signal", [False, True])
 def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
   """Random labels: the MIL memorises its training bags but the held-out accuracy stays low;
   labels carried by one instance's feature: the held-out accuracy is high too."""
   from ppguide_jax import checkpoint
   from ppguide_jax.config import base_config
-  from ppguide_jax.pipeline import stage_mil
+  from ppguide_jax.pipeline.mil import stage_mil
   rng = np.random.default_rng(0)
   n, l = 160, 6
   obs = rng.normal(size=(n, l, 2, 4)).astype(np.float32)
@@ -248,7 +266,7 @@ def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
 def test_stage_mil_warns_about_too_few_bags_of_one_outcome(tmp_path, capsys):
   from ppguide_jax import checkpoint
   from ppguide_jax.config import base_config
-  from ppguide_jax.pipeline import stage_mil
+  from ppguide_jax.pipeline.mil import stage_mil
   rng = np.random.default_rng(1)
   n, l = 48, 4
   success = np.zeros(n, bool)

@@ -209,3 +209,17 @@ def test_pooled_rows_cluster_by_seed():
     r = _pooled_rows(base, other)[("all", "PPGuide")]
     hits += r["diff_low"] <= 0.05 <= r["diff_high"]
   assert 0.92 <= hits / 300 <= 0.98, hits / 300
+
+
+def test_identical_outcomes_are_named_once_per_group():
+  from ppguide_jax.report import _identical_lines
+  rng = np.random.default_rng(0)
+  a, b = rng.random((2, 50)) < 0.5, rng.random((2, 50)) < 0.5
+  results = {"DP": {"test": a}, "PPGuide": {"test": b}, "PPGuide-CG": {"test": b.copy()}, "Rerank": {"test": a.copy()}}
+  lines = [l for l in _identical_lines(results) if l]
+  assert len(lines) == 2
+  assert lines[0].startswith("DP, Rerank: the same outcome on every test episode (DP included")
+  assert lines[1].startswith("PPGuide, PPGuide-CG: the same outcome") and "DP included" not in lines[1]
+  flipped = b.copy()
+  flipped[0, 0] = ~flipped[0, 0]
+  assert _identical_lines({"PPGuide": {"test": b}, "PPGuide-CG": {"test": flipped}}) == []

@@ -105,15 +105,21 @@ def _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats) -
   return auc, cls_scores, mil_att
 
 
-def _value_guide(cfg, policy, obs, cands, succ, key, key_stats, auc: dict) -> tuple:
-  """The action-value guide: out of fold for its AUC (added to ``auc``), then on all states for the
-  Value-* methods. Returns (params, losses, out-of-fold scores (S, N))."""
+def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) -> tuple:
+  """The action-value guide: out of fold for its AUC (added to ``auc``; the folds split the episodes
+  ``bag`` (S,), not the states), then on all states for the Value-* methods. Returns (params, losses,
+  out-of-fold scores (S, N))."""
   s, n = cands.shape[:2]
   vc = value_guide_config(cfg)
   rate = succ.mean(-1)
   abar = policy.schedule.alphas_cumprod
   key_value = jax.random.fold_in(key, _KEY_VALUE)
-  fold = np.asarray(jax.random.permutation(jax.random.fold_in(key_value, 0), s)) % 2
+  # Folds by episode: the states of one bag (its calls at several positions) share their history,
+  # so a state scored out of fold must not have a sibling in the training fold.
+  by_bag = np.unique(bag).size >= 2
+  ids = np.unique(bag) if by_bag else np.arange(s)
+  group = np.searchsorted(ids, bag) if by_bag else np.arange(s)
+  fold = (np.asarray(jax.random.permutation(jax.random.fold_in(key_value, 0), ids.size)) % 2)[group]
   value_oof = np.zeros((s, n), np.float32)
   if s >= 2:
     for f in (0, 1):
@@ -171,7 +177,8 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
           "headroom": headroom_summary(succ, positions, jax.random.fold_in(key_stats, 4))}
   cls_params = artifacts.load_classifiers(cfg, policy, classifiers_dir)
   auc, cls_scores, mil_att = _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats)
-  value_params, value_losses, value_oof = _value_guide(cfg, policy, obs, cands, succ, key, key_stats, auc)
+  value_params, value_losses, value_oof = _value_guide(cfg, policy, obs, cands, succ, np.asarray(sel.bag), key,
+                                                       key_stats, auc)
   diag["auc"] = auc
   diag["gradient_anatomy"], diag["recall_SR_FR_IR"] = _gradient_anatomy(cfg, policy, rollouts_dir, relabel_dir,
                                                                          cls_params)

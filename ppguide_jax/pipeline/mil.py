@@ -13,15 +13,22 @@ from ppguide_jax.pipeline.adapters import log, mil_config, stage_key
 from ppguide_jax.pipeline.artifacts import load_bags
 
 
-def mil_split(num_bags: int, val_fraction: float, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+def mil_split(num_bags: int, val_fraction: float, key: jax.Array,
+              groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
   """A seeded split of bag indices into (train, held-out), each sorted.
 
-  ``round(val_fraction * num_bags)`` bags are held out, but never all of them (at least one bag
+  ``groups`` (num_bags,) ints: bags of one group go to the same side (the rollouts' bags of one
+  episode seed share their initial state and noise keys across checkpoints, so a held-out bag
+  whose seed also trains would measure memory, not generalisation). None: every bag its own group.
+  ``round(val_fraction * G)`` of the G groups are held out, but never all of them (at least one
   trains) and none when ``val_fraction`` is 0.
   """
-  n_val = min(int(round(val_fraction * num_bags)), num_bags - 1) if val_fraction > 0 else 0
-  perm = np.asarray(jax.random.permutation(key, num_bags))
-  return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+  groups = np.arange(num_bags) if groups is None else np.asarray(groups)
+  ids = np.unique(groups)
+  n_val = min(int(round(val_fraction * ids.size)), ids.size - 1) if val_fraction > 0 else 0
+  perm = ids[np.asarray(jax.random.permutation(key, ids.size))]
+  held = np.isin(groups, perm[:n_val])
+  return np.flatnonzero(~held), np.flatnonzero(held)
 
 
 # Fewer bags than this of the rarer outcome: the MIL's contrast (and its attention) means little.
@@ -42,7 +49,9 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
   mc = mil_config(cfg)
   key = stage_key(cfg, "mil")
   key_train, key_split = jax.random.split(key)
-  train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split)
+  # Bag i is episode i % n of its checkpoint: one group per episode seed (same initial state).
+  seeds = np.arange(bags.num_bags) % int(cfg.rollouts.episodes_per_checkpoint)
+  train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split, groups=seeds)
   select = str(cfg.mil.select)
   train_bags = jax.tree.map(lambda a: a[train_idx], bags)
   val_bags = jax.tree.map(lambda a: a[val_idx], bags) if val_idx.size else None
