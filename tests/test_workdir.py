@@ -145,7 +145,7 @@ def test_optional_stage_changes_later_stages_only_when_they_read_it(monkeypatch)
 def test_a_stage_cannot_read_a_later_one():
   table = (Stage("a", (), ("b",), lambda c, out: {}), Stage("b", (), (), lambda c, out: {}))
   with pytest.raises(AssertionError, match="reads"):
-    workdir._check_order(table)
+    stages._check_order(table)
 
 
 def test_branches_section_switched_off_keeps_fingerprints():
