@@ -20,6 +20,7 @@ route, for paired re-analysis) and success_vs_shift.png (atomically).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -99,19 +100,24 @@ def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidat
 
 
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
-              candidates: int = 8, log=print) -> dict:
+              candidates: int = 8, log=print, done: dict | None = None, on_cell=None) -> dict:
   """Runs every cell on the same episode keys.
 
   Args:
     params: PolicyParams stacked over C checkpoints.
     guides: {"mil": (N_z, ...) classifier params, "value": (1, ...) value-guide params (optional)}.
     cells: the cells; keys: (E, 2) raw episode keys.
+    done: results of cells finished earlier ({label: result}); those cells are not run again.
+    on_cell: called as ``on_cell(cell, result)`` after each newly run cell (e.g. to save it).
 
   Returns:
     {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}}.
   """
-  runners, out = {}, {}
+  runners, out = {}, dict(done or {})
   for cell in cells:
+    if cell.label in out:
+      log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} (finished earlier)")
+      continue
     method = get_method(cell.method)
     ek = evaluator_key(cfg, method)
     if ek not in runners:
@@ -127,7 +133,49 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     out[cell.label] = {"success": np.asarray(r.success), "route": None if route is None else np.asarray(route),
                        "first_chunk": np.asarray(r.bags.act_chunks[:, :, 0])}
     log(f"[control] {cell.label}: success {np.mean(r.success):.3f} ({time.time() - start:.1f} s)")
+    if on_cell is not None:
+      on_cell(cell, out[cell.label])
   return out
+
+
+def _cell_file(out: str, label: str) -> str:
+  return os.path.join(out, "cells", "".join(c if c.isalnum() or c in "-_.=" else "_" for c in label) + ".npz")
+
+
+def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, candidates: int) -> dict:
+  """What a cell's outcome depends on besides its own strength: the stages it reads, the seeds, z, w_sr/w_fr, N."""
+  stages = {s: (wd.record(s) or {}).get("fingerprint") for s in ("policy", "classifiers", "branches")}
+  return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs)}, "episodes": int(keys.shape[0]),
+          "keys_sha": hashlib.sha256(np.ascontiguousarray(keys).tobytes()).hexdigest()[:16],
+          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "candidates": int(candidates)}
+
+
+def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
+  """Results of the cells an earlier run of the same identity finished (``control/cells/*.npz``).
+
+  Raises ValueError (one line) when ``out`` holds cells of another run: they are kept, not overwritten."""
+  path = os.path.join(out, "run.json")
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    old = json.load(f)
+  if old != identity:
+    diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
+    raise ValueError(f"{out} holds cells of another run (differs in {', '.join(diff)}); move it aside or "
+                     "use the same flags")
+  done = {}
+  for cell in cells:
+    f = _cell_file(out, cell.label)
+    if os.path.exists(f):
+      a = checkpoint.load_arrays(f)
+      done[cell.label] = {"success": a["success"], "route": a.get("route"), "first_chunk": a["first_chunk"]}
+  return done
+
+
+def save_cell(out: str, label: str, result: dict) -> None:
+  """One finished cell's arrays, atomically: a run cut by a time limit resumes after it."""
+  os.makedirs(os.path.join(out, "cells"), exist_ok=True)
+  checkpoint.save_arrays(_cell_file(out, label), {k: v for k, v in result.items() if v is not None})
 
 
 def summarise(cells: list[Cell], results: dict) -> list[dict]:
@@ -220,24 +268,43 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   root = os.path.abspath(_WORKDIR.value)
-  cfg, env, policy, params, guides = load_run(root)
-  if cfg.deterministic:
+  if workdir.open_workdir(root)[0].deterministic:  # before load_run starts the backends
     runtime.request_deterministic_gpu()
+  cfg, env, policy, params, guides = load_run(root)
   z_grid = [float(z) for z in cfg.z_grid]
   z_idx = nearest_z_index(z_grid, _Z.value if _Z.value is not None else max(z_grid))
   cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
                      _CANDIDATES.value, z_idx, "value" in guides)
   keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
-  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value)
-  rows = summarise(cells, results)
   out = os.path.join(root, "control")
+  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, _CANDIDATES.value)
+  done = load_done(out, identity, cells)
   os.makedirs(out, exist_ok=True)
-  text = markdown(rows, len(cfg.eval.epochs), keys.shape[0], cfg.task)
+  checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))
+
+  done_now = dict(done)
+
+  def on_cell(cell, result):
+    save_cell(out, cell.label, result)
+    done_now[cell.label] = result
+    write_outputs(out, [c for c in cells if c.label in done_now], done_now, cfg, keys.shape[0], z_grid[z_idx])
+
+  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell)
+  print(write_outputs(out, cells, results, cfg, keys.shape[0], z_grid[z_idx]))
+
+
+def write_outputs(out: str, cells: list[Cell], results: dict, cfg, n_seeds: int, z: float) -> str:
+  """control.md / control.json / outcomes.npz / success_vs_shift.png of the cells in ``results``
+  (rewritten after every cell, so a cut run leaves a table of what finished); returns the markdown."""
+  if "DP" not in results:
+    return ""
+  rows = summarise(cells, results)
+  text = markdown(rows, len(cfg.eval.epochs), n_seeds, cfg.task)
   checkpoint.save_text(os.path.join(out, "control.md"), text)
-  checkpoint.save_text(os.path.join(out, "control.json"), json.dumps({"z": z_grid[z_idx], "rows": rows}, indent=1))
+  checkpoint.save_text(os.path.join(out, "control.json"), json.dumps({"z": z, "rows": rows}, indent=1))
   checkpoint.save_arrays(os.path.join(out, "outcomes.npz"), outcome_arrays(results))
   plot(rows, os.path.join(out, "success_vs_shift.png"))
-  print(text)
+  return text
 
 
 if __name__ == "__main__":
