@@ -20,6 +20,7 @@ route, for paired re-analysis) and success_vs_shift.png (atomically).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -47,6 +48,7 @@ _SHIFT = flags.DEFINE_list("shift", ["0.03", "0.1", "0.3", "1"], "Value-shift's 
 _EPISODES = flags.DEFINE_integer("episodes", 0, "Test seeds per checkpoint (0: config.eval.test_episodes).")
 _CANDIDATES = flags.DEFINE_integer("candidates", 8, "N of Rerank and Value-rerank (0: no re-ranking rows).")
 _Z = flags.DEFINE_float("z", None, "The MIL classifier's z (default: the largest of config.z_grid).")
+_CHUNK = flags.DEFINE_integer("chunk", 0, "Test seeds per compiled call (0: config.eval.chunk).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,8 +101,24 @@ def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidat
   return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None) + (None,) * 6))
 
 
+def _run_chunked(run, keys: np.ndarray, chunk: int) -> dict:
+  """``run(keys (chunk, 2)) -> RolloutResult`` over ``keys`` (E, 2) in calls of ``chunk`` episodes (the
+  last padded with repeats of its final key, one compiled shape), joined along the episode axis."""
+  e = keys.shape[0]
+  chunk = max(1, min(int(chunk), e))
+  padded = np.concatenate([keys, np.repeat(keys[-1:], (-e) % chunk, 0)])
+  parts = []
+  for i in range(0, padded.shape[0], chunk):
+    r = jax.device_get(run(jnp.asarray(padded[i:i + chunk])))
+    route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
+    parts.append((np.asarray(r.success), None if route is None else np.asarray(route),
+                  np.asarray(r.bags.act_chunks[:, :, 0])))
+  join = lambda j: None if parts[0][j] is None else np.concatenate([p[j] for p in parts], 1)[:, :e]
+  return {"success": join(0), "route": join(1), "first_chunk": join(2)}
+
+
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
-              candidates: int = 8, log=print, done: dict | None = None, on_cell=None) -> dict:
+              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, chunk: int = 0) -> dict:
   """Runs every cell on the same episode keys.
 
   Args:
@@ -109,11 +127,16 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     cells: the cells; keys: (E, 2) raw episode keys.
     done: results of cells finished earlier ({label: result}); those cells are not run again.
     on_cell: called as ``on_cell(cell, result)`` after each newly run cell (e.g. to save it).
+    chunk: episodes per compiled call (0: all E at once); part of the compiled program, so keep it
+      fixed within a comparison (the cells of one run share it). On CPU keep C x chunk below 100
+      MJX episodes: one call of 2 x 250 square episodes on 2 cores hung inside jaxlib's batched
+      Cholesky (both pool threads waiting on each other), as ``data.demos`` notes for kitchen.
 
   Returns:
     {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}}.
   """
   runners, out = {}, dict(done or {})
+  chunk = chunk or keys.shape[0]
   for cell in cells:
     if cell.label in out:
       log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} (finished earlier)")
@@ -125,14 +148,11 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     start = time.time()
     # The mask and the repulsion form are the cell's method's, passed in: a runner is shared by every
     # method of its evaluator key (a mask closed over would be the first method's, DP's "none").
-    r = runners[ek](params, guides[method.guide], jnp.asarray(keys), jnp.int32(cell.z_idx), jnp.float32(cell.w_sr),
-                    jnp.float32(cell.w_fr), jnp.float32(cell.shift), jnp.asarray(method.repulsion == "log_not_p"),
-                    guide_mask(policy, method))
-    r = jax.device_get(r)
-    route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
-    out[cell.label] = {"success": np.asarray(r.success), "route": None if route is None else np.asarray(route),
-                       "first_chunk": np.asarray(r.bags.act_chunks[:, :, 0])}
-    log(f"[control] {cell.label}: success {np.mean(r.success):.3f} ({time.time() - start:.1f} s)")
+    run = functools.partial(runners[ek], params, guides[method.guide])
+    rest = (jnp.int32(cell.z_idx), jnp.float32(cell.w_sr), jnp.float32(cell.w_fr), jnp.float32(cell.shift),
+            jnp.asarray(method.repulsion == "log_not_p"), guide_mask(policy, method))
+    out[cell.label] = _run_chunked(lambda k: run(k, *rest), keys, chunk)
+    log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} ({time.time() - start:.1f} s)")
     if on_cell is not None:
       on_cell(cell, out[cell.label])
   return out
@@ -142,12 +162,13 @@ def _cell_file(out: str, label: str) -> str:
   return os.path.join(out, "cells", "".join(c if c.isalnum() or c in "-_.=" else "_" for c in label) + ".npz")
 
 
-def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, candidates: int) -> dict:
-  """What a cell's outcome depends on besides its own strength: the stages it reads, the seeds, z, w_sr/w_fr, N."""
+def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, candidates: int, chunk: int) -> dict:
+  """What a cell's outcome depends on besides its own strength: the stages it reads, the seeds, z,
+  w_sr / w_fr, N and the episodes per compiled call."""
   stages = {s: (wd.record(s) or {}).get("fingerprint") for s in ("policy", "classifiers", "branches")}
   return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs)}, "episodes": int(keys.shape[0]),
           "keys_sha": hashlib.sha256(np.ascontiguousarray(keys).tobytes()).hexdigest()[:16],
-          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "candidates": int(candidates)}
+          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "candidates": int(candidates), "chunk": int(chunk)}
 
 
 def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
@@ -277,7 +298,8 @@ def main(argv):
                      _CANDIDATES.value, z_idx, "value" in guides)
   keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   out = os.path.join(root, "control")
-  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, _CANDIDATES.value)
+  chunk = min(_CHUNK.value or int(cfg.eval.chunk), keys.shape[0])
+  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, _CANDIDATES.value, chunk)
   done = load_done(out, identity, cells)
   os.makedirs(out, exist_ok=True)
   checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))
@@ -289,7 +311,8 @@ def main(argv):
     done_now[cell.label] = result
     write_outputs(out, [c for c in cells if c.label in done_now], done_now, cfg, keys.shape[0], z_grid[z_idx])
 
-  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell)
+  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell,
+                      chunk=chunk)
   print(write_outputs(out, cells, results, cfg, keys.shape[0], z_grid[z_idx]))
 
 

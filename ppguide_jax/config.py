@@ -156,9 +156,11 @@ def _branches() -> ConfigDict:
   b.num_candidates = 8
   b.num_continuations = 4
   b.positions = (0.1, 0.3, 0.5, 0.7, 0.9)
+  b.calls = ()  # absolute call indices (decision states); when set, used instead of positions
   b.chunk = 64  # states per compiled call (each state runs num_candidates x num_continuations lanes)
   b.value_steps = 2000  # Adam steps of the action-value guide
   b.value_hidden_dims = (256, 256)
+  b.value_select = "held_out"  # Adam steps chosen on the out-of-fold loss ("last": all value_steps)
   return b
 
 
@@ -223,6 +225,12 @@ def _videos() -> ConfigDict:
   return v
 
 
+# Decision states of the branches stage at the GPU presets: call indices during the expert's task.
+# square: its expert's whole task is 72 steps (9 calls of T_a = 8); states picked by relative
+# position put half of a failed bag's states after it, where nothing is left to decide.
+_DECISION_CALLS = {"square": (0, 2, 4, 6, 8), "square_bimodal": (0, 2, 4, 6, 8)}
+
+
 def default_config(task: str) -> ConfigDict:
   """Returns a fresh config for ``task`` at the default preset, "full" (the module docstring)."""
   c = ConfigDict()
@@ -242,6 +250,7 @@ def default_config(task: str) -> ConfigDict:
   c.z_grid = (1.5, 1.75, 2.0, 2.25)
   c.classifier = _classifier()
   c.branches = _branches()
+  c.branches.calls = _DECISION_CALLS.get(task, ())
   c.eval = _eval()
   c.videos = _videos()
   return c
@@ -254,7 +263,7 @@ def default_config(task: str) -> ConfigDict:
 # Episode horizons of the CPU presets: square's are cut to what its expert (at most 76 steps) and
 # a weak policy need; every other task keeps its default horizon, which its longer expert needs
 # (transport ~270 steps, kitchen ~265, coffee_prep ~225: a 200-step cut would leave no demos).
-_CPU_HORIZONS = {"square": {"smoke": 120, "ci": 100}}
+_CPU_HORIZONS = {"square": {"smoke": 120, "ci": 100}, "square_bimodal": {"smoke": 120, "ci": 100}}
 
 
 def _full(c: ConfigDict) -> ConfigDict:
@@ -284,6 +293,7 @@ def _cpu(c: ConfigDict, preset: str) -> ConfigDict:
   # refill), and the refill loop's compile cost 40 s more than the fixed batch's on 2 cores.
   c.eval.lanes = 0
   c.videos.enabled = False
+  c.branches.calls = ()  # the CPU presets branch at relative positions of their short episodes
   if c.task in _CPU_HORIZONS:
     c.env.episode_length = _CPU_HORIZONS[c.task][preset]
   return c
@@ -456,6 +466,10 @@ def _check_branches(c: ConfigDict) -> None:
                  for name in ("num_states", "num_candidates", "num_continuations", "chunk", "value_steps")})
   if b.epoch not in tuple(c.rollouts.epochs):
     _fail("branches.epoch", f"{b.epoch} is not a rollout checkpoint (rollouts.epochs {tuple(c.rollouts.epochs)})")
+  if any(int(q) != q or q < 0 for q in b.get("calls", ())):
+    _fail("branches.calls", f"call indices must be integers >= 0, got {tuple(b.calls)}")
+  if b.get("value_select", "last") not in ("held_out", "last"):
+    _fail("branches.value_select", f"must be 'held_out' or 'last', got {b.value_select!r}")
   if not b.positions or any(not 0.0 <= q < 1.0 for q in b.positions):
     _fail("branches.positions", f"relative call positions must lie in [0, 1), got {tuple(b.positions)}")
 

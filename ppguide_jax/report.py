@@ -510,10 +510,23 @@ def _headroom_lines(h) -> list[str]:
           "seeds)"
           + (f"; picking and scoring on the same seeds, an upper bound, gives {100 * h['gain_same_seeds']:+.1f}"
              if "gain_same_seeds" in h else "")
+          + (f"; on the {h['undecided']['states']} undecided states (outcome not the same for every candidate and "
+             f"seed) {100 * h['undecided']['gain']:+.1f} and {100 * h['undecided']['gain_same_seeds']:+.1f}"
+             if h.get("undecided", {}).get("states") else "")
           + ". Both are per decision: a re-ranker that chooses at every call can add up such gains. Variance of the outcome "
           f"{h['var_total']:.4f}: between states {h['var_states']:.4f} ({100 * h['var_states'] / max(h['var_total'], 1e-12):.0f}%), "
           f"between candidates {h['var_candidates']:.4f} (continuation noise alone gives {h['var_candidates_null']:.4f}), "
           f"continuation noise {h['var_noise']:.4f}."]
+
+
+def _value_guide_lines(v) -> list[str]:
+  """How the action-value guide's training length was chosen (nothing for older work directories)."""
+  if not v or v.get("select") != "held_out" or "held_out_loss" not in v:
+    return []
+  return ["", f"Action-value guide: {v['steps']} of at most {v['max_steps']} Adam steps, chosen on the out-of-fold "
+          f"loss (held-out soft cross-entropy {v['held_out_loss']:.4f} there, {v['held_out_loss_last']:.4f} after "
+          f"all steps; the entropy of the states' own success rates, the loss of a guide that knew them, is "
+          f"{v['entropy_floor']:.4f})."]
 
 
 def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
@@ -527,7 +540,9 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"epoch {d['epoch']}, {d['num_candidates']} policy chunks each, every chunk executed and the episode "
            f"continued with the unguided policy under {d['num_continuations']} seeds (common to the candidates); "
            f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
-           f"{100 * d['base_success']:.1f}%. States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
+           f"{100 * d['base_success']:.1f}%"
+           + (" (states at fixed call indices: the decision states before the expert's task is done)"
+              if d.get("state_index") == "call" else "") + f". States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
            f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).",
            *_replay_lines(d.get("replay")), "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
@@ -538,9 +553,10 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
               if "null_share" in rel else "at most 5% under no effect of the action; ")
            + f"mean spread (best - worst candidate) {rel['spread_mean']:.2f}.", "",
            "| states | share relevant | mean spread |", "| --- | --- | --- |"]
-  for group in ("by_bag", "by_position"):
-    for g, v in rel[group].items():
-      label = f"{g} bags" if group == "by_bag" else f"position {g}"
+  where = "call" if d.get("state_index") == "call" else "position"
+  for group in ("by_outcome", "by_bag", "by_position"):
+    for g, v in rel.get(group, {}).items():
+      label = {"by_bag": f"{g} bags", "by_position": f"{where} {g}", "by_outcome": f"{g} states"}[group]
       lines.append(f"| {label} ({v['states']}) | {100 * v['share']:.1f}% | {v['spread']:.2f} |")
   lines += _headroom_lines(d.get("headroom"))
   lines += ["", "**Within-state AUC** of each scorer against the candidates' branch success (pooled over the "
@@ -549,6 +565,8 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
             "| scorer | AUC | 95% CI | states | pairs |", "| --- | --- | --- | --- | --- |"]
   for name, v in d["auc"].items():
     lines.append(f"| {name} | {v['auc']:.3f} | [{v['lo']:.3f}, {v['hi']:.3f}] | {v['states']} | {v['pairs']} |")
+  lines += ["", "Only undecided states have pairs whose success differs: the AUC is a statistic of those states alone."]
+  lines += _value_guide_lines(d.get("value_guide"))
   lines += ["", "**Gradient anatomy** (RMS per element of the gradient of log P(SR) / log P(FR) w.r.t. the action "
             "chunk and the observation chunk, on the classifiers' training instances, at k = 0):", "",
             "| z | class | instances | mean P(FR) | grad log P(SR) act / obs | grad log P(FR) act / obs |",

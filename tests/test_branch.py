@@ -162,6 +162,30 @@ def test_replay_on_square_matches_the_rollout_bag(env):
   np.testing.assert_allclose(stored.obs, bag_obs, rtol=0, atol=1e-5)
 
 
+def test_scripted_route_chunk_decides_the_fork():
+  """The physics-free fork, branched at call 0 (the choice) of an episode whose route B is blocked:
+  a chunk that crosses the fork on the A side succeeds under every continuation, one that crosses
+  on the B side never does, whatever the (scripted expert) continuation does after the choice."""
+  env = make_env("fork")
+  policy, params, _ = tiny_policy(env.observation_size, env.action_size)
+  c = policy.config
+  key = next(k for k in jax.random.split(jax.random.key(5), 16) if bool(env.reset(k).info["blocked"]))
+  steps = c.action_horizon
+  start = c.obs_horizon - 1
+  chunks = np.zeros((3, c.pred_horizon, c.act_dim), np.float32)
+  chunks[0, start:start + steps] = [1.0, 1.0]  # 4 steps of 0.05: x reaches fork_x 0.2 at y > 0 (route A)
+  chunks[1, start:start + steps] = [1.0, 1.0]
+  chunks[2, start:start + steps] = [1.0, -1.0]  # route B, blocked in this episode
+  fn = make_branch_fn(env, policy, horizon=env.episode_length, num_candidates=3, num_continuations=2,
+                      continuation=expert_continuation(get_expert("fork")))
+  carry = initial_carry(env, key, obs_horizon=c.obs_horizon, horizon=env.episode_length)
+  res = jax.device_get(jax.jit(fn.from_state)(params[0], carry, jnp.int32(0), jnp.asarray(chunks), jax.random.key(0)))
+  np.testing.assert_array_equal(res.success, [[True, True], [True, True], [False, False]])
+  np.testing.assert_array_equal(res.success_step[0], res.success_step[1])  # same chunk, same continuation
+  assert np.all(res.success_step[0] < env.episode_length)
+
+
+@pytest.mark.slow  # ~2.5 min of MJX compiles on 2 cores; the fork test above covers the same path
 def test_scripted_good_chunk_succeeds_and_bad_chunk_fails(env):
   """A noise-free expert carries the nut toward the peg; at one call we branch. Good chunk: the
   expert's own next T_a actions (the expert then goes on from its phase): the expert's episode
@@ -357,3 +381,41 @@ def test_gradient_anatomy_hand_worked():
     np.testing.assert_allclose(d["grad_log_p_fr"]["obs"], 2 * b / 3, rtol=1e-6)
   empty = gradient_anatomy(logit_fn, obs, act, np.full(M, IR))
   assert empty["SR"]["count"] == 0 and np.isnan(empty["SR"]["grad_log_p_sr"]["act"])
+
+
+def test_select_states_at_call_indices():
+  lengths = np.array([10, 4, 7, 1, 9, 6, 3])
+  success = np.array([True, True, False, False, False, True, False])
+  mask = np.arange(10)[None, :] < lengths[:, None]
+  sel = select_states(success, mask, 8, jax.random.key(0), calls=(0, 2, 5))
+  assert set(sel.call.tolist()) <= {0, 2, 5} and np.all(mask[sel.bag, sel.call])
+  np.testing.assert_array_equal(sel.position, sel.call)  # the call index is the group label
+  assert len(set(zip(sel.bag.tolist(), sel.call.tolist()))) == 8
+  # Bag 3 (one valid call) can only give call 0; a call past every bag gives no state.
+  assert set(sel.call[sel.bag == 3].tolist()) <= {0}
+  with pytest.raises(ValueError, match="exceeds"):
+    select_states(success, mask, 3, 0, calls=(12,))
+  with pytest.raises(ValueError, match="call indices"):
+    select_states(success, mask, 3, 0, calls=(1.5,))
+
+
+def test_undecided_states_and_their_statistics():
+  from ppguide_jax.analysis.branch_summary import headroom_summary, relevance_summary, undecided
+  rng = np.random.default_rng(3)
+  decided = np.zeros((6, 4, 4), bool)
+  decided[:3] = True  # three states all success, three all failure
+  decisive = np.zeros((6, 4, 4), bool)
+  decisive[:, :2] = True  # the first two candidates always succeed
+  success = np.concatenate([decided, decisive])
+  u = undecided(success)
+  np.testing.assert_array_equal(u, [False] * 6 + [True] * 6)
+  positions = np.zeros(12)
+  _, rel = relevance_summary(success, positions, np.ones(12, bool), jax.random.key(0))
+  assert rel["by_outcome"]["undecided"]["states"] == 6 and rel["by_outcome"]["undecided"]["share"] == 1.0
+  assert rel["by_outcome"]["decided"]["share"] == 0.0
+  h = headroom_summary(success, positions, jax.random.key(1))
+  # On the decisive states the best candidate succeeds always, the mean one half the time: +0.5.
+  assert h["undecided"]["states"] == 6 and h["undecided"]["gain"] == 0.5 and h["undecided"]["gain_same_seeds"] == 0.5
+  assert abs(h["gain"] - 0.25) < 1e-12
+  coin = rng.uniform(size=(50, 4, 4)) < 0.5
+  assert undecided(coin).mean() > 0.99

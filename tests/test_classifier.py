@@ -151,3 +151,33 @@ def test_classifier_shape_check():
   model = GuideClassifier(hidden_dims=(4,), step_embed_dim=0)
   with pytest.raises(ValueError, match="same B"):
     model.init(jax.random.key(0), jnp.zeros((2, 1, 3)), jnp.zeros((3, 2, 1)))
+
+
+def test_value_guide_held_out_curve_and_early_stop():
+  """The held-out loss curve is the loss of the trained params on the held-out rows; with labels
+  that are noise the curve's minimum comes before the end (the guide overfits), with a signal the
+  held-out loss falls below the loss of the constant prediction."""
+  import dataclasses as dc
+  import optax
+  from ppguide_jax.guidance.classifier import GuideTrainConfig, train_value_guide
+  rng = np.random.default_rng(0)
+  m, v = 64, 64
+  obs = rng.normal(size=(m + v, 2, 3)).astype(np.float32)
+  act = rng.normal(size=(m + v, 4, 2)).astype(np.float32)
+  cfg = dc.replace(GuideTrainConfig(), hidden_dims=(64, 64), steps=300, batch_size=32, noise_actions=False,
+                   step_embed_dim=0)
+  noise = (rng.uniform(size=m + v) < 0.5).astype(np.float32)
+  tr, va = slice(0, m), slice(m, m + v)
+  params, (train_l, held) = train_value_guide(jax.random.key(0), obs[tr], act[tr], noise[tr], cfg,
+                                              val=(obs[va], act[va], noise[va]), learning_rate=3e-3)
+  assert held.shape == train_l.shape == (300,)
+  logits = cfg.model().apply(params, obs[va], act[va], np.zeros((v,), np.int32))
+  y = np.stack([noise[va], 1 - noise[va], 0 * noise[va]], -1)
+  np.testing.assert_allclose(held[-1], np.mean(optax.softmax_cross_entropy(logits, y)), rtol=1e-5)
+  assert int(np.argmin(held)) < 299 and held[-1] > held.min() + 0.05  # overfits noise: stop early pays
+  plain, _ = train_value_guide(jax.random.key(0), obs[tr], act[tr], noise[tr], cfg, learning_rate=3e-3)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), params, plain)  # val changes nothing else
+  signal = (act[:, 0, 0] > 0).astype(np.float32)
+  _, (_, held_s) = train_value_guide(jax.random.key(0), obs[tr], act[tr], signal[tr], cfg,
+                                     val=(obs[va], act[va], signal[va]), learning_rate=3e-3)
+  assert held_s.min() < 0.75 * np.log(2)  # the constant prediction 1/2 scores log 2

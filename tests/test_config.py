@@ -106,12 +106,14 @@ def test_other_task_configs_validate(task):
 
 @pytest.mark.parametrize("preset", ["smoke", "ci"])
 def test_cpu_presets_cut_only_square_horizon(preset):
-  """square's CPU presets cut its horizon; the other tasks' longer experts keep theirs (a cut
-  below the expert's ~270 steps, as transport's, would leave no successful demonstration)."""
+  """square's (and square_bimodal's) CPU presets cut the horizon; the other tasks' longer experts
+  keep theirs (a cut below the expert's ~270 steps, as transport's, would leave no successful
+  demonstration)."""
   from ppguide_jax.envs import get_default_config, list_envs
-  assert base_config("square", preset).env.episode_length < get_default_config("square").episode_length
+  for task in ("square", "square_bimodal"):
+    assert base_config(task, preset).env.episode_length < get_default_config(task).episode_length
   for task in list_envs():
-    if task != "square":
+    if task not in ("square", "square_bimodal"):
       assert "episode_length" not in base_config(task, preset).env, task
   assert load_task_config("transport", preset).env.get("episode_length") is None
 

@@ -29,6 +29,9 @@ NUM_EPISODES = 32
 # The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
 PHYSICS_FREE = {"fork"}
 MJX_TASKS = [n for n in envs.list_envs() if n not in PHYSICS_FREE]
+# square_bimodal's expert fails in part of its episodes by design (its mode B): its per-mode success
+# is tests/test_square_bimodal.py's; here it only traces.
+TWO_STRATEGIES = {"square_bimodal"}
 
 
 def _task(name: str) -> str:
@@ -37,7 +40,7 @@ def _task(name: str) -> str:
 
 CASES = [pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS] + [
     pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow] if n in SLOW else [])
-    for n in MJX_TASKS]
+    for n in MJX_TASKS if n not in TWO_STRATEGIES]
 
 
 @pytest.mark.parametrize("name,mode", CASES)

@@ -1,7 +1,7 @@
 """The sweep's errors, lock, checksums and stage times.
 
 Every error path prints one line naming the problem and the fix (no traceback unless asked) and
-loses nothing finished. One work directory (ci preset, stopped after the policy with --until) is
+loses nothing finished. One work directory (the fork task's ci preset, stopped after the policy with --until) is
 shared by the module: its policy stage is interrupted once with Ctrl-C and resumed, so its time is
 summed over two runs; the later tests corrupt, lock and reuse it.
 """
@@ -18,7 +18,7 @@ import pytest
 from ppguide_jax.pipeline import errors, workdir as workdir_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CONFIG = "--config=configs/square.py:ci"
+CONFIG = "--config=configs/fork.py:ci"  # physics-free: its demos take seconds, not an MJX compile
 
 
 def sweep_cmd(work, *extra):
@@ -224,8 +224,7 @@ def test_gpu_preset_on_a_cpu_warns_with_the_time():
 def test_eval_order_naming_no_method_of_the_config_is_refused_before_anything_is_written(tmp_path):
   work = tmp_path / "w"
   line = one_error(sweep(work, tmp_path / "cache", "--eval_order=PPGuide,PPGuid", ok=False))
-  assert line == ("error: --eval_order: 'PPGuid' is not one of eval.methods "
-                  "('DP', 'DP-SS', 'PPGuide-SS', 'PPGuide-CG', 'PPGuide')")
+  assert line == "error: --eval_order: 'PPGuid' is not one of eval.methods ('DP', 'PPGuide', 'Value-shift')"
   assert not (work / "config.json").exists()
 
 

@@ -307,6 +307,16 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   # kept DP's empty step mask, and PPGuide's rows equalled DP's).
   assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
   assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0
+  # Every finished cell is saved: the same command again runs none and writes the same table; other
+  # flags are refused in one line and the cells are kept.
+  text = (root / "a" / "control" / "control.md").read_text()
+  again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert again.returncode == 0 and again.stdout.count("(finished earlier)") == len(rows), again.stdout[-2000:]
+  assert (root / "a" / "control" / "control.md").read_text() == text
+  other = subprocess.run(cmd + ["--sr_ratio=0.2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  errs = [l for l in other.stderr.splitlines() if l.startswith("error:")]
+  assert other.returncode == 1 and len(errs) == 1 and "holds cells of another run (differs in sr_ratio)" in errs[0]
+  assert len(os.listdir(root / "a" / "control" / "cells")) == len(rows)
 
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):

@@ -47,6 +47,8 @@ def test_every_legacy_neutral_field_at_its_value_keeps_fingerprints(preset):
   cfg = legacy_config(preset)
   for path, value in workdir.LEGACY_NEUTRAL.items():
     section, name = path.split(".")
+    if section not in cfg:  # a section newer than the legacy config (e.g. branches)
+      continue
     cfg[section][name] = value
   assert legacy_part(fingerprints(cfg)) == LEGACY[preset]
 

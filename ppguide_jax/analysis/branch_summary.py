@@ -40,17 +40,29 @@ def replay_summary(state_err, positions, success, bag_success) -> dict:
                              for kind, sel in (("matched", close), ("diverged", ~close))}}
 
 
+def undecided(success) -> np.ndarray:
+  """(S,) bool: states whose outcome varies over their candidates and continuations (the rest were
+  already decided: every branch succeeded or every branch failed, and no choice there can matter)."""
+  flat = np.asarray(success, bool).reshape(np.shape(success)[0], -1)
+  return flat.any(1) & ~flat.all(1)
+
+
 def headroom_summary(success, positions, key) -> dict | None:
   """selection_headroom as JSON, with the gain by call position; None when R < 2."""
   if success.shape[-1] < 2:
     return None
   h = selection_headroom(success, key)
+  u = undecided(success)
+  m_cand = np.asarray(success, np.float64).mean(-1)
+  same = m_cand.max(1) - m_cand.mean(1)  # per state, the same-seeds (upper-bound) oracle's gain
   return {"gain": float(h.gain), "lo": float(h.lo), "hi": float(h.hi), "gain_same_seeds": float(h.gain_same_seeds),
           "var_total": float(h.var_total), "var_states": float(h.var_states),
           "var_candidates": float(h.var_candidates), "var_noise": float(h.var_noise),
           "var_candidates_null": float(h.var_candidates_null),
           "by_position": {q: {"states": int(m.sum()), "gain": float(h.state_gain[m].mean())}
-                          for q, m in position_groups(positions)}}
+                          for q, m in position_groups(positions)},
+          "undecided": {"states": int(u.sum()), "gain": float(h.state_gain[u].mean()) if u.any() else float("nan"),
+                        "gain_same_seeds": float(same[u].mean()) if u.any() else float("nan")}}
 
 
 
@@ -69,4 +81,5 @@ def relevance_summary(success, positions, bag_success, key) -> tuple:
                "null_share_max": float(rel.null_share_max), "global_p": float(rel.global_p),
                "spread_mean": float(np.mean(rel.spread)), "excess_variance_mean": float(np.mean(rel.excess_variance)),
                "by_position": by(position_groups(positions)),
-               "by_bag": by((("successful", bag_success), ("failed", ~bag_success)))}
+               "by_bag": by((("successful", bag_success), ("failed", ~bag_success))),
+               "by_outcome": by((("undecided", undecided(success)), ("decided", ~undecided(success))))}

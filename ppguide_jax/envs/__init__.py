@@ -30,6 +30,7 @@ class _Entry(NamedTuple):
 
 _REGISTRY: dict[str, _Entry] = {
     "square": _Entry(square.Square, square.default_config),
+    "square_bimodal": _Entry(square.SquareBimodal, square.bimodal_config),
     "stack": _Entry(stack.Stack, stack.default_config),
     "stack_d1": _Entry(stack.Stack, stack.d1_config),
     "stack_three": _Entry(stack_three.StackThree, stack_three.default_config),
@@ -85,6 +86,7 @@ def make_env(name: str, **overrides: Any) -> GripperEnv:
 # The scripted expert of each task; variants like ``stack_d1`` share their task's.
 _EXPERTS: dict[str, Expert] = {
     "square": square.EXPERT,
+    "square_bimodal": square.EXPERT,  # reads the episode's mode from the state's info
     "stack": stack.EXPERT,
     "stack_three": stack_three.EXPERT,
     "transport": transport.EXPERT,

@@ -55,6 +55,26 @@ def default_config() -> ml_collections.ConfigDict:
   return c
 
 
+def bimodal_config() -> ml_collections.ConfigDict:
+  """square_bimodal: the square task whose scripted expert has two strategies, drawn per episode.
+
+  Mode A is square's expert. Mode B (probability ``expert_mode_b_prob``) carries the nut without
+  turning it to the peg's quarter turn, puts the hole ``expert_mode_b_offset`` m off the peg's axis
+  (in a direction drawn at reset) and does not retry when the nut sticks on the peg's top: it lets
+  go. The mode and the offset direction live in the state's info (``expert_mode``: +1 A, -1 B; also
+  ``metrics['expert_mode']``) and are not observed. ``expert_mode_b_prob = 0`` gives mode-A demos
+  only (the ceiling's demonstrations); the physics is square's either way.
+  """
+  c = default_config()
+  # Mode B's aim off the axis (m): the aligned hole clears the peg by 6.75 mm a side, an unturned
+  # one by less. Measured at demonstration noise 0.1 (200 episodes, 2026-12-21): mode A 107/107,
+  # mode B 61/93 at 5 mm, 44/93 at 6.5 mm, 86/93 with no offset (turning alone rarely matters).
+  c.expert_mode_b_offset = 0.0065
+  # 0.68 makes the successful episodes about half mode A, half mode B (0.32 x 1.0 = 0.68 x 0.47).
+  c.expert_mode_b_prob = 0.68
+  return c
+
+
 class Square(base.GripperEnv):
   """The square nut-on-peg task."""
 
@@ -193,6 +213,21 @@ class Square(base.GripperEnv):
     return data, info, model.replace(eq_data=eq_data)
 
 
+class SquareBimodal(Square):
+  """square with a second expert strategy (``bimodal_config``); the env itself is square's."""
+
+  name = "square_bimodal"
+
+  def reset(self, rng: jax.Array) -> State:
+    state = super().reset(rng)
+    key_mode, key_dir = jax.random.split(jax.random.fold_in(rng, 0x6D6F6465))
+    mode = jnp.where(jax.random.bernoulli(key_mode, self.config.expert_mode_b_prob), -1.0, 1.0)
+    angle = jax.random.uniform(key_dir, (), minval=-jnp.pi, maxval=jnp.pi)
+    offset = self.config.expert_mode_b_offset * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+    info = dict(state.info, expert_mode=mode, expert_offset=offset.astype(jnp.float32))
+    return state.replace(info=info, metrics=dict(state.metrics, expert_mode=mode))
+
+
 def _quat_inv(q: jax.Array) -> jax.Array:
   return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 
@@ -226,15 +261,22 @@ def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, nois
   carry_z = peg[2] + EXPERT_CLEAR
   # Grasp yaw: the fingers close across the handle, i.e. along the nut's y axis.
   grasp_yaw = base.nearest_parallel_yaw(f["nut_yaw"], f["eef_yaw"], jnp.pi)
-  # Carry yaw: turn the nut to the nearest multiple of 90 degrees, the peg's symmetry.
+  # Carry yaw: turn the nut to the nearest multiple of 90 degrees, the peg's symmetry. The
+  # square_bimodal expert's mode B keeps the yaw it has, aims off the axis and never retries.
+  # (square's own expert traces the same program as before: the mode is a Python-level branch.)
+  bimodal = "expert_mode" in env_state.info
+  mode_b = env_state.info["expert_mode"] < 0 if bimodal else None
   align_err = f["nut_yaw"] - (jnp.pi / 2) * jnp.round(f["nut_yaw"] / (jnp.pi / 2))
+  if bimodal:
+    align_err = jnp.where(mode_b, 0.0, align_err)
   carry_yaw = f["eef_yaw"] - align_err
   grasp_z = jnp.maximum(handle[2] + 0.002, 0.01)
   hover_z = jnp.maximum(EXPERT_HOVER, handle[2] + 0.05)
   xy_err_handle = jnp.linalg.norm(handle[:2] - eef[:2])
   # Moving the grip point by (peg - nut) puts the hole over the peg whatever the grasp offset.
-  over_peg = eef + jnp.concatenate([peg[:2] - nut[:2], jnp.zeros(1)])
-  xy_err_peg = jnp.linalg.norm(peg[:2] - nut[:2])
+  aim = peg[:2] + jnp.where(mode_b, env_state.info["expert_offset"], 0.0) if bimodal else peg[:2]
+  over_peg = eef + jnp.concatenate([aim - nut[:2], jnp.zeros(1)])
+  xy_err_peg = jnp.linalg.norm(aim - nut[:2])
   # The handle has left the fingers (dropped, or knocked away): start again from the approach.
   lost = (jnp.abs(f["handle_rel"][2]) > 0.025) | (jnp.linalg.norm(f["handle_rel"][:2]) > 0.045)
 
@@ -263,7 +305,8 @@ def _expert_step(state: base.ExpertState, env_state: State, key: jax.Array, nois
   insert = over_peg.at[2].set(eef[2] - 0.01)
   a5 = base.pose_action(f, insert, carry_yaw, base.CLOSE)
   # Stuck on the peg's top (misaligned): lift and line up again.
-  n5 = jnp.where(nut[2] < f["nut_rest_z"] + 0.01, 6, jnp.where(lost, 0, base.stay_or(t > 30, 5, 3)))
+  n5 = jnp.where(nut[2] < f["nut_rest_z"] + 0.01, 6,
+                 jnp.where(lost, 0, base.stay_or(t > 30, 5, jnp.where(mode_b, 6, 3) if bimodal else 3)))
 
   a6 = base.pose_action(f, jnp.stack([eef[0], eef[1], jnp.where(t > 4, carry_z, eef[2])]),
                         f["eef_yaw"], base.OPEN)

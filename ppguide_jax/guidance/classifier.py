@@ -322,12 +322,23 @@ def train_guide_classifiers(key: jax.Array, obs: jax.Array, act: jax.Array, labe
                     cfg=cfg)
 
 
+def _soft_ce(model, params, obs, act, targets):
+  """Mean soft cross-entropy of the value guide on clean chunks (k = 0)."""
+  logits = model.apply(params, obs, act, jnp.zeros((obs.shape[0],), jnp.int32))
+  return jnp.mean(optax.softmax_cross_entropy(logits, targets))
+
+
+def _value_targets(success_rate):
+  return jnp.stack([success_rate, 1.0 - success_rate, jnp.zeros_like(success_rate)], axis=-1)
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _train_value(key, obs, act, success_rate, alphas_cumprod, learning_rate, weight_decay, cfg):
+def _train_value(key, obs, act, success_rate, alphas_cumprod, learning_rate, weight_decay, val, cfg):
   model = cfg.model()
   key_init, key = jax.random.split(key)
   params = model.init(key_init, obs[:1], act[:1], jnp.zeros((1,), jnp.int32))
-  targets = jnp.stack([success_rate, 1.0 - success_rate, jnp.zeros_like(success_rate)], axis=-1)
+  targets = _value_targets(success_rate)
+  val_targets = None if val is None else _value_targets(val[2])
   tx = optax.adamw(learning_rate, weight_decay=weight_decay)
   batch = min(cfg.batch_size, obs.shape[0])
 
@@ -345,15 +356,18 @@ def _train_value(key, obs, act, success_rate, alphas_cumprod, learning_rate, wei
     loss, grads = jax.value_and_grad(
         lambda p: jnp.mean(optax.softmax_cross_entropy(model.apply(p, o, a, k), y)))(params)
     updates, opt_state = tx.update(grads, opt_state, params)
-    return (optax.apply_updates(params, updates), opt_state, key), loss
+    params = optax.apply_updates(params, updates)
+    held_out = jnp.float32(jnp.nan) if val is None else _soft_ce(model, params, val[0], val[1], val_targets)
+    return (params, opt_state, key), (loss, held_out)
 
-  (params, _, _), losses = jax.lax.scan(step, (params, tx.init(params), key), None, length=cfg.steps)
-  return params, losses
+  (params, _, _), (losses, val_losses) = jax.lax.scan(step, (params, tx.init(params), key), None, length=cfg.steps)
+  return params, losses, val_losses
 
 
 def train_value_guide(key: jax.Array, obs: jax.Array, act: jax.Array, success_rate: jax.Array,
                       cfg: GuideTrainConfig = GuideTrainConfig(), *, alphas_cumprod: Optional[jax.Array] = None,
-                      learning_rate: float = 1e-3, weight_decay: float = 1e-4) -> tuple[Any, jax.Array]:
+                      learning_rate: float = 1e-3, weight_decay: float = 1e-4,
+                      val: Optional[tuple] = None) -> tuple[Any, jax.Array]:
   """Trains an action-value guide on branch outcomes: P(success | obs, action chunk).
 
   Args:
@@ -366,11 +380,13 @@ def train_value_guide(key: jax.Array, obs: jax.Array, act: jax.Array, success_ra
       is not used.
     alphas_cumprod: (K,), required when ``cfg.noise_actions``.
     learning_rate, weight_decay: AdamW.
+    val: optional held-out rows (obs (V, T_o, obs_dim), act (V, T_p, act_dim), success_rate (V,)).
 
   Returns:
     params: one classifier's parameters (no leading axis); log_softmax of its logits gives
       log P(success) in the SR slot and log P(failure) in the FR slot.
-    losses: (cfg.steps,) soft cross-entropy per step.
+    losses: (cfg.steps,) soft cross-entropy per step; with ``val``, a pair (train losses,
+      held-out losses (cfg.steps,): soft cross-entropy on the clean held-out chunks after each step).
   """
   cfg.validate()
   obs, act, success_rate = jnp.asarray(obs), jnp.asarray(act), jnp.asarray(success_rate, jnp.float32)
@@ -390,5 +406,9 @@ def train_value_guide(key: jax.Array, obs: jax.Array, act: jax.Array, success_ra
     alphas_cumprod = jnp.asarray(alphas_cumprod, jnp.float32)
   else:
     alphas_cumprod = jnp.ones((1,), jnp.float32)
-  return _train_value(key, obs, act, success_rate, alphas_cumprod, jnp.asarray(learning_rate, jnp.float32),
-                      jnp.asarray(weight_decay, jnp.float32), cfg=cfg)
+  if val is not None:
+    val = tuple(jnp.asarray(v, jnp.float32) for v in val)
+  params, losses, val_losses = _train_value(key, obs, act, success_rate, alphas_cumprod,
+                                            jnp.asarray(learning_rate, jnp.float32),
+                                            jnp.asarray(weight_decay, jnp.float32), val, cfg=cfg)
+  return params, (losses if val is None else (losses, val_losses))

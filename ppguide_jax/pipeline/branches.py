@@ -19,6 +19,7 @@ Writes ``branches.npz`` (outcomes, candidates, states, scores), ``diagnostics.js
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -28,7 +29,8 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.analysis import branch_stats
-from ppguide_jax.analysis.branch_summary import auc_summary, headroom_summary, relevance_summary, replay_summary
+from ppguide_jax.analysis.branch_summary import (auc_summary, headroom_summary, relevance_summary, replay_summary,
+                                                 undecided)
 from ppguide_jax.guidance.classifier import train_guide_classifiers, train_value_guide
 from ppguide_jax.mil.relabel import FR, REFERENCE_Z, SR, nearest_z_index
 from ppguide_jax.mil.train import mil_predict
@@ -65,7 +67,8 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) ->
   rows = np.flatnonzero(a["epoch"] == int(b.epoch))  # bag j of the checkpoint is rollout episode j
   mask, success = a["mask"][rows].astype(bool), a["success"][rows].astype(bool)
   sel = branch_lib.select_states(success, mask, int(b.num_states), jax.random.fold_in(key, _KEY_STATES),
-                                 positions=tuple(float(p) for p in b.positions))
+                                 positions=tuple(float(p) for p in b.positions),
+                                 calls=tuple(int(c) for c in b.get("calls", ())))
   ep_keys = np.asarray(jax.random.key_data(jax.random.split(stage_key(cfg, "rollouts"), n_per)))[sel.bag]
   params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, [int(b.epoch)]))
   fn = branch_lib.make_branch_fn(env, policy, horizon=env.episode_length, num_candidates=int(b.num_candidates),
@@ -105,33 +108,67 @@ def _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats) -
   return auc, cls_scores, mil_att
 
 
+def _entropy(rate) -> float:
+  """Mean binary entropy of success rates: the soft cross-entropy of a guide that predicts them exactly."""
+  p = np.clip(np.asarray(rate, np.float64), 1e-12, 1 - 1e-12)
+  return float(np.mean(-(p * np.log(p) + (1 - p) * np.log(1 - p))))
+
+
+def _value_folds(bag, s: int, key) -> np.ndarray:
+  """(S,) fold 0/1 of each state, by episode: the states of one bag (its calls at several positions)
+  share their history, so a state scored out of fold must not have a sibling in the training fold."""
+  by_bag = np.unique(bag).size >= 2
+  ids = np.unique(bag) if by_bag else np.arange(s)
+  group = np.searchsorted(ids, bag) if by_bag else np.arange(s)
+  return (np.asarray(jax.random.permutation(key, ids.size)) % 2)[group]
+
+
 def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) -> tuple:
   """The action-value guide: out of fold for its AUC (added to ``auc``; the folds split the episodes
-  ``bag`` (S,), not the states), then on all states for the Value-* methods. Returns (params, losses,
-  out-of-fold scores (S, N))."""
+  ``bag`` (S,), not the states), then on all states for the Value-* methods.
+
+  With ``branches.value_select == "held_out"`` the number of Adam steps is chosen on the folds: each
+  fold's guide trains on one half with the other half's loss recorded after every step, and the
+  step with the lowest mean held-out loss is the one used for the out-of-fold scores and for the
+  deployed guide (one scalar chosen on the same halves it is scored on: the out-of-fold AUC is
+  optimistic by that choice only). "last": ``branches.value_steps`` steps, no selection.
+
+  Returns (params, losses, out-of-fold scores (S, N), selection summary)."""
   s, n = cands.shape[:2]
   vc = value_guide_config(cfg)
   rate = succ.mean(-1)
   abar = policy.schedule.alphas_cumprod
   key_value = jax.random.fold_in(key, _KEY_VALUE)
-  # Folds by episode: the states of one bag (its calls at several positions) share their history,
-  # so a state scored out of fold must not have a sibling in the training fold.
-  by_bag = np.unique(bag).size >= 2
-  ids = np.unique(bag) if by_bag else np.arange(s)
-  group = np.searchsorted(ids, bag) if by_bag else np.arange(s)
-  fold = (np.asarray(jax.random.permutation(jax.random.fold_in(key_value, 0), ids.size)) % 2)[group]
+  fold = _value_folds(bag, s, jax.random.fold_in(key_value, 0))
+  select = cfg.branches.get("value_select", "last")
+  train_kw = dict(alphas_cumprod=abar, learning_rate=cfg.classifier.learning_rate)
+  summary = {"select": select, "steps": int(vc.steps)}
   value_oof = np.zeros((s, n), np.float32)
+  if s >= 2 and select == "held_out" and len(set(fold.tolist())) == 2:
+    curves = []
+    for f in (0, 1):
+      train, test = fold != f, fold == f
+      _, (_, held) = train_value_guide(jax.random.fold_in(key_value, 1 + f), *_value_rows(obs[train], cands[train],
+                                       rate[train]), vc, val=_value_rows(obs[test], cands[test], rate[test]), **train_kw)
+      curves.append(np.asarray(held))
+    curve = np.mean(curves, 0)
+    best = int(np.argmin(curve)) + 1
+    summary.update(steps=best, held_out_loss=float(curve[best - 1]), held_out_loss_last=float(curve[-1]),
+                   entropy_floor=_entropy(rate), max_steps=int(vc.steps))
+    vc = dataclasses.replace(vc, steps=best)
   if s >= 2:
     for f in (0, 1):
       train, test = fold != f, fold == f
+      if not test.any() or not train.any():
+        continue
       vp, _ = train_value_guide(jax.random.fold_in(key_value, 1 + f), *_value_rows(obs[train], cands[train], rate[train]),
-                                vc, alphas_cumprod=abar, learning_rate=cfg.classifier.learning_rate)
+                                vc, **train_kw)
       value_oof[test] = _score_classifiers(vc.model().apply, jax.tree.map(lambda x: x[None], vp),
                                            obs[test], cands[test])[0]
     auc["value guide (out of fold)"] = auc_summary(value_oof, succ, jax.random.fold_in(key_stats, 4))
   value_params, value_losses = train_value_guide(jax.random.fold_in(key_value, 9), *_value_rows(obs, cands, rate), vc,
-                                                 alphas_cumprod=abar, learning_rate=cfg.classifier.learning_rate)
-  return value_params, value_losses, value_oof
+                                                 **train_kw)
+  return value_params, value_losses, value_oof, summary
 
 
 def _gradient_anatomy(cfg, policy, rollouts_dir, relabel_dir, cls_params) -> tuple:
@@ -172,13 +209,14 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   positions = np.asarray(sel.position)
   rel, relevance = relevance_summary(succ, positions, np.asarray(sel.success), key_stats)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
+          "state_index": "call" if b.get("calls", ()) else "position", "undecided_states": int(undecided(succ).sum()),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
           "replay": replay_summary(state_err, positions, succ, np.asarray(sel.success)), "relevance": relevance,
           "headroom": headroom_summary(succ, positions, jax.random.fold_in(key_stats, 4))}
   cls_params = artifacts.load_classifiers(cfg, policy, classifiers_dir)
   auc, cls_scores, mil_att = _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats)
-  value_params, value_losses, value_oof = _value_guide(cfg, policy, obs, cands, succ, np.asarray(sel.bag), key,
-                                                       key_stats, auc)
+  value_params, value_losses, value_oof, diag["value_guide"] = _value_guide(cfg, policy, obs, cands, succ,
+                                                                          np.asarray(sel.bag), key, key_stats, auc)
   diag["auc"] = auc
   diag["gradient_anatomy"], diag["recall_SR_FR_IR"] = _gradient_anatomy(cfg, policy, rollouts_dir, relabel_dir,
                                                                          cls_params)

@@ -46,6 +46,8 @@ LEGACY_NEUTRAL: dict[str, Any] = {
     "demos.hdf5_path": "",
     "demos.hdf5_obs_keys": (),
     "demos.hdf5_filter_key": "",
+    "branches.calls": (),
+    "branches.value_select": "last",
 }
 
 

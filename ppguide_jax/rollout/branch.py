@@ -539,8 +539,23 @@ def _class_pairs(bags: np.ndarray, valid: list, positions: np.ndarray, rng: np.r
   return out
 
 
+def _call_pairs(bags: np.ndarray, valid: list, calls: np.ndarray, rng: np.random.Generator) -> list:
+  """As ``_class_pairs`` at absolute call indices: (bag, call, call) for the calls valid in the bag."""
+  order = rng.permutation(bags)
+  shift = int(rng.integers(len(calls)))
+  seen, out = set(), []
+  for p in range(len(calls)):
+    for k, b in enumerate(order):
+      call = int(calls[(k + p + shift) % len(calls)])
+      if call in set(valid[b].tolist()) and (b, call) not in seen:
+        seen.add((b, call))
+        out.append((int(b), call, float(call)))
+  return out
+
+
 def select_states(bags_success, mask, num_states: int, key, *,
-                  positions: Sequence[float] = tuple(np.linspace(0.1, 0.9, 9))) -> StateSelection:
+                  positions: Sequence[float] = tuple(np.linspace(0.1, 0.9, 9)),
+                  calls: Sequence[int] = ()) -> StateSelection:
   """A seeded host-side choice of S (bag, call) states spread along the episodes.
 
   Each state's call is at a relative position of its bag's valid calls (call =
@@ -554,6 +569,9 @@ def select_states(bags_success, mask, num_states: int, key, *,
     num_states: S.
     key: a jax PRNG key or an int seed.
     positions: relative positions in [0, 1).
+    calls: absolute call indices (e.g. the calls before the expert's task is done: decision
+      states); when given, ``positions`` is not used, a state's call is one of these among its
+      bag's valid calls, and ``StateSelection.position`` holds the call index.
 
   Returns:
     StateSelection sorted by (bag, call).
@@ -564,8 +582,11 @@ def select_states(bags_success, mask, num_states: int, key, *,
     raise ValueError(f"num_states must be a positive integer, got {num_states!r}")
   if mask.ndim != 2 or success.shape != (mask.shape[0],):
     raise ValueError(f"mask must be (B, L) and bags_success (B,), got {mask.shape} and {success.shape}")
-  positions = np.asarray(positions, np.float64)
-  if positions.ndim != 1 or positions.size == 0 or positions.min() < 0 or positions.max() >= 1:
+  by_call = len(calls) > 0
+  positions = np.asarray(calls if by_call else positions, np.float64)
+  if by_call and (positions.ndim != 1 or positions.min() < 0 or np.any(positions != np.round(positions))):
+    raise ValueError(f"calls must be a list of call indices >= 0, got {tuple(calls)}")
+  if not by_call and (positions.ndim != 1 or positions.size == 0 or positions.min() < 0 or positions.max() >= 1):
     raise ValueError(f"positions must be a non-empty list of relative positions in [0, 1), got {positions}")
   if isinstance(key, (int, np.integer)):
     rng = np.random.default_rng(int(key))
@@ -573,11 +594,12 @@ def select_states(bags_success, mask, num_states: int, key, *,
     rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
   valid = [np.flatnonzero(m) for m in mask]
   usable = np.array([len(v) > 0 for v in valid], bool)
-  pools = [_class_pairs(np.flatnonzero(usable & (success == cls)), valid, positions, rng) for cls in (True, False)]
+  pick = _call_pairs if by_call else _class_pairs
+  pools = [pick(np.flatnonzero(usable & (success == cls)), valid, positions, rng) for cls in (True, False)]
   capacity = len(pools[0]) + len(pools[1])
   if num_states > capacity:
     raise ValueError(f"num_states={num_states} exceeds the {capacity} distinct (bag, call) states the bags "
-                     f"give at {len(positions)} positions")
+                     f"give at {len(positions)} {'calls' if by_call else 'positions'}")
   want = [num_states // 2, num_states - num_states // 2] if pools[0] and pools[1] else \
          [num_states if pools[0] else 0, num_states if pools[1] else 0]
   # A class short of pairs hands its remainder to the other one.
