@@ -13,6 +13,7 @@ limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}; config=${CONFIG:-configs/square.py}
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 mkdir -p "$wd" "$OUT"
 start=$(date +%s)
 timeout --kill-after=20 "$limit" python3 -m experiments.sweep --config="$config" --workdir="$wd" --until=classifiers \

@@ -227,21 +227,24 @@ def outcome_arrays(results: dict) -> dict:
 
 
 def markdown(rows: list[dict], n_ckpt: int, n_seeds: int, task: str) -> str:
+  """The dose-response table; the route columns only for a task whose env reports a route."""
+  routes = any(np.isfinite(r["route_a"]) for r in rows)
   lines = [f"# Dose-response with a random-direction control on `{task}`", "",
            f"Every cell on the same {n_seeds} test seeds at each of {n_ckpt} checkpoints (no selection: "
            f"{len(rows)} cells, all reported). vs DP: paired difference of success, pooled over the checkpoints "
-           "by seed (each seed's outcomes averaged over the checkpoints), with its 95% interval. route A: share "
-           "of episodes that took route A (the decision). shift: RMS change of the first call's chunk against "
-           "DP's from the same state and noise (normalised action units).", "",
-           "| cell | success | vs DP [95% CI] | route A | route A vs DP [95% CI] | shift |",
-           "| --- | --- | --- | --- | --- | --- |"]
+           "by seed (each seed's outcomes averaged over the checkpoints), with its 95% interval. "
+           + ("route A: share of episodes that took route A (the decision). " if routes else "")
+           + "shift: RMS change of the first call's chunk against DP's from the same state and noise "
+           "(normalised action units).", "",
+           "| cell | success | vs DP [95% CI] |" + (" route A | route A vs DP [95% CI] |" if routes else "") + " shift |",
+           "| --- | --- | --- |" + (" --- | --- |" if routes else "") + " --- |"]
   for r in rows:
     d, ra = r["vs_dp"], r.get("route_a_vs_dp")
     vs = "" if r["cell"] == "DP" else f"{100 * d['diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
     rvs = "" if r["cell"] == "DP" or ra is None else (
         f"{100 * ra['diff']:+.1f} [{100 * ra['ci_low']:+.1f}, {100 * ra['ci_high']:+.1f}]")
-    lines.append(f"| {r['cell']} | {100 * r['success']:.1f}% | {vs} | {100 * r['route_a']:.1f}% | {rvs} | "
-                 f"{r['measured_shift']:.3f} |")
+    route = f" {100 * r['route_a']:.1f}% | {rvs} |" if routes else ""
+    lines.append(f"| {r['cell']} | {100 * r['success']:.1f}% | {vs} |{route} {r['measured_shift']:.3f} |")
   return "\n".join(lines) + "\n"
 
 

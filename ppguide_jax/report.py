@@ -59,9 +59,9 @@ def _pooled_row(cfg, name: str, r: dict, test: np.ndarray, base: np.ndarray | No
   cluster (its outcomes correlate across checkpoints): the success interval and the difference to
   DP from the per-seed means (``stats.clustered_difference``), its p from the same z statistic."""
   m = test.astype(np.float64).mean(0)
-  se = float(m.std(ddof=1) / math.sqrt(m.size)) if m.size > 1 else float("nan")
+  lo, hi = stats.clustered_wilson(m) if m.size > 1 else (float("nan"), float("nan"))
   row = {"task": cfg.task, "epoch": "all", "method": name, "success": float(test.mean()),
-         "ci_low": max(0.0, float(m.mean()) - stats.Z95 * se), "ci_high": min(1.0, float(m.mean()) + stats.Z95 * se),
+         "ci_low": lo, "ci_high": hi,
          "episodes": int(test.size), "z": _num(r, "z"), "w_sr": _num(r, "w_sr"), "w_fr": _num(r, "w_fr"),
          "shift": _num(r, "shift")}
   if "val" in r:
@@ -320,7 +320,7 @@ def _intro_lines(cfg, results: dict) -> list[str]:
           "number of episodes detects with 80% power (two-sided 5%); val: the chosen cell's validation "
           "success (DP: its own validation success, same seeds). Rows \"all\" pool the checkpoints by seed: each test "
           "seed's outcomes averaged over the checkpoints (they share the seed's initial state, so they are not "
-          "independent), the intervals and a z-test p from those per-seed means (not Wilson or McNemar).", ""]
+          "independent), the intervals (a Wilson interval at the seeds' effective sample size; the difference's Wald) and a z-test p from those per-seed means (not McNemar).", ""]
 
 
 def _missing_lines(cfg, results: dict) -> list[str]:

@@ -113,3 +113,28 @@ def test_action_relevance_p_matches_scipy_permutation_test():
                                      n_resamples=20000, alternative="greater", random_state=0).pvalue
   assert 0.005 < ref < 0.5  # a case between the extremes
   assert float(r.p_value[0]) == pytest.approx(ref, abs=0.015)
+
+
+def test_clustered_wilson_known_answers_and_coverage():
+  """The pooled success interval: Wilson at the seeds' effective sample size. One checkpoint gives
+  the plain Wilson interval at E - 1; no success at all gives Wilson(0, E), not a point; on two
+  correlated checkpoints with a known rate it covers about 95% of draws (a Wald interval on the
+  per-seed means would collapse to a point whenever every seed agrees)."""
+  from ppguide_jax.analysis.stats import clustered_wilson
+  from ppguide_jax.report import wilson_interval
+  rng = np.random.default_rng(0)
+  one = (rng.uniform(size=300) < 0.3).astype(float)
+  np.testing.assert_allclose(clustered_wilson(one), wilson_interval(one.sum() * 299 / 300, 299), atol=1e-12)
+  lo, hi = clustered_wilson(np.zeros(32))
+  assert lo == 0.0 and hi == pytest.approx(wilson_interval(0, 32)[1]) and hi > 0.09
+  lo1, hi1 = clustered_wilson(np.ones(32))
+  assert hi1 == 1.0 and lo1 == pytest.approx(wilson_interval(32, 32)[0])
+  # Coverage: a seed's latent difficulty sets both checkpoints' chances (correlation about 0.6).
+  p_true, hits, draws = 0.3, 0, 2000
+  for _ in range(draws):
+    u = rng.uniform(size=200) < 0.3
+    q = np.where(u, 0.9, (p_true - 0.3 * 0.9) / 0.7)  # easy seeds 0.9, hard ones 0.043: mean 0.3
+    y = rng.uniform(size=(2, 200)) < q
+    lo, hi = clustered_wilson(y.mean(0))
+    hits += lo <= p_true <= hi
+  assert 0.93 <= hits / draws <= 0.97, hits / draws

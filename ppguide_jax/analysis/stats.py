@@ -99,3 +99,25 @@ def clustered_difference(base: np.ndarray, other: np.ndarray, z: float = Z95) ->
   d = other.mean(0) - base.mean(0)
   mean, se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
   return {"diff": mean, "ci_low": mean - z * se, "ci_high": mean + z * se, "n": int(d.size), "se": se}
+
+
+def clustered_wilson(seed_means: np.ndarray, z: float = Z95) -> tuple[float, float]:
+  """95% interval of a success rate pooled over checkpoints that share their seeds.
+
+  ``seed_means`` (E,) holds each seed's success averaged over the checkpoints (its outcomes
+  correlate). The Wilson score interval is taken at the effective sample size
+  n_eff = p (1 - p) / se^2 of the per-seed means (the seeds' design effect), so it never collapses
+  to a point: where every seed has the same mean (se = 0, e.g. no success at all) n_eff = E, the
+  Wilson interval of E independent seeds. With one checkpoint n_eff = E - 1 (the per-seed
+  variance's ddof).
+  """
+  m = np.asarray(seed_means, np.float64)
+  if m.ndim != 1 or m.size < 2:
+    raise ValueError(f"need (E,) per-seed means with E >= 2, got shape {m.shape}")
+  p = float(m.mean())
+  se = float(m.std(ddof=1) / math.sqrt(m.size))
+  n = p * (1 - p) / se ** 2 if se > 0 and 0 < p < 1 else float(m.size)
+  denom = 1 + z * z / n
+  centre = (p + z * z / (2 * n)) / denom
+  half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+  return max(0.0, centre - half), min(1.0, centre + half)
