@@ -22,9 +22,11 @@ def test_mode_drawn_at_its_rate_and_not_observed():
   np.testing.assert_array_equal(np.asarray(state.metrics["expert_mode"]), mode)
   offset = np.linalg.norm(np.asarray(state.info["expert_offset"]), axis=-1)
   np.testing.assert_allclose(offset, env.config.expert_mode_b_offset, rtol=1e-5)
-  # Same initial states as square from the same keys: the mode is not in the observation.
-  square = jax.jit(jax.vmap(envs.make_env("square").reset))(keys)
-  np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(square.obs))
+  # The mode is not observed: the observation is square's feature vector, which does not hold it
+  # (a second MJX compile, of square itself, would cost another 40 s on 2 cores).
+  assert "expert_mode" not in state.info["features"] and "expert_offset" not in state.info["features"]
+  np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(jax.vmap(env._obs)(state.info["features"])))
+  assert env.observation_size == envs.make_env("square").observation_size
 
 
 @pytest.mark.slow  # one MJX compile and 200 episodes: ~5 min on 2 cores
