@@ -78,6 +78,19 @@ def test_batched_generation_equals_one_call(demos, batch_size):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_progress_after_each_batch_and_the_same_demos():
+  calls = []
+  plain = demos_lib.generate_demos(ENV, FORWARD, jax.random.key(0), 10, 0.3, batch_size=4)
+  tracked = demos_lib.generate_demos(ENV, FORWARD, jax.random.key(0), 10, 0.3, batch_size=4,
+                                     on_batch=lambda done, total: calls.append((done, total)))
+  assert calls == [(4, 10), (8, 10), (10, 10)]  # three batches of 4, the last padded
+  for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(tracked)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  one = []
+  demos_lib.generate_demos(ENV, FORWARD, jax.random.key(0), 10, 0.3, on_batch=lambda d, t: one.append((d, t)))
+  assert one == [(10, 10)]
+
+
 def test_failures_have_full_length_and_are_filtered(demos):
   failed = demos_lib.generate_demos(ENV, BACKWARD, jax.random.key(1), 4, 0.0)
   assert not bool(failed.success.any())

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -73,7 +73,7 @@ def _make_generate(env: Env, expert: Expert, horizon: int):
 
 def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
                    noise_std: float | jax.Array, horizon: Optional[int] = None,
-                   batch_size: int = 0) -> Demos:
+                   batch_size: int = 0, on_batch: Optional[Callable[[int, int], None]] = None) -> Demos:
   """Rolls out the scripted expert from ``num_episodes`` random initial states.
 
   Args:
@@ -86,6 +86,8 @@ def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
     batch_size: at most this many episodes per compiled call, in equal batches (0 = all in
       one). On CPU, jaxlib 0.10's batched LAPACK Cholesky (MJX's Newton solver) was seen to
       deadlock at 100+ parallel kitchen episodes; smaller batches avoid it.
+    on_batch: called as ``on_batch(episodes_done, num_episodes)`` after each batch has finished
+      (progress for a caller; the episodes do not depend on it).
 
   Returns:
     Demos with obs (N, H, obs_dim), actions (N, H, act_dim), length (N,), success (N,).
@@ -95,11 +97,17 @@ def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
   fn = _make_generate(env, expert, horizon)
   noise = jnp.asarray(noise_std, jnp.float32)
   size, n_pad = even_batches(num_episodes, batch_size)
+  def done(part, count):
+    if on_batch is not None:
+      jax.block_until_ready(part)
+      on_batch(min(count, num_episodes), num_episodes)
+    return part
+
   if size == num_episodes:
-    demos = fn(keys, noise)
+    demos = done(fn(keys, noise), num_episodes)
   else:
     padded = jnp.concatenate([keys, jnp.repeat(keys[:1], n_pad - num_episodes, axis=0)])
-    parts = [fn(padded[s:s + size], noise) for s in range(0, n_pad, size)]
+    parts = [done(fn(padded[s:s + size], noise), s + size) for s in range(0, n_pad, size)]
     demos = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:num_episodes], *parts)
   assert demos.obs.shape == (num_episodes, horizon, env.observation_size), demos.obs.shape
   return demos

@@ -11,6 +11,7 @@ path needs ``demos/`` (and what follows) deleted, or a new path.
 from __future__ import annotations
 
 import os
+import time
 
 import jax
 import numpy as np
@@ -56,10 +57,13 @@ def stage_demos(cfg, env, out: str) -> dict:
     extra = {"source": hdf5_path(cfg), "source_sha256": _sha256(hdf5_path(cfg))}
   else:
     expert = envs.get_expert(cfg.task)
-    log(f"[demos] compiling the expert's episode, then {cfg.demos.num_episodes} episodes in batches of at most "
-        f"{cfg.demos.batch_size} (no progress until they finish)")
-    demos = demos_lib.generate_demos(env, expert, key_gen, cfg.demos.num_episodes, cfg.demos.noise_std,
-                                     batch_size=cfg.demos.batch_size)
+    n, b = int(cfg.demos.num_episodes), int(cfg.demos.batch_size)
+    how = f"in batches of at most {b} (a line after each)" if 0 < b < n else "in one call (no progress until it returns)"
+    log(f"[demos] compiling the expert's episode, then {n} episodes {how}")
+    start = time.time()
+    demos = demos_lib.generate_demos(env, expert, key_gen, n, cfg.demos.noise_std, batch_size=b,
+                                     on_batch=lambda done, total: log(f"[demos] {done}/{total} episodes "
+                                                                      f"({time.time() - start:.0f} s)"))
   ok = demos_lib.keep_successful(demos)
   if ok.obs.shape[0] == 0:
     if extra:
