@@ -18,11 +18,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
   """95% Wilson score interval of a binomial proportion."""
   if n == 0:
     return float("nan"), float("nan")
-  p = successes / n
-  denom = 1 + z * z / n
-  centre = (p + z * z / (2 * n)) / denom
-  half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-  return max(0.0, centre - half), min(1.0, centre + half)
+  return stats.wilson(successes / n, n, z)
 
 
 def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> float:

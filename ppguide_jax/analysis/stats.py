@@ -117,6 +117,11 @@ def clustered_wilson(seed_means: np.ndarray, z: float = Z95) -> tuple[float, flo
   p = float(m.mean())
   se = float(m.std(ddof=1) / math.sqrt(m.size))
   n = p * (1 - p) / se ** 2 if se > 0 and 0 < p < 1 else float(m.size)
+  return wilson(p, n, z)
+
+
+def wilson(p: float, n: float, z: float = Z95) -> tuple[float, float]:
+  """The Wilson score interval of a proportion ``p`` observed over ``n`` (possibly effective) trials."""
   denom = 1 + z * z / n
   centre = (p + z * z / (2 * n)) / denom
   half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
