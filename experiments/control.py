@@ -162,13 +162,14 @@ def _cell_file(out: str, label: str) -> str:
   return os.path.join(out, "cells", "".join(c if c.isalnum() or c in "-_.=" else "_" for c in label) + ".npz")
 
 
-def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, candidates: int, chunk: int) -> dict:
-  """What a cell's outcome depends on besides its own strength: the stages it reads, the seeds, z,
-  w_sr / w_fr, N and the episodes per compiled call."""
+def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, chunk: int) -> dict:
+  """What a cell's outcome depends on besides its own label: the stages it reads, the seeds, z,
+  w_sr / w_fr and the episodes per compiled call. A re-ranking cell's N is in its label, so a later
+  run may add re-ranking cells to finished ones."""
   stages = {s: (wd.record(s) or {}).get("fingerprint") for s in ("policy", "classifiers", "branches")}
   return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs)}, "episodes": int(keys.shape[0]),
           "keys_sha": hashlib.sha256(np.ascontiguousarray(keys).tobytes()).hexdigest()[:16],
-          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "candidates": int(candidates), "chunk": int(chunk)}
+          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "chunk": int(chunk)}
 
 
 def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
@@ -180,6 +181,7 @@ def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
     return {}
   with open(path) as f:
     old = json.load(f)
+  old.pop("candidates", None)  # run.json files written before N moved into the re-ranking labels
   if old != identity:
     diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
     raise ValueError(f"{out} holds cells of another run (differs in {', '.join(diff)}); move it aside or "
@@ -302,7 +304,7 @@ def main(argv):
   keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   out = os.path.join(root, "control")
   chunk = min(_CHUNK.value or int(cfg.eval.chunk), keys.shape[0])
-  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, _CANDIDATES.value, chunk)
+  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, chunk)
   done = load_done(out, identity, cells)
   os.makedirs(out, exist_ok=True)
   checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))
