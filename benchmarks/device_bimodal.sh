@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # square_bimodal's GPU report in one resumable command: the full preset's pipeline up to the
 # decision-state branches, the dose-response of PPGuide against its random-direction control, the
-# ceiling (DP trained on mode-A demos only, `--config.env.expert_mode_b_prob=0`), then Rerank and
+# ceiling (DP trained on mode-A demos only, `configs/square_bimodal.py:full,ceiling`), then Rerank and
 # Value-rerank. Every step resumes from what its work directory already holds, so running the
 # script again on the same machine goes on after the last finished stage or cell.
 #   bash benchmarks/device_bimodal.sh <limit_s, default 540>
+# PARTS (default "main ceiling rerank") picks the parts, in that order: main (pipeline to the
+# branches, DP and PPGuide / random cells), ceiling (its pipeline to the classifiers and DP), rerank
+# (Rerank and Value-rerank N=8 beside main's cells; runs main's pipeline first when it is not there).
 # WD (default workdir/square_bimodal_full) is the main run's folder, $WD_ceiling the ceiling's.
 # Results: OUT (default $WD/out) gets main.tar.gz and ceiling.tar.gz (control.md, control.json,
 # outcomes.npz, success_vs_shift.png, stages.json and the logs of each run). Under an outer time
@@ -35,20 +38,23 @@ step() {  # step <name> <work dir> <log> <command...>: runs when more than 30 s 
   return "$rc"
 }
 
-step main-sweep "$wd" sweep.log python3 -m experiments.sweep --config="$config" --workdir="$wd" --until=branches \
-  && step main-dose "$wd" control.log python3 -m experiments.control --workdir="$wd" "${dose[@]}" \
-       --w_fr=0.03,0.1,0.25 --candidates=0
-step ceiling-sweep "$ceil" sweep.log python3 -m experiments.sweep --config="$config" --workdir="$ceil" \
-    --config.env.expert_mode_b_prob=0 --until=classifiers \
+parts=" ${PARTS:-main ceiling rerank} "
+main_sweep() { step main-sweep "$wd" sweep.log python3 -m experiments.sweep --config="$config" --workdir="$wd" \
+  --until=branches; }
+[[ $parts == *" main "* ]] && main_sweep && step main-dose "$wd" control.log python3 -m experiments.control \
+  --workdir="$wd" "${dose[@]}" --w_fr=0.03,0.1,0.25 --candidates=0
+[[ $parts == *" ceiling "* ]] && step ceiling-sweep "$ceil" sweep.log python3 -m experiments.sweep --config="$config:full,ceiling" --workdir="$ceil" \
+    --until=classifiers \
   && step ceiling-dp "$ceil" control.log python3 -m experiments.control --workdir="$ceil" "${dose[@]}" --w_fr= \
        --candidates=0
-[ -d "$wd/branches" ] && step main-rerank "$wd" control.log python3 -m experiments.control --workdir="$wd" \
+[[ $parts == *" rerank "* ]] && main_sweep && step main-rerank "$wd" control.log python3 -m experiments.control --workdir="$wd" \
     "${dose[@]}" --w_fr=0.03,0.1,0.25 --candidates=8
 
 for run in main ceiling; do
   dir=$wd; [ "$run" = ceiling ] && dir=$ceil
   python3 -m benchmarks.stages_json "$dir" "$dir/stages.json"
   (cd "$dir" && tar czf - sweep.log control.log stages.json control/control.md control/control.json \
-    control/outcomes.npz control/success_vs_shift.png 2>/dev/null) >"$OUT/$run.tar.gz"
+    control/outcomes.npz control/success_vs_shift.png branches/diagnostics.json branches/stage.json \
+    branches/branches.npz 2>/dev/null) >"$OUT/$run.tar.gz"
 done
 ls -la "$OUT"

@@ -25,6 +25,19 @@ def test_square_presets_validate(preset):
     assert c.policy.num_train_steps == 100 and tuple(c.eval.epochs) == (500, 550)
 
 
+def test_square_bimodal_ceiling_variant():
+  """`<preset>,ceiling` is the preset with mode-A demos only; the env field exists only there, so
+  the main run's fingerprints do not move; a wrong variant is one clear error."""
+  main, ceiling = load_task_config("square_bimodal", "full"), load_task_config("square_bimodal", "full,ceiling")
+  validate_config(ceiling)
+  assert ceiling.env.expert_mode_b_prob == 0.0 and "expert_mode_b_prob" not in main.env
+  assert load_task_config("square_bimodal", "ci,ceiling").preset == "ci"
+  fa, fb = fingerprints(main), fingerprints(ceiling)
+  assert fa["demos"] != fb["demos"]
+  with pytest.raises(ValueError, match="unknown variant 'celing' of square_bimodal"):
+    load_task_config("square_bimodal", "full,celing")
+
+
 @pytest.mark.parametrize("field,value,match", [
     ("mil.skip_calls", -1, "mil.skip_calls"),
     ("mil.val_fraction", 1.0, "mil.val_fraction"),
