@@ -274,9 +274,10 @@ def plot(rows: list[dict], path: str) -> None:
   os.replace(tmp, path)
 
 
-def load_run(root: str):
-  """(cfg, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory."""
-  cfg, wd = workdir.open_workdir(root)
+def load_run(root: str, opened=None):
+  """(cfg, wd, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory;
+  ``opened``: its ``workdir.open_workdir(root)`` when the caller has it."""
+  cfg, wd = opened or workdir.open_workdir(root)
   for stage in ("policy", "classifiers"):
     if wd.record(stage) is None:
       raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
@@ -286,7 +287,7 @@ def load_run(root: str):
   guides = {"mil": artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))}
   if wd.record("branches") is not None:
     guides["value"] = artifacts.load_value_guide(cfg, policy, wd.done_dir("branches"))
-  return cfg, env, policy, params, guides
+  return cfg, wd, env, policy, params, guides
 
 
 def main(argv):
@@ -294,9 +295,10 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   root = os.path.abspath(_WORKDIR.value)
-  if workdir.open_workdir(root)[0].deterministic:  # before load_run starts the backends
+  opened = workdir.open_workdir(root)
+  if opened[0].deterministic:  # before load_run starts the backends
     runtime.request_deterministic_gpu()
-  cfg, env, policy, params, guides = load_run(root)
+  cfg, wd, env, policy, params, guides = load_run(root, opened)
   z_grid = [float(z) for z in cfg.z_grid]
   z_idx = nearest_z_index(z_grid, _Z.value if _Z.value is not None else max(z_grid))
   cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
@@ -304,7 +306,7 @@ def main(argv):
   keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   out = os.path.join(root, "control")
   chunk = min(_CHUNK.value or int(cfg.eval.chunk), keys.shape[0])
-  identity = run_identity(workdir.open_workdir(root)[1], cfg, keys, z_idx, _SR_RATIO.value, chunk)
+  identity = run_identity(wd, cfg, keys, z_idx, _SR_RATIO.value, chunk)
   done = load_done(out, identity, cells)
   os.makedirs(out, exist_ok=True)
   checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))

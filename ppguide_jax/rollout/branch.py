@@ -519,38 +519,37 @@ class StateSelection:
   success: np.ndarray
 
 
-def _class_pairs(bags: np.ndarray, valid: list, positions: np.ndarray, rng: np.random.Generator) -> list:
-  """Unique (bag, call, position) triples of one outcome class, each bag used once per pass.
+def _spread_pairs(bags: np.ndarray, slots, pick, rng: np.random.Generator) -> list:
+  """Unique (bag, call, slot) triples of one outcome class, each bag used once per pass.
 
-  In pass p the k-th bag (shuffled) takes position (k + p + shift) mod P, so every pass spreads
-  its states evenly over the positions.
+  In pass p the k-th bag (shuffled) takes slot (k + p + shift) mod P, so every pass spreads its
+  states evenly over the slots; ``pick(bag, slot)`` is the slot's call in that bag, or None when
+  the bag has no such call.
   """
   order = rng.permutation(bags)
-  shift = int(rng.integers(len(positions)))
+  shift = int(rng.integers(len(slots)))
   seen, out = set(), []
-  for p in range(len(positions)):
+  for p in range(len(slots)):
     for k, b in enumerate(order):
-      pos = positions[(k + p + shift) % len(positions)]
-      v = valid[b]
-      call = int(v[min(int(np.floor(pos * len(v))), len(v) - 1)])
-      if (b, call) not in seen:
+      slot = slots[(k + p + shift) % len(slots)]
+      call = pick(b, slot)
+      if call is not None and (b, call) not in seen:
         seen.add((b, call))
-        out.append((int(b), call, float(pos)))
+        out.append((int(b), call, float(slot)))
   return out
+
+
+def _class_pairs(bags: np.ndarray, valid: list, positions: np.ndarray, rng: np.random.Generator) -> list:
+  """(bag, call, position) at relative positions of each bag's valid calls."""
+  def pick(b, pos):
+    v = valid[b]
+    return int(v[min(int(np.floor(pos * len(v))), len(v) - 1)])
+  return _spread_pairs(bags, positions, pick, rng)
 
 
 def _call_pairs(bags: np.ndarray, valid: list, calls: np.ndarray, rng: np.random.Generator) -> list:
-  """As ``_class_pairs`` at absolute call indices: (bag, call, call) for the calls valid in the bag."""
-  order = rng.permutation(bags)
-  shift = int(rng.integers(len(calls)))
-  seen, out = set(), []
-  for p in range(len(calls)):
-    for k, b in enumerate(order):
-      call = int(calls[(k + p + shift) % len(calls)])
-      if call in set(valid[b].tolist()) and (b, call) not in seen:
-        seen.add((b, call))
-        out.append((int(b), call, float(call)))
-  return out
+  """(bag, call, call) at absolute call indices, for the calls valid in the bag."""
+  return _spread_pairs(bags, calls, lambda b, c: int(c) if int(c) in set(valid[b].tolist()) else None, rng)
 
 
 def select_states(bags_success, mask, num_states: int, key, *,
