@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 import jax
 import numpy as np
@@ -18,9 +19,12 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
   n = cfg.rollouts.episodes_per_checkpoint
   key = stage_key(cfg, "rollouts")
   fn = jax.jit(lambda p, k: rollout(env, policy, p, k, n, stacked_params=True))
-  log(f"[rollouts] {len(epochs)} checkpoints x {n} episodes x {env.episode_length} steps: compiling, then one call "
-      f"(no progress until it returns)")
-  res = jax.device_get(fn(params, key))
+  log(f"[rollouts] {len(epochs)} checkpoints x {n} episodes x {env.episode_length} steps: compiling ...")
+  start = time.time()
+  compiled = fn.lower(params, key).compile()  # the executable a call of fn would compile
+  log(f"[rollouts] compiled in {time.time() - start:.0f} s; running them in one call (no progress until it "
+      "returns)")
+  res = jax.device_get(compiled(params, key))
   bags = res.bags
   flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[2:])
   arrays = {"obs_chunks": flat(bags.obs_chunks), "act_chunks": flat(bags.act_chunks), "mask": flat(bags.mask),
