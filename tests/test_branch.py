@@ -14,6 +14,8 @@ from ppguide_jax.envs.base import OPEN
 from ppguide_jax.mil.relabel import FR, IR, SR
 from ppguide_jax.rollout import StepCarry, initial_carry, make_env_step, num_calls, rollout
 
+from helpers.random_policy import net_init
+
 HORIZON = 12  # 3 policy calls of T_a = 4
 EPISODES = 4
 N, R = 3, 4
@@ -46,7 +48,8 @@ def tiny_policy(obs_dim: int, act_dim: int):
   # Actions in [-1, 1] give the identity action normaliser (scale 1, offset 0): scripted raw
   # actions pass through a normalised chunk exactly.
   norm = fit_normalizer(rng.normal(size=(50, obs_dim)), np.stack([-np.ones(act_dim), np.ones(act_dim)]))
-  params = [PolicyParams(net=policy.init(jax.random.key(i)), normalizer=norm) for i in range(2)]
+  init = net_init(policy)
+  params = [PolicyParams(net=init(jax.random.key(i)), normalizer=norm) for i in range(2)]
   return policy, params, jax.tree.map(lambda *x: jnp.stack(x), *params)
 
 

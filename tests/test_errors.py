@@ -19,10 +19,14 @@ from ppguide_jax.pipeline import errors, workdir as workdir_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = "--config=configs/fork.py:ci"  # physics-free: its demos take seconds, not an MJX compile
+# The shared work directory stops after the policy, whose numbers no test reads: a shorter training
+# than the ci preset's (60 epochs), long enough to be interrupted while it runs.
+SHORT = ("--config.demos.num_episodes=64", "--config.train.num_epochs=16", "--config.train.checkpoint_epochs=(8, 12, 16)",
+         "--config.rollouts.epochs=(8, 12)", "--config.eval.epochs=(12, 16)", "--config.branches.epoch=12")
 
 
 def sweep_cmd(work, *extra):
-  return [sys.executable, "-m", "experiments.sweep", CONFIG, f"--workdir={work}", *extra]
+  return [sys.executable, "-m", "experiments.sweep", CONFIG, *SHORT, f"--workdir={work}", *extra]
 
 
 def sweep(work, cache, *extra, ok=True):

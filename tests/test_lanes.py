@@ -40,6 +40,7 @@ from ppguide_jax.diffusion.sampler import make_guide_mask
 from ppguide_jax.rollout import make_episode, rollout
 
 from helpers.toy_env import H, Toy
+from helpers.random_policy import net_init
 
 
 def paper_guidance_builder(cfg, policy):
@@ -56,7 +57,8 @@ def tiny_policy(obs_dim, act_dim, **kw):
 
 
 def stacked_params(policy, normalizer, n):
-  return jax.tree.map(lambda *x: jnp.stack(x), *[PolicyParams(net=policy.init(jax.random.key(i)), normalizer=normalizer)
+  init = net_init(policy)
+  return jax.tree.map(lambda *x: jnp.stack(x), *[PolicyParams(net=init(jax.random.key(i)), normalizer=normalizer)
                                                  for i in range(n)])
 
 
@@ -175,7 +177,7 @@ def test_refill_on_square_equals_fixed_batch():
   policy = tiny_policy(env.observation_size, env.action_size)
   c = policy.config
   ones, zeros = jnp.ones, jnp.zeros
-  params = PolicyParams(net=policy.init(jax.random.key(0)),
+  params = PolicyParams(net=net_init(policy)(jax.random.key(0)),
                         normalizer=Normalizer(ones(c.obs_dim), zeros(c.obs_dim), ones(c.act_dim), zeros(c.act_dim)))
   e, k = 6, 4
   key = jax.random.key(11)

@@ -6,6 +6,8 @@ import pytest
 from ppguide_jax.diffusion.windows import make_windows, window_indices
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 
+from helpers.random_policy import net_init
+
 TINY = dict(obs_dim=3, act_dim=2, down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=10)
 
 
@@ -35,7 +37,7 @@ def test_bad_policy_config(override, match):
 
 def test_act_shapes_and_determinism():
   policy = DiffusionPolicy(PolicyConfig(**TINY, pred_horizon=8, action_horizon=4))
-  params = PolicyParams(net=policy.init(jax.random.key(0)),
+  params = PolicyParams(net=net_init(policy)(jax.random.key(0)),
                         normalizer=fit_normalizer(np.random.rand(10, 3), np.random.rand(10, 2)))
   obs = jnp.ones((2, 3))
   a = policy.act(params, obs, jax.random.key(1))

@@ -84,35 +84,36 @@ def test_episode_mask_after_success():
   np.testing.assert_allclose(raw, [1.0, 2.0], atol=1e-5)
 
 
-def _toy_rerank_setup():
+@pytest.fixture(scope="module")
+def toy_rerank():
   """Re-ranking is the sampler's business, not MJX's: the physics-free toy of tests/helpers, whose
-  success step depends on the executed actions, with a tiny random policy (one compile each, seconds)."""
+  success step depends on the executed actions, with a tiny random policy (one compile each, seconds);
+  the plain rollout is run once for both tests."""
+  from ppguide_jax.rollout import make_episode
   from helpers.toy_env import H, Toy
   env = Toy()
   policy, (p,) = tiny_policy(env, 1)
   keys = jax.random.split(jax.random.key(3), 8)
   mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   run = lambda ep: jax.jit(jax.vmap(lambda k: ep(p, k, mask, None)))(keys)
-  return env, policy, H, run
+  return env, policy, H, run, run(make_episode(env, policy, horizon=H))
 
 
 # A scorer that prefers chunks with a large first action coordinate.
 _SCORE_BUILDER = lambda args: (lambda cond, chunks: chunks[:, :, 0].mean(axis=1))
 
 
-def test_rerank_with_one_candidate_is_the_plain_rollout():
+def test_rerank_with_one_candidate_is_the_plain_rollout(toy_rerank):
   from ppguide_jax.rollout import make_episode
-  env, policy, horizon, run = _toy_rerank_setup()
-  base = run(make_episode(env, policy, horizon=horizon))
+  env, policy, horizon, run, base = toy_rerank
   one = run(make_episode(env, policy, horizon=horizon, score_builder=_SCORE_BUILDER, num_candidates=1))
   np.testing.assert_array_equal(np.asarray(one.bags.act_chunks), np.asarray(base.bags.act_chunks))
   np.testing.assert_array_equal(np.asarray(one.success_step), np.asarray(base.success_step))
 
 
-def test_rerank_with_more_candidates_picks_the_best_scored():
+def test_rerank_with_more_candidates_picks_the_best_scored(toy_rerank):
   from ppguide_jax.rollout import make_episode
-  env, policy, horizon, run = _toy_rerank_setup()
-  base = run(make_episode(env, policy, horizon=horizon))
+  env, policy, horizon, run, base = toy_rerank
   four = run(make_episode(env, policy, horizon=horizon, score_builder=_SCORE_BUILDER, num_candidates=4))
   # At the first call (same state for both) the chosen chunk scores at least as high as DP's,
   # and higher somewhere (else the test could not tell re-ranking from no re-ranking). Where DP's

@@ -5,6 +5,8 @@ import pytest
 
 from ppguide_jax.diffusion.unet import ConditionalUnet1D, Conv1D, Upsample1d
 
+from helpers.unet_params import random_params
+
 
 def test_reference_parameter_count():
   net = ConditionalUnet1D(input_dim=7)
@@ -42,10 +44,12 @@ def test_unet_impls_agree_and_shapes():
   x = jax.random.normal(jax.random.key(5), (2, 16, 3))
   cond = jax.random.normal(jax.random.key(6), (2, 10))
   t = jnp.array([3, 70])
-  params = net.init(jax.random.key(7), x, t, cond)
-  out = net.apply(params, x, t, cond)
+  # Random parameters without the init's compile, applied jitted: eager im2col compiles each of
+  # its small ops once (the two took 19 s of this test on 2 cores).
+  params = random_params(net, x, t, cond, seed=7)
+  out = jax.jit(net.apply)(params, x, t, cond)
   assert out.shape == x.shape and out.dtype == jnp.float32
-  out_xla = net.clone(conv_impl="xla").apply(params, x, t, cond)
+  out_xla = jax.jit(net.clone(conv_impl="xla").apply)(params, x, t, cond)
   np.testing.assert_allclose(out, out_xla, atol=1e-4)
 
 

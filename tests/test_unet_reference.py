@@ -17,6 +17,8 @@ import pytest
 
 from ppguide_jax.diffusion.unet import ConditionalUnet1D
 
+from helpers.unet_params import random_params
+
 
 def mish(x):
   return x * np.tanh(np.log1p(np.exp(x)))
@@ -112,16 +114,12 @@ def test_unet_matches_the_reference_layers(conv_impl):
   down_dims, dsed, groups, act = (8, 16), 8, 4, 3
   net = ConditionalUnet1D(input_dim=act, down_dims=down_dims, diffusion_step_embed_dim=dsed, kernel_size=3,
                           n_groups=groups, conv_impl=conv_impl)
-  kx, kc, kp, kb = jax.random.split(jax.random.key(0), 4)
-  x = jax.random.normal(kx, (2, 8, act))
-  cond = jax.random.normal(kc, (2, 5))
-  t = jnp.array([3, 71])
-  params = net.init(kp, x, t, cond)
-  # Random GroupNorm scales and biases too (their init is 1 and 0, which would hide a swap).
-  leaves, tree = jax.tree.flatten(params)
-  keys = jax.random.split(kb, len(leaves))
-  params = jax.tree.unflatten(tree, [l + 0.3 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
-  got = np.asarray(net.apply(params, x, t, cond), np.float64)
+  rng = np.random.default_rng(0)
+  x = rng.standard_normal((2, 8, act)).astype(np.float32)
+  cond = rng.standard_normal((2, 5)).astype(np.float32)
+  t = np.array([3, 71])
+  params = random_params(net, x, t, cond, seed=1)
+  got = np.asarray(jax.jit(net.apply)(params, x, t, cond), np.float64)  # eager im2col: 30 s of small compiles
   want = reference_unet(jax.tree.map(np.asarray, params), np.asarray(x, np.float64), np.asarray(t),
                         np.asarray(cond, np.float64), down_dims, dsed, groups)
   assert got.shape == want.shape == (2, 8, act)
@@ -136,7 +134,7 @@ def test_reference_sees_a_swapped_film():
   net = ConditionalUnet1D(input_dim=act, down_dims=down_dims, diffusion_step_embed_dim=dsed, kernel_size=3,
                           n_groups=groups)
   x, cond, t = jnp.ones((1, 8, act)) * 0.5, jnp.linspace(-1, 1, 5)[None], jnp.array([10])
-  params = jax.tree.map(np.asarray, net.init(jax.random.key(1), x, t, cond))
+  params = random_params(net, x, t, cond, seed=2)
   original = res_block
 
   def swapped(p, x, cond, groups):
@@ -153,5 +151,5 @@ def test_reference_sees_a_swapped_film():
                          down_dims, dsed, groups)
   finally:
     res_block = original
-  got = np.asarray(net.apply(params, x, t, cond), np.float64)
+  got = np.asarray(jax.jit(net.apply)(params, x, t, cond), np.float64)
   assert np.abs(got - bad).max() > 1e-2
