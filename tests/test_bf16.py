@@ -17,6 +17,8 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyPa
 from ppguide_jax.diffusion import sampler as sampler_lib
 from ppguide_jax.diffusion.train import diffusion_loss
 
+from helpers.random_policy import net_init
+
 # bf16 chunk - float32 chunk from the same noise, accepted (normalised actions live in [-1, 1]).
 # Measured on CPU while writing this (random weights, 16 chunks of 8 x 3): DDPM 10 steps max abs
 # 0.051, rms 0.0048 (DDIM 5: 0.083, 0.012), against a chunk rms of 0.82-0.85; -s prints them.
@@ -35,7 +37,7 @@ def setup():
   rng = np.random.default_rng(0)
   norm = fit_normalizer(rng.normal(size=(64, 5)), rng.uniform(-1, 1, size=(64, 3)))
   # Jitted here and below: run eagerly (op by op), this file took 124 s on 2 CPU cores, jitted 84 s.
-  params = PolicyParams(net=jax.jit(f32.init)(jax.random.key(0)), normalizer=norm)
+  params = PolicyParams(net=net_init(f32)(jax.random.key(0)), normalizer=norm)
   cond = jax.random.normal(jax.random.key(1), (16, f32.config.cond_dim))
   return f32, bf16, params, cond
 

@@ -13,7 +13,7 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyPa
 from ppguide_jax.envs.base import Expert
 from ppguide_jax.rollout import rollout
 
-from helpers.random_policy import random_policy
+from helpers.random_policy import net_init, random_policy
 
 HORIZON = 12
 
@@ -51,7 +51,7 @@ def setup():
                      n_groups=4, kernel_size=3, diffusion_step_embed_dim=8, num_train_steps=2)
   policy = DiffusionPolicy(cfg)
   norm = fit_normalizer(np.array([[-0.05] * 4, [0.05] * 4]), np.array([[-1.0] * 2, [1.0] * 2]))
-  params = PolicyParams(net=jax.jit(policy.init)(jax.random.key(0)), normalizer=norm)
+  params = PolicyParams(net=net_init(policy)(jax.random.key(0)), normalizer=norm)
   key = jax.random.key(3)
   res = jax.jit(lambda p, k: rollout(env, policy, p, k, 6, horizon=HORIZON))(params, key)
   return env, policy, params, key, res

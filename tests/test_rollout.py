@@ -8,7 +8,7 @@ from ppguide_jax import make_env
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.rollout import num_calls, rollout
 
-from helpers.random_policy import random_policy
+from helpers.random_policy import net_init, random_policy
 
 HORIZON = 20
 
@@ -72,7 +72,7 @@ def test_episode_mask_after_success():
   cfg = PolicyConfig(obs_dim=2, act_dim=1, pred_horizon=4, action_horizon=2, down_dims=(8,),
                      diffusion_step_embed_dim=8, num_train_steps=2)
   policy = DiffusionPolicy(cfg)
-  params = PolicyParams(net=policy.init(jax.random.key(0)),
+  params = PolicyParams(net=net_init(policy)(jax.random.key(0)),
                         normalizer=fit_normalizer(np.array([[0.0, 0], [10, 1]]), np.array([[-1.0], [1.0]])))
   res = rollout(Toy(), policy, params, jax.random.key(1), 2, horizon=12)
   np.testing.assert_array_equal(res.success, [True, True])
