@@ -549,7 +549,8 @@ def _class_pairs(bags: np.ndarray, valid: list, positions: np.ndarray, rng: np.r
 
 def _call_pairs(bags: np.ndarray, valid: list, calls: np.ndarray, rng: np.random.Generator) -> list:
   """(bag, call, call) at absolute call indices, for the calls valid in the bag."""
-  return _spread_pairs(bags, calls, lambda b, c: int(c) if int(c) in set(valid[b].tolist()) else None, rng)
+  valid_calls = {int(b): set(valid[b].tolist()) for b in bags}  # once per bag, not once per (pass, bag)
+  return _spread_pairs(bags, calls, lambda b, c: int(c) if int(c) in valid_calls[int(b)] else None, rng)
 
 
 def select_states(bags_success, mask, num_states: int, key, *,
