@@ -7,7 +7,8 @@
 #   bash benchmarks/device_bimodal.sh <limit_s, default 540>
 # PARTS (default "main ceiling rerank") picks the parts, in that order: main (pipeline to the
 # branches, DP and PPGuide / random cells), ceiling (its pipeline to the classifiers and DP), rerank
-# (Rerank and Value-rerank N=8 beside main's cells; runs main's pipeline first when it is not there).
+# (DP, Rerank and Value-rerank N=8 on main's test seeds, so they pair with main's cells; runs main's
+# pipeline first when it is not there; RERANK_W_FR, default none, adds PPGuide cells to its table).
 # WD (default workdir/square_bimodal_full) is the main run's folder, $WD_ceiling the ceiling's.
 # Results: OUT (default $WD/out) gets main.tar.gz and ceiling.tar.gz (control.md, control.json,
 # outcomes.npz, success_vs_shift.png, stages.json and the logs of each run). Under an outer time
@@ -48,7 +49,7 @@ main_sweep() { step main-sweep "$wd" sweep.log python3 -m experiments.sweep --co
   && step ceiling-dp "$ceil" control.log python3 -m experiments.control --workdir="$ceil" "${dose[@]}" --w_fr= \
        --candidates=0
 [[ $parts == *" rerank "* ]] && main_sweep && step main-rerank "$wd" control.log python3 -m experiments.control --workdir="$wd" \
-    "${dose[@]}" --w_fr=0.03,0.1,0.25 --candidates=8
+    "${dose[@]}" --w_fr="${RERANK_W_FR-}" --candidates=8
 
 for run in main ceiling; do
   dir=$wd; [ "$run" = ceiling ] && dir=$ceil
