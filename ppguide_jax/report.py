@@ -494,6 +494,15 @@ def _replay_lines(r) -> list[str]:
   return lines
 
 
+def _state_source_line(d) -> str:
+  """Where the branched states come from: the rollouts' recorded carries, or a replay of the prefix."""
+  if d.get("state_source") == "recorded":
+    return ("Each branch starts from its bag's exact simulator state, recorded by the rollouts before the call "
+            f"(largest difference of the branched observation from the bag's: {d['replay_max_abs_diff']:.2g}).")
+  return ("States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
+          f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).")
+
+
 def _headroom_lines(h) -> list[str]:
   """The headroom paragraph of the branches section; nothing for a work directory from before it."""
   if not h:
@@ -538,9 +547,8 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
            f"{100 * d['base_success']:.1f}%"
            + (" (states at fixed call indices: the decision states before the expert's task is done)"
-              if d.get("state_index") == "call" else "") + f". States are rebuilt by replaying each episode's prefix from its reset key and recorded chunks "
-           f"(largest difference of the replayed observation from the stored one: {d['replay_max_abs_diff']:.2g}).",
-           *_replay_lines(d.get("replay")), "",
+              if d.get("state_index") == "call" else "") + ". " + _state_source_line(d),
+           *(_replay_lines(d.get("replay")) if d.get("state_source", "replayed") == "replayed" else []), "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
            "beyond the continuation noise (within-state permutation test at 5%); "
            + (f"the same outcomes shuffled within each state (no action effect) give {100 * rel['null_share']:.1f}% "

@@ -7,7 +7,8 @@ import pytest
 from brax.envs.base import Env, State
 
 from ppguide_jax import get_expert, make_env
-from ppguide_jax.rollout.branch import (expert_continuation, make_branch_fn, run_branches, select_states)
+from ppguide_jax.rollout.branch import (expert_continuation, make_branch_fn, run_branches, run_branches_at,
+                                       select_states)
 from ppguide_jax.analysis.branch_stats import action_relevance, gradient_anatomy, within_state_auc
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.envs.base import OPEN
@@ -119,6 +120,30 @@ def test_replayed_state_equals_the_rollout_bag(drift):
                         drift["branch_key"], chunk=5)
   for a, b in zip(jax.tree.leaves(shared), jax.tree.leaves(jax.tree.map(lambda x: x[first], out))):
     np.testing.assert_array_equal(a, b)
+
+
+def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
+  """A rollout that records its carries (``record_calls``) has the same bags bit for bit, and the
+  branches run from those carries start at the bags' own conditions exactly; where the replay is
+  exact (this toy env), they equal the replayed branches."""
+  env, policy, stacked, res, out, ci, ei, calls = (drift[k] for k in ("env", "policy", "stacked", "res", "out", "ci",
+                                                                      "ei", "calls"))
+  rec = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, EPISODES, horizon=HORIZON, stacked_params=True,
+                                                    record_calls=(0, 1, 2)))(stacked, jax.random.key(7)))
+  for a, b in zip(jax.tree.leaves(rec.bags), jax.tree.leaves(res.bags)):
+    np.testing.assert_array_equal(a, b)
+  assert res.states is None and rec.states.history.shape == (2, EPISODES, 3) + rec.states.history.shape[3:]
+  states = jax.tree.map(lambda x: x[ci, ei, calls], rec.states)
+  at = jax.device_get(run_branches_at(drift["fn"], stacked, states, calls, drift["branch_key"], ckpt_index=ci, chunk=5))
+  np.testing.assert_array_equal(at.obs, res.bags.obs_chunks[ci, ei, calls])
+  np.testing.assert_array_equal(at.valid, res.bags.mask[ci, ei, calls])
+  np.testing.assert_array_equal(at.success_step, out.success_step)
+  # The same candidate keys; the sampler runs in another compiled program, which rounds differently.
+  np.testing.assert_allclose(at.cand_chunks, out.cand_chunks, rtol=0, atol=1e-3)
+  with pytest.raises(ValueError, match="leading axis S=2"):
+    run_branches_at(drift["fn"], stacked, states, calls[:2], drift["branch_key"], ckpt_index=ci[:2])
+  with pytest.raises(ValueError, match="record_calls"):
+    rollout(env, policy, drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
 
 
 def fn_step(d):

@@ -72,6 +72,10 @@ def test_pipeline_writes_report(uninterrupted):
     assert f"[{stage}] done" in out
   assert "## Does the guide rank actions?" in text and "random (control)" in text
   assert (report / "branches.png").exists()
+  # The branches start from the rollouts' recorded states: each branched condition is its bag's exactly.
+  diag = json.loads((root / "a" / "branches" / "diagnostics.json").read_text())
+  assert diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
+  assert "exact simulator state" in text and "Replay: median difference" not in text
   assert "MIL bag accuracy: train" in text and "held-out" in text
   assert "The held-out BCE was lowest" in text and "`mil.select` = last" in text
 
@@ -110,7 +114,7 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
   shutil.rmtree(work / "evaluation.partial")
   sweep(work, root / "cache", "--partial_report")
   text = (work / "report_partial" / "report.md").read_text()
-  assert "## Does the guide rank actions?" in text and "Replay: median difference" in text
+  assert "## Does the guide rank actions?" in text and "exact simulator state" in text
   shutil.rmtree(work / "report_partial")
   shutil.rmtree(work / "branches")
   proc = sweep(work, root / "cache", "--partial_report", wait=False)
@@ -249,6 +253,34 @@ def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
     if name != "wall_s":
       np.testing.assert_array_equal(a[name], b[name], err_msg=name)
   assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
+
+
+def test_rollouts_that_recorded_no_states_record_them_with_the_same_bags(uninterrupted):
+  """A work directory whose rollouts finished before they recorded states (as older ones did): the
+  rollouts run again for the branches' states, their bags the same bytes; a branches stage whose
+  states were replayed is run again from the recorded ones (its hook, called directly)."""
+  import shutil
+  from ppguide_jax.pipeline import stages, workdir as workdir_lib
+  root, _ = uninterrupted
+  work = root / "unrecorded"
+  for stage in ("demos", "policy", "rollouts"):
+    shutil.copytree(root / "a" / stage, work / stage)
+  rec = json.loads((work / "rollouts" / "stage.json").read_text())
+  (work / "rollouts" / "states.npz").unlink()
+  del rec["files"]["states.npz"]
+  (work / "rollouts" / "stage.json").write_text(json.dumps(rec))
+  out = sweep(work, root / "cache", "--until=rollouts")
+  assert "which were not recorded: re-running it" in out, out[-2000:]
+  before = workdir_lib.file_checksums(str(root / "a" / "rollouts"))
+  assert workdir_lib.file_checksums(str(work / "rollouts")) == before
+  ctx = stages.Context(cfg=workdir_lib.open_workdir(str(work))[0], env=None, policy=None, root=str(work), dirs={},
+                       timings={})
+  assert stages._branches_stale(ctx, str(root / "a" / "branches"), {}) is None
+  diag = json.loads((root / "a" / "branches" / "diagnostics.json").read_text())
+  del diag["state_source"]
+  (work / "branches").mkdir()
+  (work / "branches" / "diagnostics.json").write_text(json.dumps(diag))
+  assert "replayed" in stages._branches_stale(ctx, str(work / "branches"), {})
 
 
 def test_read_only_finished_workdir(uninterrupted, monkeypatch, capsys):

@@ -14,6 +14,7 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
 from ppguide_jax.diffusion.train import policy_params_like
 from ppguide_jax.pipeline.adapters import guide_config, value_guide_config
 from ppguide_jax.mil.bags import Bags
+from ppguide_jax.rollout import initial_carry
 
 
 def load_policy_series(policy: DiffusionPolicy, policy_dir: str, epochs) -> PolicyParams:
@@ -94,3 +95,41 @@ def load_diagnostics(branches_dir: str) -> dict:
   """The branches stage's diagnostics.json."""
   with open(os.path.join(branches_dir, "diagnostics.json")) as f:
     return json.load(f)
+
+
+def save_states(path: str, calls, states) -> None:
+  """The rollouts' recorded carries: ``states`` a StepCarry with leaves (B, K, ...) (bag, recorded
+  call), ``calls`` the K call indices; leaves saved in tree order with their paths."""
+  flat = jax.tree_util.tree_flatten_with_path(states)[0]
+  arrays = {f"leaf_{i:03d}": np.asarray(x) for i, (_, x) in enumerate(flat)}
+  arrays.update(calls=np.asarray(calls, np.int32), paths=np.asarray([jax.tree_util.keystr(p) for p, _ in flat]))
+  checkpoint.save_arrays(path, arrays)
+
+
+def saved_state_calls(rollouts_dir: str) -> tuple[int, ...]:
+  """The call indices whose carries the rollouts recorded (none when they recorded no states)."""
+  path = os.path.join(rollouts_dir, "states.npz")
+  if not os.path.exists(path):
+    return ()
+  with np.load(path) as f:
+    return tuple(int(c) for c in f["calls"])
+
+
+def load_states(rollouts_dir: str, env, policy: DiffusionPolicy, bags, calls):
+  """The recorded carries of bag rows ``bags`` (S,) before calls ``calls`` (S,): a StepCarry with
+  leaves (S, ...), or None when some call was not recorded (the branches then replay the prefix)."""
+  if not set(np.asarray(calls).tolist()) <= set(saved_state_calls(rollouts_dir)):
+    return None
+  a = checkpoint.load_arrays(os.path.join(rollouts_dir, "states.npz"))
+  c = policy.config
+  like = jax.eval_shape(lambda k: initial_carry(env, k, obs_horizon=c.obs_horizon, horizon=env.episode_length),
+                        jax.random.key(0))
+  flat, treedef = jax.tree_util.tree_flatten_with_path(like)
+  paths = [jax.tree_util.keystr(p) for p, _ in flat]
+  if paths != a["paths"].tolist():
+    raise ValueError(f"{rollouts_dir}/states.npz holds another env's states ({len(a['paths'])} leaves, "
+                     f"{len(paths)} expected): delete the rollouts folder to record them again")
+  k = np.searchsorted(a["calls"], np.asarray(calls))
+  rows = np.asarray(bags)
+  leaves = [a[f"leaf_{i:03d}"][rows, k] for i in range(len(paths))]
+  return jax.tree_util.tree_unflatten(treedef, leaves)

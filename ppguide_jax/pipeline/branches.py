@@ -1,8 +1,10 @@
 """Stage branches: counterfactual branch rollouts and what they say about the guide.
 
-From ``branches.num_states`` states along the rollouts of checkpoint ``branches.epoch`` (rebuilt
-by replaying each episode's prefix from its reset key and its recorded chunks, ``ppguide_jax.rollout.branch``), N candidate chunks of
-the policy are executed and continued with the unguided policy under R seeds. From the outcomes:
+From ``branches.num_states`` states along the rollouts of checkpoint ``branches.epoch`` (the
+rollouts' recorded carries, ``states.npz``; for rollouts that recorded none, rebuilt by replaying
+each episode's prefix from its reset key and its recorded chunks, ``ppguide_jax.rollout.branch``),
+N candidate chunks of the policy are executed and continued with the unguided policy under R
+seeds. From the outcomes:
 
 - action relevance: the share of states where the candidates' success differs beyond the
   continuation noise (a within-state permutation test), by call position and by bag outcome;
@@ -60,7 +62,8 @@ def _value_rows(obs, cands, rate):
 
 
 def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) -> tuple:
-  """Selects the states, replays each bag's prefix and runs the branches: (rows, sel, res, state_err)."""
+  """Selects the states, takes each one's recorded carry (or replays its bag's prefix) and runs the
+  branches: (rows, sel, res, state_err, "recorded" or "replayed")."""
   b = cfg.branches
   a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
   n_per = int(cfg.rollouts.episodes_per_checkpoint)
@@ -74,19 +77,25 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) ->
   fn = branch_lib.make_branch_fn(env, policy, horizon=env.episode_length, num_candidates=int(b.num_candidates),
                                  num_continuations=int(b.num_continuations))
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
+  states = artifacts.load_states(rollouts_dir, env, policy, rows[sel.bag], sel.call)
+  source = "recorded" if states is not None else "replayed"
   log(f"[branches] {s} states of epoch {b.epoch} ({int(sel.success.sum())} from successful bags) x {n} "
-      f"candidates x {r} continuations = {s * n * r} branch episodes")
-  # The prefix executes the bag's recorded chunks (no sampling before the branch point): the state
-  # is the rollout's own, up to the physics' last bits in another compiled program.
-  res = branch_lib.run_branches(fn, params, ep_keys, sel.call, jax.random.fold_in(key, _KEY_BRANCH),
-                                prefix_chunks=a["act_chunks"][rows][sel.bag], valid_length=mask.sum(1)[sel.bag],
-                                chunk=int(b.chunk), desc="branches")
+      f"candidates x {r} continuations = {s * n * r} branch episodes, from the {source} states")
+  key_branch = jax.random.fold_in(key, _KEY_BRANCH)
+  if states is not None:  # the rollouts' own carries: each branch starts from its bag's exact state
+    res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, chunk=int(b.chunk), desc="branches")
+  else:
+    # The prefix executes the bag's recorded chunks (no sampling before the branch point): the
+    # state is the rollout's own, up to the physics' last bits in another compiled program.
+    res = branch_lib.run_branches(fn, params, ep_keys, sel.call, key_branch, prefix_chunks=a["act_chunks"][rows][sel.bag],
+                                  valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches")
   stored_obs = a["obs_chunks"][rows][sel.bag, sel.call]
-  # Per state: how far the replayed condition is from the rollout's. Contact (a grasp) can amplify
-  # the physics' last-bit differences into a different state; its candidates still all start from
-  # the same replayed state, so the within-state comparisons hold either way.
+  # Per state: how far the branched condition is from the rollout's (0 from recorded states). In a
+  # replay, contact (a grasp) can amplify the physics' last-bit differences into a different
+  # state; its candidates still all start from the same replayed state, so the within-state
+  # comparisons hold either way.
   state_err = np.max(np.abs(np.asarray(res.obs) - stored_obs), axis=(1, 2))
-  return rows, sel, res, state_err
+  return rows, sel, res, state_err, source
 
 
 def _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats) -> tuple:
@@ -200,7 +209,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
                    classifiers_dir: str, out: str) -> dict:
   b = cfg.branches
   key = stage_key(cfg, "branches")
-  rows, sel, res, state_err = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key)
+  rows, sel, res, state_err, source = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key)
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
   replay_err = float(np.max(state_err))
   succ = np.asarray(res.success, bool)
@@ -209,7 +218,8 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   positions = np.asarray(sel.position)
   rel, relevance = relevance_summary(succ, positions, np.asarray(sel.success), key_stats)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
-          "state_index": "call" if b.get("calls", ()) else "position", "undecided_states": int(undecided(succ).sum()),
+          "state_index": "call" if b.get("calls", ()) else "position", "state_source": source,
+          "undecided_states": int(undecided(succ).sum()),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
           "replay": replay_summary(state_err, positions, succ, np.asarray(sel.success)), "relevance": relevance,
           "headroom": headroom_summary(succ, positions, jax.random.fold_in(key_stats, 4))}

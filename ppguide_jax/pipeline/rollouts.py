@@ -1,4 +1,9 @@
-"""Stage rollouts: the early checkpoints' closed-loop episodes as trajectory bags with a label."""
+"""Stage rollouts: the early checkpoints' closed-loop episodes as trajectory bags with a label.
+
+With the branches stage on, the rollouts also record the exact simulator state (the episode's
+``StepCarry``) before each call the branches may start from (``recorded_calls``), in ``states.npz``,
+so that a branch starts from the bag's own state rather than from a replay of its prefix.
+"""
 from __future__ import annotations
 
 import os
@@ -9,8 +14,26 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.pipeline.adapters import log, stage_key
-from ppguide_jax.pipeline.artifacts import load_policy_series
-from ppguide_jax.rollout import rollout
+from ppguide_jax.pipeline.artifacts import load_policy_series, save_states, saved_state_calls
+from ppguide_jax.rollout import num_calls, rollout
+
+
+def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
+  """The calls whose carries the rollouts record: ``branches.calls`` within the episode, or every
+  call when the branches choose states by position; none when the branches stage is off."""
+  b = cfg.get("branches")
+  if b is None or not b.enabled:
+    return ()
+  L = num_calls(env.episode_length, policy.config.action_horizon)
+  calls = tuple(int(c) for c in b.get("calls", ()))
+  return tuple(sorted({c for c in calls if c < L})) if calls else tuple(range(L))
+
+
+def stale(cfg, env, policy, folder: str) -> str | None:
+  """Why finished rollouts must run again: the branches need states they did not record (rollouts
+  finished before the branches were enabled or their calls changed). Their bags come out the same."""
+  need = set(recorded_calls(cfg, env, policy)) - set(saved_state_calls(folder))
+  return f"the branches start from states at calls {sorted(need)}, which were not recorded" if need else None
 
 
 def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
@@ -18,7 +41,8 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
   params = load_policy_series(policy, policy_dir, epochs)
   n = cfg.rollouts.episodes_per_checkpoint
   key = stage_key(cfg, "rollouts")
-  fn = jax.jit(lambda p, k: rollout(env, policy, p, k, n, stacked_params=True))
+  record = recorded_calls(cfg, env, policy)
+  fn = jax.jit(lambda p, k: rollout(env, policy, p, k, n, stacked_params=True, record_calls=record))
   log(f"[rollouts] {len(epochs)} checkpoints x {n} episodes x {env.episode_length} steps: compiling ...")
   start = time.time()
   compiled = fn.lower(params, key).compile()  # the executable a call of fn would compile
@@ -34,6 +58,8 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
     if not np.all(np.isfinite(arrays[name])):
       raise FloatingPointError(f"rollouts produced NaN/inf in {name}")
   checkpoint.save_arrays(os.path.join(out, "bags.npz"), arrays)
+  if record:
+    save_states(os.path.join(out, "states.npz"), record, jax.tree.map(flat, res.states))
   rates = np.asarray(res.success).mean(axis=1)
   return {"success_rate": float(rates.mean()), "success_by_epoch": dict(zip(map(str, epochs), rates.tolist())),
           "num_bags": int(arrays["mask"].shape[0])}

@@ -6,6 +6,8 @@ stage folders are in ``workdir.py``; the runner in ``run.py``.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 from typing import Any, Callable
 
 import ml_collections
@@ -84,6 +86,22 @@ def _uses_value(cfg) -> bool:
   return any(METHODS[m].guide == "value" for m in cfg.eval.methods if m in METHODS)
 
 
+def _branches_stale(ctx: Context, folder: str, rec: dict) -> str | None:
+  """Branches run before the rollouts recorded their states (a replayed prefix) are run again from
+  the recorded states, which the rollouts' own hook makes sure exist."""
+  path = os.path.join(folder, "diagnostics.json")
+  if os.path.exists(path):
+    with open(path) as f:
+      if json.load(f).get("state_source") == "recorded":
+        return None
+  return "its states were replayed, not the rollouts' recorded ones"
+
+
+def _evaluation_stale(ctx: Context, folder: str, rec: dict) -> str | None:
+  """The Value-* methods' files were made with the action-value guide of branches that ran again."""
+  return "the branches (its action-value guide) ran again" if _uses_value(ctx.cfg) and "branches" in ctx.ran else None
+
+
 def _report_reads(cfg) -> tuple[str, ...]:
   return (("rollouts", "mil", "relabel", "evaluation") + (("branches",) if _branches_enabled(cfg) else ())
           + (("videos",) if _videos_enabled(cfg) else ()))
@@ -105,7 +123,7 @@ STAGE_TABLE: tuple[Stage, ...] = (
           rerun_if_changed=False),
     Stage("rollouts", ("rollouts",) + tuple("policy." + f for f in _INFERENCE_FIELDS), ("policy",),
           lambda c, out: rollouts.stage_rollouts(c.cfg, c.env, c.policy, c.dirs["policy"], out),
-          about=rollouts.about),
+          about=rollouts.about, stale=lambda c, folder, rec: rollouts.stale(c.cfg, c.env, c.policy, folder)),
     Stage("mil", ("mil",), ("rollouts",),
           lambda c, out: mil.stage_mil(c.cfg, c.dirs["rollouts"], out), about=mil.about),
     Stage("relabel", ("z_grid",), ("rollouts", "mil"),
@@ -116,12 +134,12 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("branches", ("branches",), ("rollouts", "policy", "mil", "relabel", "classifiers"),
           lambda c, out: branches.stage_branches(c.cfg, c.env, c.policy, c.dirs["rollouts"], c.dirs["policy"],
                                                  c.dirs["mil"], c.dirs["relabel"], c.dirs["classifiers"], out),
-          enabled=_branches_enabled),
+          enabled=_branches_enabled, stale=_branches_stale),
     Stage("evaluation", ("eval",), lambda cfg: ("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ()),
           lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
                                                      c.dirs["classifiers"], out, c.dirs.get("branches"),
                                                      order=c.eval_order),
-          about=evaluation.about, redo_changed_only=True),
+          about=evaluation.about, redo_changed_only=True, stale=_evaluation_stale),
     Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
           + (("branches",) if _uses_value(cfg) else ()),
           lambda c, out: videos.stage_videos(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["classifiers"],

@@ -360,11 +360,18 @@ def _state_sharding():
 
 
 @functools.lru_cache(maxsize=16)
-def _batched(branch_fn: BranchFn, stored_prefix: bool) -> Callable:
-  def one(params, episode_key_data, call, key_data, prefix_chunks):
+def _batched(branch_fn: BranchFn, start: str) -> Callable:
+  """The jitted, vmapped branch of a chunk of states, each given by ``start``: "resample" (episode
+  key data, call, key data), "prefix" (the same and the bag's chunks) or "state" (carry, call, key data)."""
+  if start == "state":
+    def at(params, carry, call, key_data):
+      return branch_fn.at_state(params, carry, call, jax.random.wrap_key_data(key_data))
+    return jax.jit(jax.vmap(at, in_axes=(None, 0, 0, 0)))
+
+  def one(params, episode_key_data, call, key_data, prefix_chunks=None):
     return branch_fn.branch(params, jax.random.wrap_key_data(episode_key_data), call,
                             jax.random.wrap_key_data(key_data), prefix_chunks)
-  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0 if stored_prefix else None)))
+  return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0) + ((0,) if start == "prefix" else ())))
 
 
 def _key_data(keys) -> np.ndarray:
@@ -434,8 +441,8 @@ def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size
   """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
 
   Each chunk is padded to ``size`` states with copies of its first; ``per_state`` holds the
-  per-state arrays with a leading (S,) axis (episode key data, calls, branch key data[, prefix
-  chunks]). Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
+  per-state arrays (or pytrees of them) with a leading (S,) axis, ``fn``'s arguments after the
+  params. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
   """
   out, last_ci, p = None, object(), None
   for ci, idx in work:
@@ -443,8 +450,8 @@ def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size
       p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
       last_ci = ci
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
-    args = [jax.device_put(x[padded], sharded) for x in per_state]
-    res = jax.device_get(fn(p, *args[:3], args[3] if len(args) > 3 else None))
+    args = [jax.device_put(jax.tree.map(lambda a: np.asarray(a)[padded], x), sharded) for x in per_state]
+    res = jax.device_get(fn(p, *args))
     if out is None:
       out = jax.tree.map(lambda a: np.zeros((num_states,) + a.shape[1:], a.dtype), res)
     out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)
@@ -483,19 +490,53 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
     BranchResult of NumPy arrays with a leading state axis S, in the order of ``calls``.
   """
   calls, episode_keys, prefix_chunks = _check_states(branch_fn, calls, episode_keys, prefix_chunks, valid_length)
+  start = "resample" if prefix_chunks is None else "prefix"
+  return _run_states(branch_fn, start, params, calls, key, ckpt_index, chunk, desc,
+                     (episode_keys,), () if prefix_chunks is None else (prefix_chunks,))
+
+
+def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry, calls, key: jax.Array, *,
+                    ckpt_index=None, chunk: int = 256, desc: Optional[str] = None) -> BranchResult:
+  """``run_branches`` from given states: no prefix replay, each branch starts from ``states``.
+
+  Args:
+    states: StepCarry with leaves (S, ...): each state's carry before its call, e.g. a rollout's
+      ``RolloutResult.states`` (``record_calls``) gathered per state. The branched state is then
+      the recorded one exactly, whatever XLA makes of another program's physics.
+    calls: (S,) the call index each carry was recorded before.
+    The other arguments and the keys are ``run_branches``': state s uses ``fold_in(key, s)``,
+    split into candidate and continuation keys as ``BranchFn.at_state`` does, so a state whose
+    replay is exact gives the same branches either way.
+  """
+  calls = np.asarray(calls)
+  if calls.ndim != 1 or calls.size == 0 or not np.issubdtype(calls.dtype, np.integer):
+    raise ValueError(f"calls must be a non-empty (S,) integer array, got shape {calls.shape} {calls.dtype}")
+  bad = np.flatnonzero((calls < 0) | (calls >= branch_fn.num_calls))
+  if bad.size:
+    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
+                     f"0..{branch_fn.num_calls - 1}")
+  lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(states)}
+  if lead != {calls.size}:
+    raise ValueError(f"states must have a leading axis S={calls.size} (one carry per call), got {sorted(lead, key=str)}")
+  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, chunk, desc, (states,), ())
+
+
+def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key, ckpt_index, chunk: int, desc,
+                before: tuple, after: tuple) -> BranchResult:
+  """The chunked, sharded run of ``_batched(branch_fn, start)`` on S states; per-state arguments
+  ``before`` + (calls, branch keys) + ``after``."""
   S = calls.shape[0]
   groups = _checkpoint_groups(params, ckpt_index, calls)
   state_keys = np.asarray(jax.random.key_data(
       jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
   sharded, replicated, ndev = _state_sharding()
   size, _ = even_batches(max(len(idx) for _, idx in groups), chunk, ndev)
-  fn = _batched(branch_fn, prefix_chunks is not None)
   work = [(ci, idx[s:s + size]) for ci, idx in groups for s in range(0, len(idx), size)]
   if desc is not None:
     from tqdm.auto import tqdm
     work = tqdm(work, desc=desc, unit="chunk", leave=False)
-  per_state = (episode_keys, calls.astype(np.int32), state_keys) + (() if prefix_chunks is None else (prefix_chunks,))
-  return _run_chunks(fn, params, work, per_state, size, sharded, replicated, S)
+  per_state = before + (calls.astype(np.int32), state_keys) + after
+  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ are compared on the same initial states and the same sampling noise (paired eval
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +37,15 @@ class RolloutResult:
     bags: the trajectory bags, leading axes (..., E).
     metrics: the env's ``state.metrics`` at the horizon, leaves (..., E) (e.g. the fork task's
       ``route``: the decision an episode took, beside its success).
+    states: with ``record_calls`` (K calls), the ``StepCarry`` before each of those calls, leaves
+      (..., E, K, ...): the exact simulator state a branch can start from (``branch.run_branches_at``);
+      None otherwise.
   """
   success: jax.Array
   success_step: jax.Array
   bags: Bags
   metrics: Any = None
+  states: Any = None
 
 
 def num_calls(horizon: int, action_horizon: int) -> int:
@@ -145,7 +149,8 @@ def check_env_policy(env: Env, policy: DiffusionPolicy, horizon: int) -> None:
 
 def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
                  guidance_builder: Optional[GuidanceBuilder] = None,
-                 score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1) -> Callable:
+                 score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
+                 record_calls: Sequence[int] = ()) -> Callable:
   """Builds the pure single-episode function.
 
   Returns:
@@ -157,11 +162,16 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
     static; see ``make_policy_call``).
     The episode is a function of its key: ``key_reset, key_policy = split(key)``, call c uses
     ``split(key_policy, L)[c]`` (``branch.py`` replays a prefix from these keys).
+    ``record_calls`` (static call indices in [0, L)): ``RolloutResult.states`` holds the carry
+    before each of them, taken from the same scan (the other outputs are unchanged).
   """
   c = policy.config
   check_env_policy(env, policy, horizon)
   calls = num_calls(horizon, c.action_horizon)
   env_step = make_env_step(env, horizon=horizon)
+  record = tuple(int(i) for i in record_calls)
+  if any(not 0 <= i < calls for i in record):
+    raise ValueError(f"record_calls {record} must lie in 0..{calls - 1} (L = ceil(horizon / T_a) = {calls})")
 
   def episode(params: PolicyParams, key: jax.Array, guide_mask: jax.Array, guide_args: Any) -> RolloutResult:
     key_reset, key_policy = jax.random.split(key)
@@ -171,11 +181,17 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
     policy_call = make_policy_call(policy, env_step, params, guidance=guidance, guide_mask=guide_mask,
                                    stochastic_steps=stochastic_steps, score_fn=score_fn,
                                    num_candidates=num_candidates)
-    final, (obs_chunks, act_chunks, mask) = jax.lax.scan(policy_call, init, jax.random.split(key_policy, calls))
+
+    def body(carry, key_call):
+      new, out = policy_call(carry, key_call)
+      return new, (out, carry if record else None)
+
+    final, ((obs_chunks, act_chunks, mask), before) = jax.lax.scan(body, init, jax.random.split(key_policy, calls))
     success = final.success_step <= horizon
+    states = jax.tree.map(lambda x: x[jnp.asarray(record)], before) if record else None
     return RolloutResult(success=success, success_step=final.success_step,
                          bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success),
-                         metrics=final.state.metrics)
+                         metrics=final.state.metrics, states=states)
 
   return episode
 
@@ -183,7 +199,8 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
 def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Array, num_episodes: int, *,
             horizon: Optional[int] = None, stochastic_steps: int = 1,
             guidance_builder: Optional[GuidanceBuilder] = None, guide_args: Any = None,
-            guide_mask: Optional[jax.Array] = None, stacked_params: bool = False) -> RolloutResult:
+            guide_mask: Optional[jax.Array] = None, stacked_params: bool = False,
+            record_calls: Sequence[int] = ()) -> RolloutResult:
   """Runs ``num_episodes`` episodes in parallel (vmap over seeds), optionally over checkpoints.
 
   Args:
@@ -197,6 +214,7 @@ def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Ar
     guidance_builder, guide_args: see ``make_episode``; guide_args is shared by all episodes.
     guide_mask: (S,) per-denoising-step guidance mask; default all False (no guidance).
     stacked_params: vmap over a leading checkpoint axis of ``params``.
+    record_calls: static call indices whose pre-call carries go to ``RolloutResult.states``.
 
   Returns:
     RolloutResult with leading axes (E,) or (C, E); bags have (…, L, T_o, obs_dim) and
@@ -206,7 +224,7 @@ def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Ar
   if guide_mask is None:
     guide_mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   episode = make_episode(env, policy, horizon=horizon, stochastic_steps=stochastic_steps,
-                         guidance_builder=guidance_builder)
+                         guidance_builder=guidance_builder, record_calls=record_calls)
   keys = jax.random.split(key, num_episodes)
   over_seeds = jax.vmap(episode, in_axes=(None, 0, None, None))
   if stacked_params:
