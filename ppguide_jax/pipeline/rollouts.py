@@ -50,7 +50,7 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
       "returns)")
   res = jax.device_get(compiled(params, key))
   bags = res.bags
-  flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[2:])
+  flat = lambda x: np.asarray(x).reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # MJX has empty leaves
   arrays = {"obs_chunks": flat(bags.obs_chunks), "act_chunks": flat(bags.act_chunks), "mask": flat(bags.mask),
             "success": flat(bags.success), "epoch": np.repeat(np.asarray(epochs), n),
             "success_step": flat(res.success_step)}
