@@ -233,6 +233,9 @@ def test_square_pipeline_writes_report(square_run):
     assert f"| {method} |" in text
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers", "branches", "evaluation", "report"):
     assert f"[{stage}] done" in out
+  # On MJX physics too, the branches start from the bags' exact states (a replay diverged on square).
+  diag = json.loads((root / "a" / "branches" / "diagnostics.json").read_text())
+  assert diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
 
 
 def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
