@@ -1,9 +1,10 @@
 """Counterfactual branch rollouts: the same episode, another chunk at one call.
 
 A *state* is (checkpoint, episode key, call index c) of a closed-loop rollout
-(``rollout.make_episode``). Rollouts are deterministic in their keys, so the state is rebuilt
-by replaying the episode's prefix (calls 0..c-1 from ``env.reset(key_reset)``) instead of
-storing MJX data, in one of two ways:
+(``rollout.make_episode``). A rollout with ``record_calls`` returns the episode's carry before
+those calls; ``run_branches_at`` starts the branches from such carries, the bag's own state
+exactly. Without one, rollouts being deterministic in their keys, the state is rebuilt by
+replaying the episode's prefix (calls 0..c-1 from ``env.reset(key_reset)``), in one of two ways:
 - re-sampling each prefix chunk with the episode's own keys, exactly as ``make_episode`` did;
 - executing the bag's recorded ``act_chunks`` (``prefix_chunks``): no sampler in the prefix.
 Both replay the same arithmetic as the rollout with the same keys; whether XLA compiles it to
