@@ -143,15 +143,18 @@ def _classifier() -> ConfigDict:
 def _branches() -> ConfigDict:
   """Counterfactual branch rollouts (ppguide_jax/rollout/branch.py, stage `branches`).
 
-  The stage runs after `classifiers`: from `num_states` states along the rollouts of checkpoint
-  `epoch`, at relative positions `positions` of the episodes, `num_candidates` policy chunks
+  The stage runs after `classifiers`: from `num_states` states along the episodes of checkpoint
+  `epoch` (any saved checkpoint: the rollouts stage's episodes when it is one of `rollouts.epochs`,
+  else the stage's own rollout of it on fresh seeds; either way each branch starts from its
+  episode's recorded state), at relative positions `positions` of the episodes (or at the call
+  indices `calls`), `num_candidates` policy chunks
   each, executed and continued with the unguided policy under `num_continuations` seeds. Gives
   the ground truth of whether the action matters and whether the guide ranks actions, and trains
   the action-value guide of the Value-* methods.
   """
   b = ConfigDict()
   b.enabled = True
-  b.epoch = 450
+  b.epoch = 450  # default_config sets the first evaluation checkpoint
   b.num_states = 200
   b.num_candidates = 8
   b.num_continuations = 4
@@ -249,9 +252,12 @@ def default_config(task: str) -> ConfigDict:
   # The MIL's z-score relabelling grid: one guide classifier per threshold.
   c.z_grid = (1.5, 1.75, 2.0, 2.25)
   c.classifier = _classifier()
+  c.eval = _eval()
   c.branches = _branches()
   c.branches.calls = _DECISION_CALLS.get(task, ())
-  c.eval = _eval()
+  # The first evaluation checkpoint's own decisions (not a rollouts checkpoint: the branches stage
+  # rolls its episodes out itself, on fresh seeds), and the action-value guide from them.
+  c.branches.epoch = c.eval.epochs[0]
   c.videos = _videos()
   return c
 
@@ -276,6 +282,7 @@ def _hetero(c: ConfigDict) -> ConfigDict:
   c.train.num_epochs = 1600
   c.train.checkpoint_epochs = (250, 300, 350, 400, 450, 1300, 1400, 1500, 1600)
   c.eval.epochs = (1300, 1400, 1500, 1600)
+  c.branches.epoch = c.eval.epochs[0]
   return c
 
 
@@ -464,8 +471,9 @@ def _check_branches(c: ConfigDict) -> None:
     return
   _at_least_one({f"branches.{name}": b[name]
                  for name in ("num_states", "num_candidates", "num_continuations", "chunk", "value_steps")})
-  if b.epoch not in tuple(c.rollouts.epochs):
-    _fail("branches.epoch", f"{b.epoch} is not a rollout checkpoint (rollouts.epochs {tuple(c.rollouts.epochs)})")
+  if b.epoch not in tuple(c.train.checkpoint_epochs):
+    _fail("branches.epoch", f"{b.epoch} is not a saved policy checkpoint (train.checkpoint_epochs "
+          f"{tuple(c.train.checkpoint_epochs)})")
   if any(int(q) != q or q < 0 for q in b.get("calls", ())):
     _fail("branches.calls", f"call indices must be integers >= 0, got {tuple(b.calls)}")
   if b.get("value_select", "last") not in ("held_out", "last"):

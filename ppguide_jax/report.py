@@ -541,8 +541,10 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
   arrays = checkpoint.load_arrays(os.path.join(branches_dir, "branches.npz"))
   rel = d["relevance"]
   lines = ["", "## Does the guide rank actions?", "",
-           f"Counterfactual branch rollouts (`branches` stage): {d['num_states']} states along the rollouts of "
-           f"epoch {d['epoch']}, {d['num_candidates']} policy chunks each, every chunk executed and the episode "
+           f"Counterfactual branch rollouts (`branches` stage): {d['num_states']} states along the "
+           + ("episodes the stage rolled out itself (fresh seeds, none of the guides' training bags) of "
+              if d.get("episodes_from") == "branches" else "rollouts of ")
+           + f"epoch {d['epoch']}, {d['num_candidates']} policy chunks each, every chunk executed and the episode "
            f"continued with the unguided policy under {d['num_continuations']} seeds (common to the candidates); "
            f"{d['num_states'] * d['num_candidates'] * d['num_continuations']} branch episodes, success "
            f"{100 * d['base_success']:.1f}%"

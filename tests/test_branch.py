@@ -123,13 +123,18 @@ def test_replayed_state_equals_the_rollout_bag(drift):
 
 
 def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
-  """A rollout that records its carries (``record_calls``) has the same bags bit for bit, and the
+  """A rollout that records its carries (``record_calls``) and reports its progress has the same
+  bags bit for bit, and the
   branches run from those carries start at the bags' own conditions exactly; where the replay is
   exact (this toy env), they equal the replayed branches."""
   env, policy, stacked, res, out, ci, ei, calls = (drift[k] for k in ("env", "policy", "stacked", "res", "out", "ci",
                                                                       "ei", "calls"))
+  seen = []  # the progress callback: once per call, whatever the vmapped episodes and checkpoints
   rec = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, EPISODES, horizon=HORIZON, stacked_params=True,
-                                                    record_calls=(0, 1, 2)))(stacked, jax.random.key(7)))
+                                                    record_calls=(0, 1, 2), progress=seen.append))(
+      stacked, jax.random.key(7)))
+  jax.effects_barrier()
+  assert sorted(int(c) for c in seen) == [0, 1, 2]
   for a, b in zip(jax.tree.leaves(rec.bags), jax.tree.leaves(res.bags)):
     np.testing.assert_array_equal(a, b)
   assert res.states is None and rec.states.history.shape == (2, EPISODES, 3) + rec.states.history.shape[3:]

@@ -286,6 +286,20 @@ def test_rollouts_that_recorded_no_states_record_them_with_the_same_bags(uninter
   assert "replayed" in stages._branches_stale(ctx, str(work / "branches"), {})
 
 
+def test_branches_of_a_checkpoint_the_rollouts_did_not_run(uninterrupted):
+  """branches.epoch an evaluation checkpoint outside rollouts.epochs: the branches stage rolls its
+  episodes out itself (the rollouts' seeds, recording the states) and branches from them exactly."""
+  import shutil
+  root, _ = uninterrupted
+  work = root / "eval_epoch"
+  for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
+    shutil.copytree(root / "a" / stage, work / stage)
+  out = sweep(work, root / "cache", "--config.branches.epoch=60", "--until=branches")
+  assert "[rollouts] cached" in out and "epoch 60 is not a rollouts checkpoint: rolling out 32 episodes of it on fresh seeds" in out
+  diag = json.loads((work / "branches" / "diagnostics.json").read_text())
+  assert diag["epoch"] == 60 and diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
+
+
 def test_read_only_finished_workdir(uninterrupted, monkeypatch, capsys):
   """A finished work directory whose lock cannot be created (read-only): nothing to run, the report
   named; one with an unfinished stage: a one-line error with the fix, and nothing written."""

@@ -38,10 +38,12 @@ from ppguide_jax.mil.relabel import FR, REFERENCE_Z, SR, nearest_z_index
 from ppguide_jax.mil.train import mil_predict
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.pipeline.adapters import guide_config, log, mil_config, stage_key, value_guide_config
+from ppguide_jax.pipeline import rollouts as rollouts_stage
 from ppguide_jax.rollout import branch as branch_lib
+from ppguide_jax.rollout import rollout
 from ppguide_jax.mil.bags import Bags, flatten_instances
 
-_KEY_STATES, _KEY_BRANCH, _KEY_STATS, _KEY_VALUE, _KEY_OBS_ONLY = 0, 1, 2, 3, 4
+_KEY_STATES, _KEY_BRANCH, _KEY_STATS, _KEY_VALUE, _KEY_OBS_ONLY, _KEY_EPISODES = 0, 1, 2, 3, 4, 5
 
 
 def _score_classifiers(apply, params, obs, cands):
@@ -61,23 +63,53 @@ def _value_rows(obs, cands, rate):
 
 
 
+def _episodes(cfg, env, policy, rollouts_dir: str, params, key) -> tuple:
+  """The episodes of checkpoint ``branches.epoch`` that the states are chosen from: the rollouts
+  stage's when it rolled that checkpoint out, else this stage's own rollout of it on fresh seeds
+  (``key``: neither the episodes nor their initial states are among the MIL's and classifiers'
+  training bags), recording every state the branches may start from.
+
+  Returns (rows (E,) their ``bag`` ids, the episodes' key, arrays: mask, success, obs_chunks,
+  act_chunks (E, ...), states(bags, calls) -> the recorded carries or None)."""
+  b = cfg.branches
+  n_per = int(cfg.rollouts.episodes_per_checkpoint)
+  if int(b.epoch) in tuple(int(e) for e in cfg.rollouts.epochs):
+    a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
+    rows = np.flatnonzero(a["epoch"] == int(b.epoch))  # bag j of the checkpoint is rollout episode j
+    arrays = {k: a[k][rows] for k in ("mask", "success", "obs_chunks", "act_chunks")}
+    return (rows, stage_key(cfg, "rollouts"), arrays,
+            lambda bags, calls: artifacts.load_states(rollouts_dir, env, policy, rows[bags], calls))
+  record = rollouts_stage.branch_calls(cfg, env, policy)
+  log(f"[branches] epoch {b.epoch} is not a rollouts checkpoint: rolling out {n_per} episodes of it on fresh seeds "
+      "first")
+  res = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, n_per, record_calls=record))(params, key))
+  arrays = {"mask": np.asarray(res.bags.mask), "success": np.asarray(res.bags.success),
+            "obs_chunks": np.asarray(res.bags.obs_chunks), "act_chunks": np.asarray(res.bags.act_chunks)}
+  index = {c: i for i, c in enumerate(record)}
+
+  def states(bags, calls):
+    k = np.asarray([index[int(c)] for c in calls])
+    return jax.tree.map(lambda x: np.asarray(x)[np.asarray(bags), k], res.states)
+  return np.arange(n_per), key, arrays, states
+
+
 def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) -> tuple:
   """Selects the states, takes each one's recorded carry (or replays its bag's prefix) and runs the
   branches: (rows, sel, res, state_err, "recorded" or "replayed")."""
   b = cfg.branches
-  a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
   n_per = int(cfg.rollouts.episodes_per_checkpoint)
-  rows = np.flatnonzero(a["epoch"] == int(b.epoch))  # bag j of the checkpoint is rollout episode j
-  mask, success = a["mask"][rows].astype(bool), a["success"][rows].astype(bool)
+  params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, [int(b.epoch)]))
+  rows, key_episodes, a, recorded = _episodes(cfg, env, policy, rollouts_dir, params,
+                                              jax.random.fold_in(key, _KEY_EPISODES))
+  mask, success = a["mask"].astype(bool), a["success"].astype(bool)
   sel = branch_lib.select_states(success, mask, int(b.num_states), jax.random.fold_in(key, _KEY_STATES),
                                  positions=tuple(float(p) for p in b.positions),
                                  calls=tuple(int(c) for c in b.get("calls", ())))
-  ep_keys = np.asarray(jax.random.key_data(jax.random.split(stage_key(cfg, "rollouts"), n_per)))[sel.bag]
-  params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, [int(b.epoch)]))
+  ep_keys = np.asarray(jax.random.key_data(jax.random.split(key_episodes, n_per)))[sel.bag]
   fn = branch_lib.make_branch_fn(env, policy, horizon=env.episode_length, num_candidates=int(b.num_candidates),
                                  num_continuations=int(b.num_continuations))
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
-  states = artifacts.load_states(rollouts_dir, env, policy, rows[sel.bag], sel.call)
+  states = recorded(sel.bag, sel.call)
   source = "recorded" if states is not None else "replayed"
   log(f"[branches] {s} states of epoch {b.epoch} ({int(sel.success.sum())} from successful bags) x {n} "
       f"candidates x {r} continuations = {s * n * r} branch episodes, from the {source} states")
@@ -87,9 +119,9 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) ->
   else:
     # The prefix executes the bag's recorded chunks (no sampling before the branch point): the
     # state is the rollout's own, up to the physics' last bits in another compiled program.
-    res = branch_lib.run_branches(fn, params, ep_keys, sel.call, key_branch, prefix_chunks=a["act_chunks"][rows][sel.bag],
+    res = branch_lib.run_branches(fn, params, ep_keys, sel.call, key_branch, prefix_chunks=a["act_chunks"][sel.bag],
                                   valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches")
-  stored_obs = a["obs_chunks"][rows][sel.bag, sel.call]
+  stored_obs = a["obs_chunks"][sel.bag, sel.call]
   # Per state: how far the branched condition is from the rollout's (0 from recorded states). In a
   # replay, contact (a grasp) can amplify the physics' last-bit differences into a different
   # state; its candidates still all start from the same replayed state, so the within-state
@@ -219,6 +251,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   rel, relevance = relevance_summary(succ, positions, np.asarray(sel.success), key_stats)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
           "state_index": "call" if b.get("calls", ()) else "position", "state_source": source,
+          "episodes_from": "rollouts" if int(b.epoch) in tuple(int(e) for e in cfg.rollouts.epochs) else "branches",
           "undecided_states": int(undecided(succ).sum()),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
           "replay": replay_summary(state_err, positions, succ, np.asarray(sel.success)), "relevance": relevance,

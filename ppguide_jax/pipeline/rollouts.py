@@ -18,15 +18,21 @@ from ppguide_jax.pipeline.artifacts import load_policy_series, save_states, save
 from ppguide_jax.rollout import num_calls, rollout
 
 
-def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
-  """The calls whose carries the rollouts record: ``branches.calls`` within the episode, or every
-  call when the branches choose states by position; none when the branches stage is off."""
-  b = cfg.get("branches")
-  if b is None or not b.enabled:
-    return ()
+def branch_calls(cfg, env, policy) -> tuple[int, ...]:
+  """The calls the branches may start from: ``branches.calls`` within the episode, or every call
+  when the branches choose states by position."""
   L = num_calls(env.episode_length, policy.config.action_horizon)
-  calls = tuple(int(c) for c in b.get("calls", ()))
+  calls = tuple(int(c) for c in cfg.branches.get("calls", ()))
   return tuple(sorted({c for c in calls if c < L})) if calls else tuple(range(L))
+
+
+def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
+  """The calls whose carries the rollouts record: ``branch_calls`` when the branches stage is on and
+  branches a checkpoint of the rollouts (else it rolls its checkpoint out itself); none otherwise."""
+  b = cfg.get("branches")
+  if b is None or not b.enabled or int(b.epoch) not in tuple(int(e) for e in cfg.rollouts.epochs):
+    return ()
+  return branch_calls(cfg, env, policy)
 
 
 def stale(cfg, env, policy, folder: str) -> str | None:
@@ -36,18 +42,39 @@ def stale(cfg, env, policy, folder: str) -> str | None:
   return f"the branches start from states at calls {sorted(need)}, which were not recorded" if need else None
 
 
+class _Progress:
+  """The rollouts' progress callback: a line at most every ``every`` seconds, with an ETA."""
+
+  def __init__(self, num_calls_: int, every: float = 10.0):
+    self.num_calls, self.every = num_calls_, every
+    self.start()
+
+  def start(self) -> None:
+    self.t0 = self.last = time.time()
+
+  def __call__(self, call) -> None:
+    now, done = time.time(), int(call) + 1
+    if now - self.last >= self.every and done < self.num_calls:
+      self.last = now
+      eta = (now - self.t0) / done * (self.num_calls - done)
+      log(f"[rollouts] policy call {done}/{self.num_calls} of every episode ({now - self.t0:.0f} s, about "
+          f"{eta:.0f} s left)")
+
+
 def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
   epochs = tuple(cfg.rollouts.epochs)
   params = load_policy_series(policy, policy_dir, epochs)
   n = cfg.rollouts.episodes_per_checkpoint
   key = stage_key(cfg, "rollouts")
   record = recorded_calls(cfg, env, policy)
-  fn = jax.jit(lambda p, k: rollout(env, policy, p, k, n, stacked_params=True, record_calls=record))
+  progress = _Progress(num_calls(env.episode_length, policy.config.action_horizon))
+  fn = jax.jit(lambda p, k: rollout(env, policy, p, k, n, stacked_params=True, record_calls=record,
+                                    progress=progress))
   log(f"[rollouts] {len(epochs)} checkpoints x {n} episodes x {env.episode_length} steps: compiling ...")
   start = time.time()
   compiled = fn.lower(params, key).compile()  # the executable a call of fn would compile
-  log(f"[rollouts] compiled in {time.time() - start:.0f} s; running them in one call (no progress until it "
-      "returns)")
+  log(f"[rollouts] compiled in {time.time() - start:.0f} s; running them in one call (a line every few seconds)")
+  progress.start()
   res = jax.device_get(compiled(params, key))
   bags = res.bags
   flat = lambda x: np.asarray(x).reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # MJX has empty leaves

@@ -150,7 +150,7 @@ def check_env_policy(env: Env, policy: DiffusionPolicy, horizon: int) -> None:
 def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
                  guidance_builder: Optional[GuidanceBuilder] = None,
                  score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
-                 record_calls: Sequence[int] = ()) -> Callable:
+                 record_calls: Sequence[int] = (), progress: Optional[Callable[[int], None]] = None) -> Callable:
   """Builds the pure single-episode function.
 
   Returns:
@@ -164,6 +164,9 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
     ``split(key_policy, L)[c]`` (``branch.py`` replays a prefix from these keys).
     ``record_calls`` (static call indices in [0, L)): ``RolloutResult.states`` holds the carry
     before each of them, taken from the same scan (the other outputs are unchanged).
+    ``progress``: a host function called with the call index c after every call (a
+    ``jax.debug.callback`` of the scan's unbatched counter: once per call, however many episodes
+    and checkpoints are vmapped), for a progress line of a long compiled rollout.
   """
   c = policy.config
   check_env_policy(env, policy, horizon)
@@ -182,11 +185,15 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
                                    stochastic_steps=stochastic_steps, score_fn=score_fn,
                                    num_candidates=num_candidates)
 
-    def body(carry, key_call):
+    def body(carry, xs):
+      i, key_call = xs
       new, out = policy_call(carry, key_call)
+      if progress is not None:
+        jax.debug.callback(progress, i)
       return new, (out, carry if record else None)
 
-    final, ((obs_chunks, act_chunks, mask), before) = jax.lax.scan(body, init, jax.random.split(key_policy, calls))
+    final, ((obs_chunks, act_chunks, mask), before) = jax.lax.scan(
+        body, init, (jnp.arange(calls), jax.random.split(key_policy, calls)))
     success = final.success_step <= horizon
     states = jax.tree.map(lambda x: x[jnp.asarray(record)], before) if record else None
     return RolloutResult(success=success, success_step=final.success_step,
@@ -200,7 +207,7 @@ def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Ar
             horizon: Optional[int] = None, stochastic_steps: int = 1,
             guidance_builder: Optional[GuidanceBuilder] = None, guide_args: Any = None,
             guide_mask: Optional[jax.Array] = None, stacked_params: bool = False,
-            record_calls: Sequence[int] = ()) -> RolloutResult:
+            record_calls: Sequence[int] = (), progress: Optional[Callable[[int], None]] = None) -> RolloutResult:
   """Runs ``num_episodes`` episodes in parallel (vmap over seeds), optionally over checkpoints.
 
   Args:
@@ -215,6 +222,7 @@ def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Ar
     guide_mask: (S,) per-denoising-step guidance mask; default all False (no guidance).
     stacked_params: vmap over a leading checkpoint axis of ``params``.
     record_calls: static call indices whose pre-call carries go to ``RolloutResult.states``.
+    progress: a host function called with each call index as the episodes pass it (``make_episode``).
 
   Returns:
     RolloutResult with leading axes (E,) or (C, E); bags have (…, L, T_o, obs_dim) and
@@ -224,7 +232,7 @@ def rollout(env: Env, policy: DiffusionPolicy, params: PolicyParams, key: jax.Ar
   if guide_mask is None:
     guide_mask = jnp.zeros((policy.config.num_sampling_steps,), bool)
   episode = make_episode(env, policy, horizon=horizon, stochastic_steps=stochastic_steps,
-                         guidance_builder=guidance_builder, record_calls=record_calls)
+                         guidance_builder=guidance_builder, record_calls=record_calls, progress=progress)
   keys = jax.random.split(key, num_episodes)
   over_seeds = jax.vmap(episode, in_axes=(None, 0, None, None))
   if stacked_params:
