@@ -9,7 +9,12 @@
 # branches, DP and PPGuide / random cells), ceiling (its pipeline to the classifiers and DP), rerank
 # (DP, Rerank and Value-rerank N=8 on main's test seeds, so they pair with main's cells; runs main's
 # pipeline first when it is not there; RERANK_W_FR, default none, adds PPGuide cells to its table).
-# WD (default workdir/square_bimodal_full) is the main run's folder, $WD_ceiling the ceiling's.
+# WD (default workdir/square_bimodal_full) is the main run's folder, $WD_ceiling the ceiling's;
+# CONFIG (default configs/square_bimodal.py) another task's config for the main and rerank parts
+# (e.g. CONFIG=configs/square.py WD=workdir/square_full PARTS=rerank: square's decision-state
+# branches, DP, Rerank and Value-rerank). The branches are those of the config's branches.epoch
+# (the full preset: the first evaluation checkpoint, epoch 500; the committed runs of 12-21 and
+# 12-22 branched epoch 450, a rollouts checkpoint).
 # Results: OUT (default $WD/out) gets main.tar.gz and ceiling.tar.gz (control.md, control.json,
 # outcomes.npz, success_vs_shift.png, stages.json and the logs of each run). Under an outer time
 # limit allow at least <limit_s> + 60 s.
@@ -17,7 +22,7 @@ set -u
 limit=${1:-540}
 wd=${WD:-workdir/square_bimodal_full}; ceil=${wd}_ceiling
 OUT=${OUT:-$wd/out}
-config=configs/square_bimodal.py
+config=${CONFIG:-configs/square_bimodal.py}
 dose=(--episodes=500 --sr_ratio=0.12 --z=2.0 --shift=)
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
