@@ -10,12 +10,12 @@ from ppguide_jax import get_expert, make_env
 from ppguide_jax.rollout.branch import (expert_continuation, make_branch_fn, run_branches, run_branches_at,
                                        select_states)
 from ppguide_jax.analysis.branch_stats import action_relevance, gradient_anatomy, within_state_auc
-from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams, fit_normalizer
 from ppguide_jax.envs.base import OPEN
 from ppguide_jax.mil.relabel import FR, IR, SR
 from ppguide_jax.rollout import StepCarry, initial_carry, make_env_step, num_calls, rollout
 
-from helpers.random_policy import net_init
+from helpers.random_policy import net_init, tiny_config
 
 HORIZON = 12  # 3 policy calls of T_a = 4
 EPISODES = 4
@@ -42,9 +42,7 @@ class Drift(Env):
 
 
 def tiny_policy(obs_dim: int, act_dim: int):
-  cfg = PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, pred_horizon=8, action_horizon=4, down_dims=(8, 16),
-                     diffusion_step_embed_dim=8, num_train_steps=4)
-  policy = DiffusionPolicy(cfg)
+  policy = DiffusionPolicy(tiny_config(obs_dim, act_dim))
   rng = np.random.default_rng(0)
   # Actions in [-1, 1] give the identity action normaliser (scale 1, offset 0): scripted raw
   # actions pass through a normalised chunk exactly.

@@ -17,7 +17,8 @@ import pytest
 
 from ppguide_jax.pipeline import errors, workdir as workdir_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers.sweep import ROOT, sweep_argv, sweep_env
+
 CONFIG = "--config=configs/fork.py:ci"  # physics-free: its demos take seconds, not an MJX compile
 # The shared work directory stops after the policy, whose numbers no test reads: a shorter training
 # than the ci preset's (60 epochs), long enough to be interrupted while it runs.
@@ -26,12 +27,12 @@ SHORT = ("--config.demos.num_episodes=64", "--config.train.num_epochs=16", "--co
 
 
 def sweep_cmd(work, *extra):
-  return [sys.executable, "-m", "experiments.sweep", CONFIG, *SHORT, f"--workdir={work}", *extra]
+  return sweep_argv(CONFIG, *SHORT, f"--workdir={work}", *extra)
 
 
 def sweep(work, cache, *extra, ok=True):
-  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
-  proc = subprocess.run(sweep_cmd(work, *extra), cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+  proc = subprocess.run(sweep_cmd(work, *extra), cwd=ROOT, env=sweep_env(cache), capture_output=True, text=True,
+                        timeout=1200)
   if ok:
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
   return proc

@@ -35,12 +35,12 @@ from ppguide_jax import config as config_lib
 from ppguide_jax.rollout import lanes
 from ppguide_jax import make_env
 from ppguide_jax.pipeline import adapters, chunks
-from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer
+from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyParams, fit_normalizer
 from ppguide_jax.diffusion.sampler import make_guide_mask
 from ppguide_jax.rollout import make_episode, rollout
 
 from helpers.toy_env import H, Toy
-from helpers.random_policy import net_init
+from helpers.random_policy import net_init, tiny_config
 
 
 def paper_guidance_builder(cfg, policy):
@@ -51,9 +51,7 @@ def paper_guidance_builder(cfg, policy):
 
 
 def tiny_policy(obs_dim, act_dim, **kw):
-  cfg = PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, pred_horizon=4, action_horizon=2, down_dims=(8, 16),
-                     diffusion_step_embed_dim=8, num_train_steps=4, **kw)
-  return DiffusionPolicy(cfg)
+  return DiffusionPolicy(tiny_config(obs_dim, act_dim, pred_horizon=4, action_horizon=2, **kw))
 
 
 def stacked_params(policy, normalizer, n):

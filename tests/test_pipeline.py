@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers.sweep import ROOT, sweep_argv, sweep_env
 
 
 # The paper's five methods and the value guide (the control's mechanism) on the fork's ci preset.
@@ -28,9 +28,8 @@ SQUARE = ("--config=configs/square.py:ci",)
 
 
 def sweep(workdir, cache, *extra, wait=True, config=FORK):
-  cmd = [sys.executable, "-m", "experiments.sweep", *config, f"--workdir={workdir}", *extra]
-  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
-  proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  proc = subprocess.Popen(sweep_argv(*config, f"--workdir={workdir}", *extra), cwd=ROOT, env=sweep_env(cache),
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   if not wait:
     return proc
   out, _ = proc.communicate(timeout=1200)

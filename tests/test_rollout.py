@@ -8,16 +8,14 @@ from ppguide_jax import make_env
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig, PolicyParams, fit_normalizer
 from ppguide_jax.rollout import num_calls, rollout
 
-from helpers.random_policy import net_init, random_policy
+from helpers.random_policy import net_init, random_policy, tiny_config
 
 HORIZON = 20
 
 
 def tiny_policy(env, n):
   """A tiny random-weight policy for ``env`` and n parameter sets (seeds 0..n-1), one normaliser."""
-  return random_policy(PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, pred_horizon=8,
-                                    action_horizon=4, down_dims=(8, 16), diffusion_step_embed_dim=8,
-                                    num_train_steps=4), n)
+  return random_policy(tiny_config(env.observation_size, env.action_size), n)
 
 
 @pytest.fixture(scope="module")

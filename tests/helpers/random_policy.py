@@ -16,6 +16,12 @@ def net_init(policy: DiffusionPolicy):
   return jax.jit(policy.init).lower(jax.random.key(0)).compile(compiler_options=opts)
 
 
+def tiny_config(obs_dim: int, act_dim: int, *, pred_horizon: int = 8, action_horizon: int = 4, **kw) -> PolicyConfig:
+  """The tests' tiny U-Net policy: down_dims (8, 16), an 8-wide step embedding, 4 diffusion steps."""
+  return PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, pred_horizon=pred_horizon, action_horizon=action_horizon,
+                      down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=4, **kw)
+
+
 def random_policy(cfg: PolicyConfig, n: int = 1):
   """Returns (policy, [PolicyParams] * n): parameter set i initialised from jax.random.key(i)."""
   policy = DiffusionPolicy(cfg)
