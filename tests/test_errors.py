@@ -61,7 +61,7 @@ def work(tmp_path_factory):
   """A ci work directory with demos and policy finished; the policy stage was interrupted once."""
   root = tmp_path_factory.mktemp("errors")
   work, cache = root / "w", root / "cache"
-  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
+  env = sweep_env(cache)
   # The sweep installs Python's Ctrl-C handler itself: a process that inherits SIGINT ignored (a
   # test run started in the background of a non-interactive shell) gets none from Python, and the
   # Ctrl-C below would do nothing (a CI run launched with `... &` ran on to the end).

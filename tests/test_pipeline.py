@@ -257,32 +257,36 @@ def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
   assert read_csv(work / "report" / "results.csv") == read_csv(root / "a" / "report" / "results.csv")
 
 
-def test_rollouts_that_recorded_no_states_record_them_with_the_same_bags(uninterrupted):
-  """A work directory whose rollouts finished before they recorded states (as older ones did): the
-  rollouts run again for the branches' states, their bags the same bytes; a branches stage whose
-  states were replayed is run again from the recorded ones (its hook, called directly)."""
+def test_rollouts_and_branches_without_recorded_states_run_again(uninterrupted, tmp_path):
+  """A work directory from before the rollouts recorded states: its finished rollouts are stale
+  (the branches need states they did not record) and so are branches made from a replayed prefix;
+  the finished ones of the shared sweep are not. The hooks are called directly: that a rerun of the
+  rollouts with recording gives the same bags is tests/test_branch.py's."""
   import shutil
-  from ppguide_jax.pipeline import stages, workdir as workdir_lib
+  from ppguide_jax.diffusion.policy import DiffusionPolicy
+  from ppguide_jax.envs import make_env
+  from ppguide_jax.pipeline import rollouts, stages, workdir as workdir_lib
+  from ppguide_jax.pipeline.adapters import policy_config
   root, _ = uninterrupted
-  work = root / "unrecorded"
-  for stage in ("demos", "policy", "rollouts"):
-    shutil.copytree(root / "a" / stage, work / stage)
-  rec = json.loads((work / "rollouts" / "stage.json").read_text())
-  (work / "rollouts" / "states.npz").unlink()
-  del rec["files"]["states.npz"]
-  (work / "rollouts" / "stage.json").write_text(json.dumps(rec))
-  out = sweep(work, root / "cache", "--until=rollouts")
-  assert "which were not recorded: re-running it" in out, out[-2000:]
-  before = workdir_lib.file_checksums(str(root / "a" / "rollouts"))
-  assert workdir_lib.file_checksums(str(work / "rollouts")) == before
-  ctx = stages.Context(cfg=workdir_lib.open_workdir(str(work))[0], env=None, policy=None, root=str(work), dirs={},
-                       timings={})
+  cfg = workdir_lib.open_workdir(str(root / "a"))[0]
+  env = make_env(cfg.task)
+  policy = DiffusionPolicy(policy_config(cfg, env))
+  assert rollouts.stale(cfg, env, policy, str(root / "a" / "rollouts")) is None
+  old = tmp_path / "rollouts"
+  shutil.copytree(root / "a" / "rollouts", old)
+  (old / "states.npz").unlink()
+  assert "which were not recorded" in rollouts.stale(cfg, env, policy, str(old))
+  ctx = stages.Context(cfg=cfg, env=env, policy=policy, root=str(root / "a"), dirs={}, timings={})
   assert stages._branches_stale(ctx, str(root / "a" / "branches"), {}) is None
   diag = json.loads((root / "a" / "branches" / "diagnostics.json").read_text())
   del diag["state_source"]
-  (work / "branches").mkdir()
-  (work / "branches" / "diagnostics.json").write_text(json.dumps(diag))
-  assert "replayed" in stages._branches_stale(ctx, str(work / "branches"), {})
+  (tmp_path / "branches").mkdir()
+  (tmp_path / "branches" / "diagnostics.json").write_text(json.dumps(diag))
+  assert "replayed" in stages._branches_stale(ctx, str(tmp_path / "branches"), {})
+  # The Value-* methods' evaluation is stale once the branches ran again in the process.
+  assert stages._evaluation_stale(ctx, "", {}) is None
+  ctx.ran.add("branches")
+  assert "branches" in stages._evaluation_stale(ctx, "", {})
 
 
 def test_branches_of_a_checkpoint_the_rollouts_did_not_run(uninterrupted):
@@ -293,7 +297,8 @@ def test_branches_of_a_checkpoint_the_rollouts_did_not_run(uninterrupted):
   work = root / "eval_epoch"
   for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
     shutil.copytree(root / "a" / stage, work / stage)
-  out = sweep(work, root / "cache", "--config.branches.epoch=60", "--until=branches")
+  out = sweep(work, root / "cache", "--config.branches.epoch=60", "--config.branches.value_select=last",
+              "--until=branches")
   assert "[rollouts] cached" in out and "epoch 60 is not a rollouts checkpoint: rolling out 32 episodes of it on fresh seeds" in out
   diag = json.loads((work / "branches" / "diagnostics.json").read_text())
   assert diag["epoch"] == 60 and diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
@@ -336,7 +341,7 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   root, _ = uninterrupted
   cmd = [sys.executable, "-m", "experiments.control", f"--workdir={root / 'a'}", "--w_fr=0.25", "--shift=0.3",
          "--candidates=0"]
-  env = dict(os.environ, PPGUIDE_JAX_CACHE=str(root / "cache"), PYTHONUNBUFFERED="1")
+  env = sweep_env(root / "cache")
   proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
   assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
   with open(root / "a" / "control" / "control.json") as f:
