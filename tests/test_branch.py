@@ -53,17 +53,22 @@ def tiny_policy(obs_dim: int, act_dim: int):
 
 
 def branch_every_state(env, policy, stacked, horizon: int, episodes: int, chunk: int):
-  """A rollout of 2 checkpoints x ``episodes``, then every (checkpoint, episode, call) branched."""
+  """A rollout of 2 checkpoints x ``episodes`` that records every call's carry and reports its
+  progress (as the rollouts stage's does), then every (checkpoint, episode, call) branched."""
   key = jax.random.key(7)
-  res = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, episodes, horizon=horizon,
-                                                    stacked_params=True))(stacked, key))
+  calls = tuple(range(num_calls(horizon, policy.config.action_horizon)))
+  seen = []
+  res = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, episodes, horizon=horizon, stacked_params=True,
+                                                    record_calls=calls, progress=seen.append))(stacked, key))
+  jax.effects_barrier()
   fn = make_branch_fn(env, policy, horizon=horizon, num_candidates=N, num_continuations=R)
   ci, ei, calls = (a.ravel() for a in np.meshgrid(np.arange(2), np.arange(episodes), np.arange(fn.num_calls),
                                                   indexing="ij"))
   episode_keys = jax.random.split(key, episodes)[ei]
   branch_key = jax.random.key(11)
   out = run_branches(fn, stacked, episode_keys, calls, branch_key, ckpt_index=ci, chunk=chunk)
-  return dict(res=res, fn=fn, ci=ci, ei=ei, calls=calls, episode_keys=episode_keys, branch_key=branch_key, out=out)
+  return dict(res=res, fn=fn, ci=ci, ei=ei, calls=calls, episode_keys=episode_keys, branch_key=branch_key, out=out,
+              progress=sorted(int(c) for c in seen))
 
 
 @pytest.fixture(scope="module")
@@ -121,32 +126,26 @@ def test_replayed_state_equals_the_rollout_bag(drift):
 
 
 def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
-  """A rollout that records its carries (``record_calls``) and reports its progress has the same
-  bags bit for bit, and the
-  branches run from those carries start at the bags' own conditions exactly; where the replay is
-  exact (this toy env), they equal the replayed branches."""
-  env, policy, stacked, res, out, ci, ei, calls = (drift[k] for k in ("env", "policy", "stacked", "res", "out", "ci",
-                                                                      "ei", "calls"))
-  seen = []  # the progress callback: once per call, whatever the vmapped episodes and checkpoints
-  rec = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, EPISODES, horizon=HORIZON, stacked_params=True,
-                                                    record_calls=(0, 1, 2), progress=seen.append))(
-      stacked, jax.random.key(7)))
-  jax.effects_barrier()
-  assert sorted(int(c) for c in seen) == [0, 1, 2]
-  for a, b in zip(jax.tree.leaves(rec.bags), jax.tree.leaves(res.bags)):
-    np.testing.assert_array_equal(a, b)
-  assert res.states is None and rec.states.history.shape == (2, EPISODES, 3) + rec.states.history.shape[3:]
-  states = jax.tree.map(lambda x: x[ci, ei, calls], rec.states)
-  at = jax.device_get(run_branches_at(drift["fn"], stacked, states, calls, drift["branch_key"], ckpt_index=ci, chunk=5))
+  """The rollout records its carries (``record_calls``) and reports its progress once per call; the
+  branches run from those carries start at the bags' own conditions exactly and, where the replay is
+  exact (this toy env), equal the replayed branches. That recording leaves the bags as they are:
+  the replay of the recorded chunks, a program that records nothing, gives the same observations
+  to the bit (test_replayed_state_equals_the_rollout_bag)."""
+  res, out, ci, ei, calls = (drift[k] for k in ("res", "out", "ci", "ei", "calls"))
+  assert drift["progress"] == [0, 1, 2]
+  assert res.states.history.shape[:3] == (2, EPISODES, 3)
+  states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
+  at = jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], ckpt_index=ci,
+                                      chunk=5))
   np.testing.assert_array_equal(at.obs, res.bags.obs_chunks[ci, ei, calls])
   np.testing.assert_array_equal(at.valid, res.bags.mask[ci, ei, calls])
   np.testing.assert_array_equal(at.success_step, out.success_step)
   # The same candidate keys; the sampler runs in another compiled program, which rounds differently.
   np.testing.assert_allclose(at.cand_chunks, out.cand_chunks, rtol=0, atol=1e-3)
   with pytest.raises(ValueError, match="leading axis S=2"):
-    run_branches_at(drift["fn"], stacked, states, calls[:2], drift["branch_key"], ckpt_index=ci[:2])
+    run_branches_at(drift["fn"], drift["stacked"], states, calls[:2], drift["branch_key"], ckpt_index=ci[:2])
   with pytest.raises(ValueError, match="record_calls"):
-    rollout(env, policy, drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
+    rollout(drift["env"], drift["policy"], drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
 
 
 def fn_step(d):

@@ -97,8 +97,11 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
   (work / "evaluation.partial" / "stage.json").unlink()
   (work / "evaluation.partial" / "PPGuide-SS.npz").unlink()
   (work / "evaluation.partial" / "fingerprint").write_text(fp)
-  out = sweep(work, root / "cache", "--partial_report")
-  assert "done in" not in out  # nothing ran
+  # In this process (the command's own path, --partial_report, is the last case's): it runs nothing.
+  from ppguide_jax import pipeline
+  from ppguide_jax.pipeline import workdir as workdir_lib
+  cfg = workdir_lib.open_workdir(str(root / "a"))[0]
+  pipeline.partial_report(cfg, str(work))
   text = (work / "report_partial" / "report.md").read_text()
   assert "Not evaluated yet" in text and "PPGuide-SS" in text.split("Not evaluated yet")[1].splitlines()[0]
   assert "| DP |" in text and "| PPGuide |" in text and "| PPGuide-SS |" not in text
@@ -106,12 +109,12 @@ def test_partial_report_from_an_evaluation_cut_short(uninterrupted):
   # No method evaluated yet: the branch diagnostics alone; without them, a named error and no folder.
   for f in (work / "evaluation.partial").glob("*.npz"):
     f.unlink()
-  sweep(work, root / "cache", "--partial_report")
+  pipeline.partial_report(cfg, str(work))
   text = (work / "report_partial" / "report.md").read_text()
   assert "## Does the guide rank actions?" in text and "| DP |" not in text
   # A time limit during the branches' successors, before the evaluation wrote anything: the same.
   shutil.rmtree(work / "evaluation.partial")
-  sweep(work, root / "cache", "--partial_report")
+  pipeline.partial_report(cfg, str(work))
   text = (work / "report_partial" / "report.md").read_text()
   assert "## Does the guide rank actions?" in text and "exact simulator state" in text
   shutil.rmtree(work / "report_partial")
