@@ -181,7 +181,7 @@ def test_report_size_line_flags_a_smoke_run_and_not_a_powered_one():
 def _pooled_rows(base, other):
   import ml_collections
   from ppguide_jax import report
-  cfg = ml_collections.ConfigDict({"task": "toy", "eval": {"epochs": (1, 2)}})
+  cfg = ml_collections.ConfigDict({"task": "toy", "eval": {"epochs": tuple(range(1, len(base) + 1))}})
   results = {"DP": {"test": base}, "PPGuide": {"test": other}}
   return {(r["epoch"], r["method"]): r for r in report.table_rows(cfg, results)}
 
@@ -209,6 +209,26 @@ def test_pooled_rows_cluster_by_seed():
     r = _pooled_rows(base, other)[("all", "PPGuide")]
     hits += r["diff_low"] <= 0.05 <= r["diff_high"]
   assert 0.92 <= hits / 300 <= 0.98, hits / 300
+
+
+def test_table_of_4_checkpoints_x_1000_with_a_third_discordant_renders():
+  """The hetero preset's size: 4 checkpoints x 1000 paired test episodes, about a third of the pairs
+  discordant (over 1,300 pooled, where the float McNemar overflowed): every row has a p-value in
+  (0, 1] and the exact binomial one where it can be checked."""
+  rng = np.random.default_rng(3)
+  base = rng.random((4, 1000)) < 0.5
+  flip = rng.random((4, 1000)) < 1 / 3
+  other = np.where(flip, ~base, base)
+  rows = _pooled_rows(base, other)
+  assert len(rows) == 2 * 5
+  pooled = rows[("all", "PPGuide")]
+  assert int(np.sum(base != other)) > 1300
+  for r in rows.values():
+    if r["method"] == "PPGuide":
+      assert 0 < r["p_vs_dp"] <= 1 and 0 < r["p_holm"] <= 1 and np.isfinite(r["diff_low"]) and np.isfinite(r["diff_high"])
+  n01, n10 = int(np.sum(~base[0] & other[0])), int(np.sum(base[0] & ~other[0]))
+  assert rows[("1", "PPGuide")]["p_vs_dp"] == pytest.approx(_exact_two_sided(n01, n10), rel=1e-9)
+  assert pooled["diff_low"] < pooled["diff_vs_dp"] < pooled["diff_high"]
 
 
 def test_identical_outcomes_are_named_once_per_group():
