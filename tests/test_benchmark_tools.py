@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks import common
 from benchmarks import repro
-from test_config import load_task_config  # tests/ is on sys.path under pytest
+from test_config import preset_config  # tests/ is on sys.path under pytest
 
 
 def test_bool_flag():
@@ -50,7 +50,7 @@ def test_sweep_figure_counts_current_stages_and_resumed_evaluation(tmp_path):
   from ppguide_jax import pipeline
   from ppguide_jax.pipeline import workdir
 
-  cfg = load_task_config("square", "ci")
+  cfg = preset_config("square", "ci")
   workdir.save_config(str(tmp_path), cfg)
   wd = workdir.Workdir(str(tmp_path), workdir.fingerprints(cfg))
   walls = {"demos": 10.0, "policy": 100.0, "rollouts": 50.0, "mil": 5.0, "relabel": 1.0, "classifiers": 4.0,

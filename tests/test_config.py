@@ -9,7 +9,9 @@ from ppguide_jax.pipeline.workdir import fingerprints
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def load_task_config(task, arg):
+def preset_config(task, arg):
+  """configs/<task>.py's get_config(arg), unlocked (ppguide_jax.table.load_task_config parses a path the
+  sweep's way, overrides included, and locks it)."""
   spec = importlib.util.spec_from_file_location(f"cfg_{task}", os.path.join(ROOT, "configs", f"{task}.py"))
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
@@ -18,7 +20,7 @@ def load_task_config(task, arg):
 
 @pytest.mark.parametrize("preset", ["full", "hetero", "smoke", "ci"])
 def test_square_presets_validate(preset):
-  c = load_task_config("square", preset)
+  c = preset_config("square", preset)
   validate_config(c)
   if preset == "full":
     assert c.eval.test_episodes >= 50 and c.policy.down_dims == (256, 512, 1024)
@@ -28,14 +30,14 @@ def test_square_presets_validate(preset):
 def test_square_bimodal_ceiling_variant():
   """`<preset>,ceiling` is the preset with mode-A demos only; the env field exists only there, so
   the main run's fingerprints do not move; a wrong variant is one clear error."""
-  main, ceiling = load_task_config("square_bimodal", "full"), load_task_config("square_bimodal", "full,ceiling")
+  main, ceiling = preset_config("square_bimodal", "full"), preset_config("square_bimodal", "full,ceiling")
   validate_config(ceiling)
   assert ceiling.env.expert_mode_b_prob == 0.0 and "expert_mode_b_prob" not in main.env
-  assert load_task_config("square_bimodal", "ci,ceiling").preset == "ci"
+  assert preset_config("square_bimodal", "ci,ceiling").preset == "ci"
   fa, fb = fingerprints(main), fingerprints(ceiling)
   assert fa["demos"] != fb["demos"]
   with pytest.raises(ValueError, match="unknown variant 'celing' of square_bimodal"):
-    load_task_config("square_bimodal", "full,celing")
+    preset_config("square_bimodal", "full,celing")
 
 
 @pytest.mark.parametrize("field,value,match", [
@@ -112,7 +114,7 @@ def test_fingerprints_sampler_is_not_training():
 @pytest.mark.parametrize("task", ["transport", "stack_d1", "stack_three_d1", "coffee_d2", "coffee_prep_d1",
                                   "mug_cleanup_d1", "kitchen_d1"])
 def test_other_task_configs_validate(task):
-  c = load_task_config(task, "full")
+  c = preset_config(task, "full")
   assert c.task == task
   validate_config(c)
 
@@ -128,7 +130,7 @@ def test_cpu_presets_cut_only_square_horizon(preset):
   for task in list_envs():
     if task not in ("square", "square_bimodal"):
       assert "episode_length" not in base_config(task, preset).env, task
-  assert load_task_config("transport", preset).env.get("episode_length") is None
+  assert preset_config("transport", preset).env.get("episode_length") is None
 
 
 def test_unknown_preset():
@@ -137,7 +139,7 @@ def test_unknown_preset():
   with pytest.raises(ValueError, match=r"unknown preset 'smok' \(did you mean 'smoke'\?\); expected one of"):
     base_config("square", "smok")
   with pytest.raises(ValueError, match=r"unknown preset 'smok' \(did you mean 'smoke'\?\) for configs/fork\.py"):
-    load_task_config("fork", "smok")
+    preset_config("fork", "smok")
 
 
 def test_preset_table():
@@ -145,7 +147,7 @@ def test_preset_table():
   set env.episode_length), and every preset of every config file validates."""
   assert PRESETS == tuple(PRESET_TABLE) == ("full", "hetero", "smoke", "ci")
   default = default_config("square").to_dict()
-  assert default == base_config("square").to_dict() == load_task_config("square", "").to_dict()
+  assert default == base_config("square").to_dict() == preset_config("square", "").to_dict()
 
   def paths(c, prefix=""):
     return {p for k, v in c.items()
@@ -155,6 +157,6 @@ def test_preset_table():
     assert extra <= {"env.episode_length"}, (preset, extra)
   for task, presets in (("square", PRESETS), ("kitchen_d1", PRESETS), ("fork", ("smoke", "ci", "full"))):
     for preset in presets:
-      c = load_task_config(task, preset)
+      c = preset_config(task, preset)
       assert c.preset == preset
       validate_config(c)

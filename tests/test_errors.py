@@ -216,13 +216,13 @@ def test_describe_and_traceback_flags():
 def test_gpu_preset_on_a_cpu_warns_with_the_time():
   import sys as _sys
   from ppguide_jax.pipeline import adapters
-  from test_config import load_task_config  # tests/ is on sys.path under pytest
+  from test_config import preset_config  # tests/ is on sys.path under pytest
   run_module = _sys.modules["ppguide_jax.pipeline.run"]  # `pipeline.run` is the function
-  full = load_task_config("square", "full")
+  full = preset_config("square", "full")
   line = run_module.gpu_preset_on_cpu_warning(full, adapters.make_task_env(full))
   assert line.startswith("warning: the 'full' preset is sized for one GPU, but JAX runs on the CPU here")
   assert " h on 2 CPU cores" in line and "--config=configs/square.py:smoke" in line
-  smoke = load_task_config("square", "smoke")
+  smoke = preset_config("square", "smoke")
   assert run_module.gpu_preset_on_cpu_warning(smoke, adapters.make_task_env(smoke)) is None
 
 

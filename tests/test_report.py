@@ -171,10 +171,10 @@ def test_episodes_for_mde_gives_80_percent_power_by_simulation():
 
 def test_report_size_line_flags_a_smoke_run_and_not_a_powered_one():
   from ppguide_jax import report
-  from test_config import load_task_config  # tests/ is on sys.path under pytest
-  ci = " ".join(report._size_lines(load_task_config("square", "ci")))
+  from test_config import preset_config  # tests/ is on sys.path under pytest
+  ci = " ".join(report._size_lines(preset_config("square", "ci")))
   assert "smoke check of the pipeline" in ci and "not a finding" in ci
-  full = " ".join(report._size_lines(load_task_config("square", "full")))
+  full = " ".join(report._size_lines(preset_config("square", "full")))
   assert "smoke check" not in full and full.startswith("Size: ")
 
 
