@@ -1,10 +1,12 @@
 """Stage branches: counterfactual branch rollouts and what they say about the guide.
 
-From ``branches.num_states`` states along the rollouts of checkpoint ``branches.epoch`` (the
-rollouts' recorded carries, ``states.npz``; for rollouts that recorded none, rebuilt by replaying
-each episode's prefix from its reset key and its recorded chunks, ``ppguide_jax.rollout.branch``),
+From ``branches.num_states`` states along the episodes of checkpoint ``branches.epoch`` (the
+rollouts' when it is one of ``rollouts.epochs``, with their recorded carries ``states.npz``; else
+the stage's own rollout of it on fresh seeds, recorded the same way; ``branches.npz``'s ``bag`` is
+then the index of that rollout's episode, and diagnostics ``episodes_from`` says which),
 N candidate chunks of the policy are executed and continued with the unguided policy under R
-seeds. From the outcomes:
+seeds. States of rollouts that recorded none are rebuilt by replaying each episode's prefix from
+its reset key and its recorded chunks (``ppguide_jax.rollout.branch``). From the outcomes:
 
 - action relevance: the share of states where the candidates' success differs beyond the
   continuation noise (a within-state permutation test), by call position and by bag outcome;
