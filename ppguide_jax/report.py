@@ -550,7 +550,7 @@ def branches_section(branches_dir: str, out: str, plots: list) -> list[str]:
            f"{100 * d['base_success']:.1f}%"
            + (" (states at fixed call indices: the decision states before the expert's task is done)"
               if d.get("state_index") == "call" else "") + ". " + _state_source_line(d),
-           *(_replay_lines(d.get("replay")) if d.get("state_source", "replayed") == "replayed" else []), "",
+           *(_replay_lines(d.get("replay")) if d.get("state_source") != "recorded" else []), "",
            f"**Action relevance**: in {100 * rel['share']:.1f}% of the states the candidates' success differs "
            "beyond the continuation noise (within-state permutation test at 5%); "
            + (f"the same outcomes shuffled within each state (no action effect) give {100 * rel['null_share']:.1f}% "

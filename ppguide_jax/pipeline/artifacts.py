@@ -118,9 +118,12 @@ def saved_state_calls(rollouts_dir: str) -> tuple[int, ...]:
 def load_states(rollouts_dir: str, env, policy: DiffusionPolicy, bags, calls):
   """The recorded carries of bag rows ``bags`` (S,) before calls ``calls`` (S,): a StepCarry with
   leaves (S, ...), or None when some call was not recorded (the branches then replay the prefix)."""
-  if not set(np.asarray(calls).tolist()) <= set(saved_state_calls(rollouts_dir)):
+  path = os.path.join(rollouts_dir, "states.npz")
+  if not os.path.exists(path):
     return None
-  a = checkpoint.load_arrays(os.path.join(rollouts_dir, "states.npz"))
+  a = checkpoint.load_arrays(path)
+  if not set(np.asarray(calls).tolist()) <= set(a["calls"].tolist()):
+    return None
   c = policy.config
   like = jax.eval_shape(lambda k: initial_carry(env, k, obs_horizon=c.obs_horizon, horizon=env.episode_length),
                         jax.random.key(0))

@@ -75,7 +75,7 @@ def _episodes(cfg, env, policy, rollouts_dir: str, params, key) -> tuple:
   act_chunks (E, ...), states(bags, calls) -> the recorded carries or None)."""
   b = cfg.branches
   n_per = int(cfg.rollouts.episodes_per_checkpoint)
-  if int(b.epoch) in tuple(int(e) for e in cfg.rollouts.epochs):
+  if rollouts_stage.branches_a_rollouts_checkpoint(cfg):
     a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
     rows = np.flatnonzero(a["epoch"] == int(b.epoch))  # bag j of the checkpoint is rollout episode j
     arrays = {k: a[k][rows] for k in ("mask", "success", "obs_chunks", "act_chunks")}
@@ -253,7 +253,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   rel, relevance = relevance_summary(succ, positions, np.asarray(sel.success), key_stats)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
           "state_index": "call" if b.get("calls", ()) else "position", "state_source": source,
-          "episodes_from": "rollouts" if int(b.epoch) in tuple(int(e) for e in cfg.rollouts.epochs) else "branches",
+          "episodes_from": "rollouts" if rollouts_stage.branches_a_rollouts_checkpoint(cfg) else "branches",
           "undecided_states": int(undecided(succ).sum()),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),
           "replay": replay_summary(state_err, positions, succ, np.asarray(sel.success)), "relevance": relevance,

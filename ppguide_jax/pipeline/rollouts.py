@@ -26,11 +26,17 @@ def branch_calls(cfg, env, policy) -> tuple[int, ...]:
   return tuple(sorted({c for c in calls if c < L})) if calls else tuple(range(L))
 
 
+def branches_a_rollouts_checkpoint(cfg) -> bool:
+  """Whether ``branches.epoch`` is one of ``rollouts.epochs`` (else the branches stage rolls its
+  checkpoint out itself)."""
+  return int(cfg.branches.epoch) in tuple(int(e) for e in cfg.rollouts.epochs)
+
+
 def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
   """The calls whose carries the rollouts record: ``branch_calls`` when the branches stage is on and
-  branches a checkpoint of the rollouts (else it rolls its checkpoint out itself); none otherwise."""
+  branches a checkpoint of the rollouts; none otherwise."""
   b = cfg.get("branches")
-  if b is None or not b.enabled or int(b.epoch) not in tuple(int(e) for e in cfg.rollouts.epochs):
+  if b is None or not b.enabled or not branches_a_rollouts_checkpoint(cfg):
     return ()
   return branch_calls(cfg, env, policy)
 

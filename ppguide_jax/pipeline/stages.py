@@ -6,15 +6,14 @@ stage folders are in ``workdir.py``; the runner in ``run.py``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from typing import Any, Callable
 
 import ml_collections
 
 from ppguide_jax.evaluate.methods import METHODS
-from ppguide_jax.pipeline import (branches, classifiers, demos, evaluation, mil, policy, relabel, report, rollouts,
-                                  videos)
+from ppguide_jax.pipeline import (artifacts, branches, classifiers, demos, evaluation, mil, policy, relabel, report,
+                                  rollouts, videos)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,11 +88,9 @@ def _uses_value(cfg) -> bool:
 def _branches_stale(ctx: Context, folder: str, rec: dict) -> str | None:
   """Branches run before the rollouts recorded their states (a replayed prefix) are run again from
   the recorded states, which the rollouts' own hook makes sure exist."""
-  path = os.path.join(folder, "diagnostics.json")
-  if os.path.exists(path):
-    with open(path) as f:
-      if json.load(f).get("state_source") == "recorded":
-        return None
+  if os.path.exists(os.path.join(folder, "diagnostics.json")) and \
+     artifacts.load_diagnostics(folder).get("state_source") == "recorded":
+    return None
   return "its states were replayed, not the rollouts' recorded ones"
 
 

@@ -382,6 +382,25 @@ def _key_data(keys) -> np.ndarray:
   return np.asarray(keys, np.uint32)
 
 
+def _check_call_array(calls) -> np.ndarray:
+  """``calls`` as a non-empty (S,) integer array, or ValueError."""
+  calls = np.asarray(calls)
+  if calls.ndim != 1 or calls.shape[0] == 0:
+    raise ValueError(f"calls must be a non-empty (S,) array of call indices, got shape {calls.shape}")
+  if not np.issubdtype(calls.dtype, np.integer):
+    raise ValueError(f"calls must be integers, got dtype {calls.dtype}")
+  return calls
+
+
+def _check_call_range(branch_fn: BranchFn, calls: np.ndarray) -> None:
+  """ValueError naming the first call index outside the episode's 0..L-1."""
+  L = branch_fn.num_calls
+  bad = np.flatnonzero((calls < 0) | (calls >= L))
+  if bad.size:
+    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
+                     f"0..{L - 1} (horizon {branch_fn.horizon})")
+
+
 def _check_states(branch_fn: BranchFn, calls, episode_keys, prefix_chunks, valid_length) -> tuple:
   """Validates ``run_branches``' per-state arguments against each other and the horizon.
 
@@ -389,20 +408,13 @@ def _check_states(branch_fn: BranchFn, calls, episode_keys, prefix_chunks, valid
     (calls (S,) ints, episode_keys (S, 2) uint32 key data, prefix_chunks (S, L, T_p, act_dim)
     float32 or None).
   """
-  calls = np.asarray(calls)
+  calls = _check_call_array(calls)
   episode_keys = _key_data(episode_keys)
-  S = calls.shape[0] if calls.ndim == 1 else -1
-  if calls.ndim != 1 or S == 0:
-    raise ValueError(f"calls must be a non-empty (S,) array of call indices, got shape {calls.shape}")
-  if not np.issubdtype(calls.dtype, np.integer):
-    raise ValueError(f"calls must be integers, got dtype {calls.dtype}")
+  S = calls.shape[0]
   if episode_keys.shape != (S, 2):
     raise ValueError(f"episode_keys must be (S={S},) keys or (S, 2) key data, got {episode_keys.shape}")
+  _check_call_range(branch_fn, calls)
   L = branch_fn.num_calls
-  bad = np.flatnonzero((calls < 0) | (calls >= L))
-  if bad.size:
-    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
-                     f"0..{L - 1} (horizon {branch_fn.horizon})")
   if prefix_chunks is not None:
     prefix_chunks = np.asarray(prefix_chunks, np.float32)
     if prefix_chunks.shape[:2] != (S, L) or prefix_chunks.ndim != 4:
@@ -509,13 +521,8 @@ def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry
     split into candidate and continuation keys as ``BranchFn.at_state`` does, so a state whose
     replay is exact gives the same branches either way.
   """
-  calls = np.asarray(calls)
-  if calls.ndim != 1 or calls.size == 0 or not np.issubdtype(calls.dtype, np.integer):
-    raise ValueError(f"calls must be a non-empty (S,) integer array, got shape {calls.shape} {calls.dtype}")
-  bad = np.flatnonzero((calls < 0) | (calls >= branch_fn.num_calls))
-  if bad.size:
-    raise ValueError(f"calls[{bad[0]}]={calls[bad[0]]} is beyond the horizon: valid call indices are "
-                     f"0..{branch_fn.num_calls - 1}")
+  calls = _check_call_array(calls)
+  _check_call_range(branch_fn, calls)
   lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(states)}
   if lead != {calls.size}:
     raise ValueError(f"states must have a leading axis S={calls.size} (one carry per call), got {sorted(lead, key=str)}")
