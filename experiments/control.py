@@ -13,7 +13,10 @@ seeds (a dose-response needs no selection, so no validation seeds are used):
   - Rerank and Value-rerank with --candidates chunks per call.
 Per cell: success, the share of route-A decisions (tasks whose env reports ``metrics['route']``),
 the RMS change of the first call's chunk against DP's from the same state and noise (the measured
-shift), and the paired difference to DP pooled over the checkpoints by seed (clustered by seed).
+shift), with --call_shift the same at every call of the cell's own episodes (the executed chunk
+against the unguided one from that state and key; mean over the executed calls), and the paired
+difference to DP pooled over the checkpoints by seed (clustered by seed). --scale_by_sigma scales
+the gradient correction by sqrt(1 - abar_k) (default: the sweep config's ``eval.scale_by_sigma``).
 Writes <workdir>/control/control.json, control.md, outcomes.npz (every cell's (C, E) success and
 route, for paired re-analysis) and success_vs_shift.png (atomically).
 """
@@ -49,6 +52,10 @@ _EPISODES = flags.DEFINE_integer("episodes", 0, "Test seeds per checkpoint (0: c
 _CANDIDATES = flags.DEFINE_integer("candidates", 8, "N of Rerank and Value-rerank (0: no re-ranking rows).")
 _Z = flags.DEFINE_float("z", None, "The MIL classifier's z (default: the largest of config.z_grid).")
 _CHUNK = flags.DEFINE_integer("chunk", 0, "Test seeds per compiled call (0: config.eval.chunk).")
+_CALL_SHIFT = flags.DEFINE_bool("call_shift", True, "Measure the chunk shift at every call (one more unguided "
+                                "sampler pass per call, never executed; outcomes unchanged).")
+_SCALE_BY_SIGMA = flags.DEFINE_bool("scale_by_sigma", None, "Scale the gradient correction by sqrt(1 - abar_k) "
+                                    "(default: the sweep config's eval.scale_by_sigma).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,13 +91,15 @@ def guide_mask(policy: DiffusionPolicy, method: Method) -> jax.Array:
   return jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
 
 
-def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidates: int):
+def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidates: int,
+                     measure_shift: bool = False):
   """A jitted ``fn(params (C, ...), guide_params, keys (E, 2), z_idx, w_sr, w_fr, shift, rep_alt, mask (S,))
   -> RolloutResult`` with leaves (C, E): one compile per evaluator key (methods that share it, e.g. DP
-  and PPGuide, share the runner), the strengths, the repulsion form and the step mask traced."""
+  and PPGuide, share the runner), the strengths, the repulsion form and the step mask traced;
+  ``measure_shift``: with the chunk shift of every call (``RolloutResult.call_shift``)."""
   ss, family, guide, _, direction = evaluator_key(cfg, method)
   n = candidates if family == "rerank" else 1
-  episode = make_episode(env, policy, horizon=env.episode_length, **method_policy_args(
+  episode = make_episode(env, policy, horizon=env.episode_length, measure_shift=measure_shift, **method_policy_args(
       cfg, policy, ss, family=family, guide=guide, num_candidates=n, direction=direction))
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
@@ -111,14 +120,19 @@ def _run_chunked(run, keys: np.ndarray, chunk: int) -> dict:
   for i in range(0, padded.shape[0], chunk):
     r = jax.device_get(run(jnp.asarray(padded[i:i + chunk])))
     route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
+    shift = None if r.call_shift is None else np.asarray(r.call_shift)
     parts.append((np.asarray(r.success), None if route is None else np.asarray(route),
-                  np.asarray(r.bags.act_chunks[:, :, 0])))
+                  np.asarray(r.bags.act_chunks[:, :, 0]), shift, np.asarray(r.bags.mask)))
   join = lambda j: None if parts[0][j] is None else np.concatenate([p[j] for p in parts], 1)[:, :e]
-  return {"success": join(0), "route": join(1), "first_chunk": join(2)}
+  out = {"success": join(0), "route": join(1), "first_chunk": join(2)}
+  if parts[0][3] is not None:
+    out["call_shift"], out["call_valid"] = join(3), join(4)
+  return out
 
 
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
-              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, chunk: int = 0) -> dict:
+              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, chunk: int = 0,
+              measure_shift: bool = False) -> dict:
   """Runs every cell on the same episode keys.
 
   Args:
@@ -131,9 +145,11 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
       fixed within a comparison (the cells of one run share it). On CPU keep C x chunk below 100
       MJX episodes: one call of 2 x 250 square episodes on 2 cores hung inside jaxlib's batched
       Cholesky (both pool threads waiting on each other), as ``data.demos`` notes for kitchen.
+    measure_shift: record the chunk shift of every call (``make_cell_runner``).
 
   Returns:
-    {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}}.
+    {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}},
+    with ``measure_shift`` also "call_shift" (C, E, L) float32 and "call_valid" (C, E, L) bool.
   """
   runners, out = {}, dict(done or {})
   chunk = chunk or keys.shape[0]
@@ -144,7 +160,7 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     method = get_method(cell.method)
     ek = evaluator_key(cfg, method)
     if ek not in runners:
-      runners[ek] = make_cell_runner(cfg, env, policy, method, candidates)
+      runners[ek] = make_cell_runner(cfg, env, policy, method, candidates, measure_shift)
     start = time.time()
     # The mask and the repulsion form are the cell's method's, passed in: a runner is shared by every
     # method of its evaluator key (a mask closed over would be the first method's, DP's "none").
@@ -164,10 +180,11 @@ def _cell_file(out: str, label: str) -> str:
 
 def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, chunk: int) -> dict:
   """What a cell's outcome depends on besides its own label: the stages it reads, the seeds, z,
-  w_sr / w_fr and the episodes per compiled call. A re-ranking cell's N is in its label, so a later
-  run may add re-ranking cells to finished ones."""
+  w_sr / w_fr, the sigma scaling and the episodes per compiled call. A re-ranking cell's N is in its
+  label, so a later run may add re-ranking cells to finished ones."""
   stages = {s: (wd.record(s) or {}).get("fingerprint") for s in ("policy", "classifiers", "branches")}
-  return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs)}, "episodes": int(keys.shape[0]),
+  return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs), "scale_by_sigma": bool(cfg.eval.scale_by_sigma)},
+          "episodes": int(keys.shape[0]),
           "keys_sha": hashlib.sha256(np.ascontiguousarray(keys).tobytes()).hexdigest()[:16],
           "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "chunk": int(chunk)}
 
@@ -182,6 +199,8 @@ def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
   with open(path) as f:
     old = json.load(f)
   old.pop("candidates", None)  # run.json files written before N moved into the re-ranking labels
+  # run.json files written before the sigma scaling was a flag ran the config's own
+  old.get("eval", {}).setdefault("scale_by_sigma", identity["eval"]["scale_by_sigma"])
   if old != identity:
     diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
     raise ValueError(f"{out} holds cells of another run (differs in {', '.join(diff)}); move it aside or "
@@ -192,6 +211,8 @@ def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
     if os.path.exists(f):
       a = checkpoint.load_arrays(f)
       done[cell.label] = {"success": a["success"], "route": a.get("route"), "first_chunk": a["first_chunk"]}
+      if "call_shift" in a:
+        done[cell.label].update(call_shift=a["call_shift"], call_valid=a["call_valid"])
   return done
 
 
@@ -210,12 +231,21 @@ def summarise(cells: list[Cell], results: dict) -> list[dict]:
     d = stats.clustered_difference(base["success"], r["success"])
     shift = float(np.sqrt(np.mean((r["first_chunk"] - base["first_chunk"]) ** 2)))
     row = {"cell": cell.label, "method": cell.method, "w_sr": cell.w_sr, "w_fr": cell.w_fr, "shift": cell.shift,
-           "success": float(r["success"].mean()), "measured_shift": shift, "vs_dp": d,
+           "success": float(r["success"].mean()), "measured_shift": shift, "call_shift": mean_call_shift(r),
+           "vs_dp": d,
            "route_a": float(np.mean(r["route"] > 0)) if r["route"] is not None else float("nan")}
     if r["route"] is not None:
       row["route_a_vs_dp"] = stats.clustered_difference(base["route"] > 0, r["route"] > 0)
     rows.append(row)
   return rows
+
+
+def mean_call_shift(result: dict) -> float:
+  """The mean chunk shift over every executed call of a cell's episodes (NaN when not measured)."""
+  if result.get("call_shift") is None:
+    return float("nan")
+  valid = np.asarray(result["call_valid"], bool)
+  return float(np.mean(np.asarray(result["call_shift"])[valid])) if valid.any() else float("nan")
 
 
 def outcome_arrays(results: dict) -> dict:
@@ -231,22 +261,27 @@ def outcome_arrays(results: dict) -> dict:
 def markdown(rows: list[dict], n_ckpt: int, n_seeds: int, task: str) -> str:
   """The dose-response table; the route columns only for a task whose env reports a route."""
   routes = any(np.isfinite(r["route_a"]) for r in rows)
+  calls = any(np.isfinite(r.get("call_shift", np.nan)) for r in rows)
   lines = [f"# Dose-response with a random-direction control on `{task}`", "",
            f"Every cell on the same {n_seeds} test seeds at each of {n_ckpt} checkpoints (no selection: "
            f"{len(rows)} cells, all reported). vs DP: paired difference of success, pooled over the checkpoints "
            "by seed (each seed's outcomes averaged over the checkpoints), with its 95% interval. "
            + ("route A: share of episodes that took route A (the decision). " if routes else "")
            + "shift: RMS change of the first call's chunk against DP's from the same state and noise "
-           "(normalised action units).", "",
-           "| cell | success | vs DP [95% CI] |" + (" route A | route A vs DP [95% CI] |" if routes else "") + " shift |",
-           "| --- | --- | --- |" + (" --- | --- |" if routes else "") + " --- |"]
+           "(normalised action units)."
+           + (" shift, every call: the same at every executed call of the cell's own episodes, the executed "
+              "chunk against the unguided one from that state and key (mean over the calls)." if calls else ""), "",
+           "| cell | success | vs DP [95% CI] |" + (" route A | route A vs DP [95% CI] |" if routes else "") + " shift |"
+           + (" shift, every call |" if calls else ""),
+           "| --- | --- | --- |" + (" --- | --- |" if routes else "") + " --- |" + (" --- |" if calls else "")]
   for r in rows:
     d, ra = r["vs_dp"], r.get("route_a_vs_dp")
     vs = "" if r["cell"] == "DP" else f"{100 * d['diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
     rvs = "" if r["cell"] == "DP" or ra is None else (
         f"{100 * ra['diff']:+.1f} [{100 * ra['ci_low']:+.1f}, {100 * ra['ci_high']:+.1f}]")
     route = f" {100 * r['route_a']:.1f}% | {rvs} |" if routes else ""
-    lines.append(f"| {r['cell']} | {100 * r['success']:.1f}% | {vs} |{route} {r['measured_shift']:.3f} |")
+    every = f" {r.get('call_shift', np.nan):.3f} |" if calls else ""
+    lines.append(f"| {r['cell']} | {100 * r['success']:.1f}% | {vs} |{route} {r['measured_shift']:.3f} |{every}")
   return "\n".join(lines) + "\n"
 
 
@@ -254,19 +289,26 @@ def plot(rows: list[dict], path: str) -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  fig, ax = plt.subplots(figsize=(6, 4))
+  axes = [("measured_shift", "measured RMS shift of the first chunk")]
+  if any(np.isfinite(r.get("call_shift", np.nan)) for r in rows):
+    axes.append(("call_shift", "mean RMS shift of the chunk, every call"))
+  fig, panels = plt.subplots(1, len(axes), figsize=(6 * len(axes), 4), squeeze=False)
   dp = next(r for r in rows if r["cell"] == "DP")["success"]
-  for family, marker in (("PPGuide", "o"), ("Value-shift", "s")):
-    for suffix, style in (("", "-"), ("-random", "--")):
-      pts = sorted((r["measured_shift"], r["success"]) for r in rows if r["method"] == family + suffix)
-      if pts:
-        ax.plot(*zip(*pts), style, marker=marker, label=family + (" (random direction)" if suffix else ""))
-  ax.axhline(dp, color="k", lw=0.8, label="DP")
-  ax.set_xscale("symlog", linthresh=0.01)
-  ax.set_xlim(left=0)  # shifts are RMS values: the symlog axis's negative side is empty
-  ax.set_xlabel("measured RMS shift of the first chunk")
-  ax.set_ylabel("success")
-  ax.legend(fontsize=8)
+  for ax, (key, xlabel) in zip(panels[0], axes):
+    for family, marker in (("PPGuide", "o"), ("Value-shift", "s")):
+      for suffix, style in (("", "-"), ("-random", "--")):
+        pts = sorted((r[key], r["success"]) for r in rows
+                     if r["method"] == family + suffix and np.isfinite(r.get(key, np.nan)))
+        if pts:
+          ax.plot(*zip(*pts), style, marker=marker, label=family + (" (random direction)" if suffix else ""))
+    ax.axhline(dp, color="k", lw=0.8, label="DP")
+    ax.set_xscale("symlog", linthresh=0.01)
+    right = max([r[key] for r in rows if np.isfinite(r.get(key, np.nan))], default=0.0)
+    # Shifts are RMS values: the symlog axis's negative side is empty; room for the largest marker.
+    ax.set_xlim(left=0, right=max(1.4 * right, 0.02))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success")
+    ax.legend(fontsize=8)
   fig.tight_layout()
   tmp = path + ".tmp.png"
   fig.savefig(tmp, dpi=120)
@@ -299,6 +341,9 @@ def main(argv):
   if opened[0].deterministic:  # before load_run starts the backends
     runtime.request_deterministic_gpu()
   cfg, wd, env, policy, params, guides = load_run(root, opened)
+  if _SCALE_BY_SIGMA.value is not None:
+    cfg = cfg.copy_and_resolve_references()
+    cfg.eval.scale_by_sigma = bool(_SCALE_BY_SIGMA.value)
   z_grid = [float(z) for z in cfg.z_grid]
   z_idx = nearest_z_index(z_grid, _Z.value if _Z.value is not None else max(z_grid))
   cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
@@ -319,7 +364,7 @@ def main(argv):
     write_outputs(out, [c for c in cells if c.label in done_now], done_now, cfg, keys.shape[0], z_grid[z_idx])
 
   results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell,
-                      chunk=chunk)
+                      chunk=chunk, measure_shift=_CALL_SHIFT.value)
   print(write_outputs(out, cells, results, cfg, keys.shape[0], z_grid[z_idx]))
 
 

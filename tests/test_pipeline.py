@@ -363,6 +363,9 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   # kept DP's empty step mask, and PPGuide's rows equalled DP's).
   assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
   assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0
+  # The shift of every call: 0 for DP, positive for every guided cell, in the table's last column.
+  assert dp["call_shift"] == 0.0 and all(r["call_shift"] > 0 for r in rows.values() if r["cell"] != "DP")
+  assert "shift, every call |" in (root / "a" / "control" / "control.md").read_text()
   # Every finished cell is saved: the same command again runs none and writes the same table; other
   # flags are refused in one line and the cells are kept.
   text = (root / "a" / "control" / "control.md").read_text()
@@ -372,6 +375,8 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   other = subprocess.run(cmd + ["--sr_ratio=0.2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   errs = [l for l in other.stderr.splitlines() if l.startswith("error:")]
   assert other.returncode == 1 and len(errs) == 1 and "holds cells of another run (differs in sr_ratio)" in errs[0]
+  sigma = subprocess.run(cmd + ["--scale_by_sigma"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert sigma.returncode == 1 and "holds cells of another run (differs in eval)" in sigma.stderr, sigma.stderr[-2000:]
   assert len(os.listdir(root / "a" / "control" / "cells")) == len(rows)
 
 

@@ -40,12 +40,17 @@ class RolloutResult:
     states: with ``record_calls`` (K calls), the ``StepCarry`` before each of those calls, leaves
       (..., E, K, ...): the exact simulator state a branch can start from (``branch.run_branches_at``);
       None otherwise.
+    call_shift: with ``measure_shift``, (..., E, L) float32: at every call, the RMS difference
+      (normalised action units) between the executed chunk and the unguided chunk the same policy
+      samples from the same state with the same key (DP's chunk there); 0 for DP itself. Only the
+      calls where ``bags.mask`` is True were executed. None otherwise.
   """
   success: jax.Array
   success_step: jax.Array
   bags: Bags
   metrics: Any = None
   states: Any = None
+  call_shift: Any = None
 
 
 def num_calls(horizon: int, action_horizon: int) -> int:
@@ -150,7 +155,8 @@ def check_env_policy(env: Env, policy: DiffusionPolicy, horizon: int) -> None:
 def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_steps: int = 1,
                  guidance_builder: Optional[GuidanceBuilder] = None,
                  score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
-                 record_calls: Sequence[int] = (), progress: Optional[Callable[[int], None]] = None) -> Callable:
+                 record_calls: Sequence[int] = (), progress: Optional[Callable[[int], None]] = None,
+                 measure_shift: bool = False) -> Callable:
   """Builds the pure single-episode function.
 
   Returns:
@@ -167,6 +173,9 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
     ``progress``: a host function called with the call index c after every call (a
     ``jax.debug.callback`` of the scan's unbatched counter: once per call, however many episodes
     and checkpoints are vmapped), for a progress line of a long compiled rollout.
+    ``measure_shift``: also sample the unguided chunk at every call (same state, same key; one
+    more sampler pass per call, never executed) and return the executed chunk's RMS difference
+    from it in ``RolloutResult.call_shift`` (the other outputs are unchanged).
   """
   c = policy.config
   check_env_policy(env, policy, horizon)
@@ -185,20 +194,26 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
                                    stochastic_steps=stochastic_steps, score_fn=score_fn,
                                    num_candidates=num_candidates)
 
+    def shift_from_unguided(carry, key_call, chunk):
+      cond = policy.cond_from_obs(params, carry.history[None])
+      ref = policy.sample_chunk(params, cond, key_call, stochastic_steps=stochastic_steps)[0]
+      return jnp.sqrt(jnp.mean(jnp.square(chunk - ref)))
+
     def body(carry, xs):
       i, key_call = xs
       new, out = policy_call(carry, key_call)
       if progress is not None:
         jax.debug.callback(progress, i)
-      return new, (out, carry if record else None)
+      shift = shift_from_unguided(carry, key_call, out[1]) if measure_shift else None
+      return new, (out, carry if record else None, shift)
 
-    final, ((obs_chunks, act_chunks, mask), before) = jax.lax.scan(
+    final, ((obs_chunks, act_chunks, mask), before, shifts) = jax.lax.scan(
         body, init, (jnp.arange(calls), jax.random.split(key_policy, calls)))
     success = final.success_step <= horizon
     states = jax.tree.map(lambda x: x[jnp.asarray(record)], before) if record else None
     return RolloutResult(success=success, success_step=final.success_step,
                          bags=Bags(obs_chunks=obs_chunks, act_chunks=act_chunks, mask=mask, success=success),
-                         metrics=final.state.metrics, states=states)
+                         metrics=final.state.metrics, states=states, call_shift=shifts)
 
   return episode
 
