@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import difflib
 import os
-from typing import Callable
+from typing import Any, Callable
 
 import ml_collections
 
@@ -390,8 +390,52 @@ def base_config(task: str, preset: str = "full") -> ConfigDict:
   return c
 
 
+# ----------------------------------------------------------------------------------------------
+# Reading a config.json back, and migrating one written before a field existed.
+
+# Fields added after work directories were written, with the value that means "as before" (not
+# always today's default: branches.value_select was "last" before "held_out" existed). A
+# config.json without one gets that value when it is read (``config_from_dict``), and at that value
+# a field is left out of every stage's fingerprint (``pipeline.workdir``), so older work directories
+# keep theirs. The eval fields that only the methods added with them read are neutral at their
+# defaults.
+AS_BEFORE: dict[str, Any] = {
+    "policy.inference_dtype": "float32",
+    "classifier.mode": "noise_aware",
+    "eval.z_choices": (),
+    "eval.shift_grid": (0.03, 0.1),
+    "eval.sr_fr_ratio": 0.1,
+    "eval.rerank_candidates": 4,
+    "eval.baselines_on_val": False,
+    "eval.lanes": 0,
+    "demos.hdf5_path": "",
+    "demos.hdf5_obs_keys": (),
+    "demos.hdf5_filter_key": "",
+    "branches.calls": (),
+    "branches.value_select": "last",
+}
+# Optional sections added later: a config.json without one had the stage off.
+_ADDED_SECTIONS: dict[str, Callable[[], ConfigDict]] = {"branches": _branches, "videos": _videos}
+
+
+def migrate(c: ConfigDict) -> ConfigDict:
+  """Fills in, in place, what a config written before a field or section existed lacks: the
+  fields of ``AS_BEFORE`` at their "as before" value, the later optional sections switched off.
+  A config that has them all is unchanged; so are its stage fingerprints (returns ``c``)."""
+  added = [name for name in _ADDED_SECTIONS if name not in c]
+  for name in added:
+    c[name] = _ADDED_SECTIONS[name]()
+    c[name].enabled = False
+  for path, value in AS_BEFORE.items():
+    section, field = path.split(".")
+    if field not in c[section] or section in added:
+      c[section][field] = value
+  return c
+
+
 def config_from_dict(d: dict) -> ConfigDict:
-  """The inverse of the pipeline's ``config.json``: nested dicts -> ConfigDict, lists -> tuples.
+  """The inverse of the pipeline's ``config.json``: nested dicts -> ConfigDict, lists -> tuples,
+  migrated (``migrate``) when the file predates a field.
 
   ``pipeline.fingerprints`` of the result equal those of the config that wrote the JSON.
   """
@@ -401,12 +445,12 @@ def config_from_dict(d: dict) -> ConfigDict:
     if isinstance(v, list):
       return tuple(conv(x) for x in v)
     return v
-  return conv(d)
+  return migrate(conv(d))
 
 
 # ----------------------------------------------------------------------------------------------
 # Validation: one check per concern, run in this order (the first failure is the one reported).
-# The `.get` fallbacks let a config.json written before a field existed still validate.
+# A config.json written before a field existed is migrated when read (``config_from_dict``).
 
 
 def _fail(field: str, msg: str):
@@ -429,20 +473,20 @@ def _check_guidance(c: ConfigDict) -> None:
   """The methods are given; the guide's mode, z choices and shift grid are well formed."""
   if not c.eval.methods:
     _fail("eval.methods", "empty")
-  if c.classifier.get("mode", "noise_aware") not in ("paper", "noise_aware"):
+  if c.classifier.mode not in ("paper", "noise_aware"):
     _fail("classifier.mode", f"must be 'paper' or 'noise_aware', got {c.classifier.mode!r}")
-  for z in c.eval.get("z_choices", ()):
+  for z in c.eval.z_choices:
     if not any(abs(z - g) < 1e-9 for g in c.z_grid):
       _fail("eval.z_choices", f"{z} is not in z_grid {tuple(c.z_grid)}")
-  if any(not s > 0 for s in c.eval.get("shift_grid", (0.03,))):
+  if any(not s > 0 for s in c.eval.shift_grid):
     _fail("eval.shift_grid", f"shifts must be > 0, got {tuple(c.eval.shift_grid)}")
-  if not c.eval.get("sr_fr_ratio", 0.1) >= 0:
+  if not c.eval.sr_fr_ratio >= 0:
     _fail("eval.sr_fr_ratio", f"must be >= 0, got {c.eval.sr_fr_ratio}")
 
 
 def _check_videos(c: ConfigDict) -> None:
-  vid = c.get("videos")
-  if vid is None or not vid.enabled:
+  vid = c.videos
+  if not vid.enabled:
     return
   for m in vid.methods:
     if m not in tuple(c.eval.methods):
@@ -454,17 +498,17 @@ def _check_videos(c: ConfigDict) -> None:
 
 def _check_evaluator(c: ConfigDict) -> None:
   """Lane refill and the Rerank methods' candidates."""
-  if int(c.eval.get("lanes", 0)) < 0:
+  if int(c.eval.lanes) < 0:
     _fail("eval.lanes", f"must be >= 0 (0 = no lane refill), got {c.eval.lanes}")
-  if int(c.eval.get("rerank_candidates", 1)) < 1:
+  if int(c.eval.rerank_candidates) < 1:
     _fail("eval.rerank_candidates", f"must be >= 1, got {c.eval.rerank_candidates}")
 
 
 def _check_branches(c: ConfigDict) -> None:
   """On when a Value-* method needs it; when on, its sizes, checkpoint and positions."""
   uses_value = any(METHODS[m].guide == "value" for m in c.eval.methods if m in METHODS)
-  b = c.get("branches")
-  enabled = b is not None and b.enabled
+  b = c.branches
+  enabled = bool(b.enabled)
   if uses_value and not enabled:
     _fail("branches.enabled", "the Value-* methods need the branches stage (its action-value guide)")
   if not enabled:
@@ -474,9 +518,9 @@ def _check_branches(c: ConfigDict) -> None:
   if b.epoch not in tuple(c.train.checkpoint_epochs):
     _fail("branches.epoch", f"{b.epoch} is not a saved policy checkpoint (train.checkpoint_epochs "
           f"{tuple(c.train.checkpoint_epochs)})")
-  if any(int(q) != q or q < 0 for q in b.get("calls", ())):
+  if any(int(q) != q or q < 0 for q in b.calls):
     _fail("branches.calls", f"call indices must be integers >= 0, got {tuple(b.calls)}")
-  if b.get("value_select", "last") not in ("held_out", "last"):
+  if b.value_select not in ("held_out", "last"):
     _fail("branches.value_select", f"must be 'held_out' or 'last', got {b.value_select!r}")
   if not b.positions or any(not 0.0 <= q < 1.0 for q in b.positions):
     _fail("branches.positions", f"relative call positions must lie in [0, 1), got {tuple(b.positions)}")
@@ -500,7 +544,7 @@ def _check_grid(c: ConfigDict) -> None:
 
 
 def _check_policy(c: ConfigDict) -> None:
-  if c.policy.get("inference_dtype", "float32") not in ("float32", "bfloat16"):
+  if c.policy.inference_dtype not in ("float32", "bfloat16"):
     _fail("policy.inference_dtype", f"must be 'float32' or 'bfloat16', got {c.policy.inference_dtype!r}")
   if c.policy.action_horizon > c.policy.pred_horizon:
     _fail("policy.action_horizon", f"T_a={c.policy.action_horizon} > T_p={c.policy.pred_horizon}")
@@ -533,7 +577,7 @@ def _check_counts(c: ConfigDict) -> None:
 
 def _check_demos_source(c: ConfigDict) -> None:
   """The hdf5 file exists and its options come with it; the expert's batch size is >= 0."""
-  path = str(c.demos.get("hdf5_path", "") or "")
+  path = str(c.demos.hdf5_path or "")
   if path and not os.path.isfile(path):
     _fail("demos.hdf5_path", f"no such file: {path}")
   for name in ("hdf5_obs_keys", "hdf5_filter_key"):

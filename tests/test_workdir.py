@@ -5,12 +5,13 @@ import os
 
 import pytest
 
+from ppguide_jax import config as config_lib
 from ppguide_jax.config import config_from_dict
 from ppguide_jax.pipeline import stages, workdir
 from ppguide_jax.pipeline.workdir import Stage, fingerprints
 
 # The config.json that the single-module pipeline.py (before ppguide_jax/pipeline/ and before any
-# LEGACY_NEUTRAL field) wrote for configs/square.py's presets, and the fingerprints it computed:
+# field of config.AS_BEFORE) wrote for configs/square.py's presets, and the fingerprints it computed:
 # work directories written since then are valid only while these stay exactly the same.
 with open(os.path.join(os.path.dirname(__file__), "data", "workdir_legacy_configs.json")) as f:
   LEGACY_CONFIGS = json.load(f)
@@ -43,23 +44,25 @@ def test_fingerprints_of_the_presets_are_unchanged(preset):
 
 
 @pytest.mark.parametrize("preset", sorted(LEGACY))
-def test_every_legacy_neutral_field_at_its_value_keeps_fingerprints(preset):
-  cfg = legacy_config(preset)
-  for path, value in workdir.LEGACY_NEUTRAL.items():
+def test_every_as_before_field_at_its_value_keeps_fingerprints(preset):
+  raw = LEGACY_CONFIGS[preset]
+  cfg = legacy_config(preset)  # migrated when read: every field of AS_BEFORE filled in
+  for path, value in config_lib.AS_BEFORE.items():
     section, name = path.split(".")
-    if section not in cfg:  # a section newer than the legacy config (e.g. branches)
-      continue
-    cfg[section][name] = value
+    assert name not in raw.get(section, {}) and cfg[section][name] == value, path
+  assert not cfg.branches.enabled and not cfg.videos.enabled  # sections added later: off
   assert legacy_part(fingerprints(cfg)) == LEGACY[preset]
+  assert config_lib.migrate(cfg) is cfg and legacy_part(fingerprints(cfg)) == LEGACY[preset]  # idempotent
 
 
 @pytest.mark.parametrize("field,neutral", [("classifier.fake_mode", "legacy"), ("eval.fake_repulsion", 0.0),
                                            ("eval.fake_grid", ())])
 def test_new_field_at_its_neutral_value_or_absent_keeps_fingerprints(monkeypatch, field, neutral):
-  monkeypatch.setitem(workdir.LEGACY_NEUTRAL, field, neutral)
+  monkeypatch.setitem(config_lib.AS_BEFORE, field, neutral)
   section, name = field.split(".")
-  cfg = legacy_config("ci")
-  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]  # absent (an old config.json)
+  cfg = legacy_config("ci")  # absent from the old config.json: migrated to its value
+  assert cfg[section][name] == neutral
+  assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
   cfg[section][name] = neutral
   assert legacy_part(fingerprints(cfg)) == LEGACY["ci"]
   cfg[section][name] = "other" if isinstance(neutral, str) else (1.0,) if neutral == () else 1.0
@@ -72,7 +75,7 @@ def test_new_field_at_its_neutral_value_or_absent_keeps_fingerprints(monkeypatch
 def test_new_inference_field_at_its_neutral_value_keeps_fingerprints(monkeypatch):
   """A new field that a stage reads by name, and that the policy's training section drops, as
   policy.inference_dtype: its neutral value hashes as before; another value re-runs from rollouts."""
-  monkeypatch.setitem(workdir.LEGACY_NEUTRAL, "policy.fake_dtype", "float32")
+  monkeypatch.setitem(config_lib.AS_BEFORE, "policy.fake_dtype", "float32")
 
   def add(s):
     if s.name == "policy":

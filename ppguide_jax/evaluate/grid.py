@@ -35,7 +35,7 @@ def method_cells(cfg, method: Method) -> np.ndarray:
   if not method.guided:
     return np.zeros((1, 5), np.float32)
   z_grid = [float(z) for z in cfg.z_grid]
-  choices = tuple(cfg.eval.get("z_choices", ())) or tuple(z_grid)
+  choices = tuple(cfg.eval.z_choices) or tuple(z_grid)
   if method.guide == "value":
     zs = [(0, float("nan"))]
   else:
@@ -43,8 +43,8 @@ def method_cells(cfg, method: Method) -> np.ndarray:
   if method.family == "rerank":
     pairs = [(0.0, 0.0, 0.0)]
   elif method.strength == "shift":
-    ratio = float(cfg.eval.get("sr_fr_ratio", 0.1))
-    pairs = [(ratio, 1.0, float(s)) for s in cfg.eval.get("shift_grid", (0.03, 0.1))]
+    ratio = float(cfg.eval.sr_fr_ratio)
+    pairs = [(ratio, 1.0, float(s)) for s in cfg.eval.shift_grid]
   else:
     pairs = [(float(a), float(b), 0.0) for a in cfg.eval.w_sr_grid for b in cfg.eval.w_fr_grid]
   return np.asarray([(zi, z, a, b, s) for zi, z in zs for a, b, s in pairs], np.float32)
@@ -53,7 +53,7 @@ def method_cells(cfg, method: Method) -> np.ndarray:
 def evaluator_key(cfg, method: Method) -> tuple:
   """(stochastic steps, family, guide, candidates, direction): methods with the same key share one
   compiled evaluator."""
-  n = int(cfg.eval.get("rerank_candidates", 4)) if method.family == "rerank" else 1
+  n = int(cfg.eval.rerank_candidates) if method.family == "rerank" else 1
   family = "gradient" if method.family == "none" else method.family
   return (method.stochastic_steps(cfg.eval.ss_steps), family, method.guide, n, method.direction)
 
@@ -66,11 +66,11 @@ def call_shape(cfg, n_test: int, ndev: int) -> tuple[int, int]:
   per device).
   """
   batch, _ = even_batches(n_test, cfg.eval.chunk, ndev)
-  return batch, min(-(-int(cfg.eval.get("lanes", 0)) // ndev) * ndev, batch)
+  return batch, min(-(-int(cfg.eval.lanes) // ndev) * ndev, batch)
 
 
 def method_episodes(cfg, method: Method) -> int:
   """Episodes a method runs: its validation cells (if any) and the test cell, on every eval checkpoint."""
-  on_val = method.guided or bool(cfg.eval.get("baselines_on_val", False))
+  on_val = method.guided or bool(cfg.eval.baselines_on_val)
   cells = method_cells(cfg, method).shape[0] if on_val else 0
   return len(tuple(cfg.eval.epochs)) * (cells * cfg.eval.val_episodes + cfg.eval.test_episodes)

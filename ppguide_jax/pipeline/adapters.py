@@ -29,7 +29,7 @@ def policy_config(cfg: ml_collections.ConfigDict, env) -> PolicyConfig:
                       down_dims=tuple(p.down_dims), diffusion_step_embed_dim=p.diffusion_step_embed_dim,
                       kernel_size=p.kernel_size, n_groups=p.n_groups, num_train_steps=p.num_train_steps,
                       schedule=p.schedule, sampler=p.sampler, num_inference_steps=p.num_inference_steps,
-                      conv_impl=p.conv_impl, inference_dtype=p.get("inference_dtype", "float32"))
+                      conv_impl=p.conv_impl, inference_dtype=p.inference_dtype)
 
 
 def train_config(cfg: ml_collections.ConfigDict) -> TrainConfig:
@@ -45,16 +45,16 @@ def mil_config(cfg) -> MILConfig:
 
 
 def guide_config(cfg) -> GuideTrainConfig:
-  """The z classifiers' GuideTrainConfig; ``classifier.mode`` absent (an old config) means noise_aware."""
+  """The z classifiers' GuideTrainConfig."""
   c = cfg.classifier
-  return classifier_mode_config(c.get("mode", "noise_aware"), hidden_dims=tuple(c.hidden_dims), steps=c.num_steps,
+  return classifier_mode_config(c.mode, hidden_dims=tuple(c.hidden_dims), steps=c.num_steps,
                                 batch_size=c.batch_size, imbalance=c.imbalance, noise_actions=c.noise_actions)
 
 
 def value_guide_config(cfg) -> GuideTrainConfig:
   """The action-value guide's GuideTrainConfig: the classifiers' mode, its own widths and steps."""
   c, b = cfg.classifier, cfg.branches
-  return classifier_mode_config(c.get("mode", "noise_aware"), hidden_dims=tuple(b.value_hidden_dims),
+  return classifier_mode_config(c.mode, hidden_dims=tuple(b.value_hidden_dims),
                                 steps=b.value_steps, batch_size=c.batch_size, imbalance="none",
                                 noise_actions=c.noise_actions)
 

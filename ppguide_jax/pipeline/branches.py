@@ -106,7 +106,7 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) ->
   mask, success = a["mask"].astype(bool), a["success"].astype(bool)
   sel = branch_lib.select_states(success, mask, int(b.num_states), jax.random.fold_in(key, _KEY_STATES),
                                  positions=tuple(float(p) for p in b.positions),
-                                 calls=tuple(int(c) for c in b.get("calls", ())))
+                                 calls=tuple(int(c) for c in b.calls))
   ep_keys = np.asarray(jax.random.key_data(jax.random.split(key_episodes, n_per)))[sel.bag]
   fn = branch_lib.make_branch_fn(env, policy, horizon=env.episode_length, num_candidates=int(b.num_candidates),
                                  num_continuations=int(b.num_continuations))
@@ -183,7 +183,7 @@ def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) 
   abar = policy.schedule.alphas_cumprod
   key_value = jax.random.fold_in(key, _KEY_VALUE)
   fold = _value_folds(bag, s, jax.random.fold_in(key_value, 0))
-  select = cfg.branches.get("value_select", "last")
+  select = cfg.branches.value_select
   train_kw = dict(alphas_cumprod=abar, learning_rate=cfg.classifier.learning_rate)
   summary = {"select": select, "steps": int(vc.steps)}
   value_oof = np.zeros((s, n), np.float32)
@@ -252,7 +252,7 @@ def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir
   positions = np.asarray(sel.position)
   rel, relevance = relevance_summary(succ, positions, np.asarray(sel.success), key_stats)
   diag = {"num_states": s, "num_candidates": n, "num_continuations": r, "epoch": int(b.epoch),
-          "state_index": "call" if b.get("calls", ()) else "position", "state_source": source,
+          "state_index": "call" if b.calls else "position", "state_source": source,
           "episodes_from": "rollouts" if rollouts_stage.branches_a_rollouts_checkpoint(cfg) else "branches",
           "undecided_states": int(undecided(succ).sum()),
           "replay_max_abs_diff": replay_err, "base_success": float(succ.mean()),

@@ -22,16 +22,16 @@ from ppguide_jax.pipeline.adapters import log, stage_key
 
 
 def hdf5_path(cfg) -> str:
-  return str(cfg.demos.get("hdf5_path", "") or "")
+  return str(cfg.demos.hdf5_path or "")
 
 
 def load_hdf5_demos(cfg, env) -> demos_lib.Demos:
   """The demonstrations of ``demos.hdf5_path``, checked against the env's sizes."""
   from ppguide_jax.data.robomimic import RobomimicFormatError, load_robomimic
   path = hdf5_path(cfg)
-  keys = tuple(cfg.demos.get("hdf5_obs_keys", ())) or None
+  keys = tuple(cfg.demos.hdf5_obs_keys) or None
   demos = load_robomimic(path, keys, action_size=env.action_size,
-                         filter_key=str(cfg.demos.get("hdf5_filter_key", "") or "") or None)
+                         filter_key=str(cfg.demos.hdf5_filter_key or "") or None)
   if demos.obs.shape[-1] != env.observation_size:
     raise RobomimicFormatError(
         f"{path}: observations {keys or 'as stored'} have {demos.obs.shape[-1]} values per step, the {cfg.task} "

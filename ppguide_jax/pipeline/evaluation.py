@@ -39,7 +39,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, [get_method(m) for m in cfg.eval.methods])
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
   val_keys, test_keys = episode_keys(cfg, VAL_SPLIT, n_val), episode_keys(cfg, TEST_SPLIT, n_test)
-  baselines_on_val = bool(cfg.eval.get("baselines_on_val", False))
+  baselines_on_val = bool(cfg.eval.baselines_on_val)
   ndev = len(jax.local_devices())
   batch, lanes = call_shape(cfg, n_test, ndev)
   evaluators = {}

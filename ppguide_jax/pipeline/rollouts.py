@@ -22,7 +22,7 @@ def branch_calls(cfg, env, policy) -> tuple[int, ...]:
   """The calls the branches may start from: ``branches.calls`` within the episode, or every call
   when the branches choose states by position."""
   L = num_calls(env.episode_length, policy.config.action_horizon)
-  calls = tuple(int(c) for c in cfg.branches.get("calls", ()))
+  calls = tuple(int(c) for c in cfg.branches.calls)
   return tuple(sorted({c for c in calls if c < L})) if calls else tuple(range(L))
 
 
@@ -35,8 +35,7 @@ def branches_a_rollouts_checkpoint(cfg) -> bool:
 def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
   """The calls whose carries the rollouts record: ``branch_calls`` when the branches stage is on and
   branches a checkpoint of the rollouts; none otherwise."""
-  b = cfg.get("branches")
-  if b is None or not b.enabled or not branches_a_rollouts_checkpoint(cfg):
+  if not cfg.branches.enabled or not branches_a_rollouts_checkpoint(cfg):
     return ()
   return branch_calls(cfg, env, policy)
 

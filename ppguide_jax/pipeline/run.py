@@ -258,7 +258,7 @@ def _unreadable_file(wd: Workdir, stage: str, e: Exception) -> PipelineError | N
 
 def gpu_preset_on_cpu_warning(cfg, env) -> str | None:
   """A warning, with a lower bound on the time, when a GPU-sized preset runs on a CPU backend."""
-  preset = cfg.get("preset")
+  preset = cfg.preset
   if preset not in _GPU_PRESETS or jax.default_backend() != "cpu":
     return None
   calls = math.ceil(env.episode_length / cfg.policy.action_horizon)

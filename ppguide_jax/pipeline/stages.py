@@ -74,11 +74,11 @@ class Stage:
 _INFERENCE_FIELDS = ("sampler", "num_inference_steps", "inference_dtype")
 
 def _branches_enabled(cfg) -> bool:
-  return "branches" in cfg and bool(cfg.branches.enabled)
+  return bool(cfg.branches.enabled)
 
 
 def _videos_enabled(cfg) -> bool:
-  return "videos" in cfg and bool(cfg.videos.enabled)
+  return bool(cfg.videos.enabled)
 
 
 def _uses_value(cfg) -> bool:

@@ -11,9 +11,10 @@ Fingerprints. The stages of the legacy chain (those that always run) form a chai
 so a changed field re-runs its stage and every later one. An optional stage (``enabled`` set)
 is off that chain: it hashes the chain stage before it and its own fields, and a later stage
 mixes its fingerprint in (an ``"extra"`` key) only when that stage actually reads it for this
-config. Config fields added after a work directory was written are listed in ``LEGACY_NEUTRAL``
-with the value that means "as before"; at that value, or absent (an old config.json), a field is
-left out of every hash, so old work directories stay valid.
+config. Config fields added after a work directory was written are listed in
+``config.AS_BEFORE`` with the value that means "as before": an old config.json gets them at that
+value when it is read (``config.migrate``), and at that value a field is left out of every hash, so
+old work directories stay valid.
 """
 from __future__ import annotations
 
@@ -31,28 +32,6 @@ from ppguide_jax import config as config_lib
 from ppguide_jax.pipeline.stages import STAGE_BY_NAME, STAGE_TABLE, STAGES, Context, Stage  # noqa: F401 (re-exported)
 
 
-# Config fields added after work directories were written, with the value that means "as before"
-# ("section.field" or a top-level name): at that value, or absent, a field is not hashed.
-# The eval fields that only the methods added with them read are neutral at their defaults.
-LEGACY_NEUTRAL: dict[str, Any] = {
-    "policy.inference_dtype": "float32",
-    "classifier.mode": "noise_aware",
-    "eval.z_choices": (),
-    "eval.shift_grid": (0.03, 0.1),
-    "eval.sr_fr_ratio": 0.1,
-    "eval.rerank_candidates": 4,
-    "eval.baselines_on_val": False,
-    "eval.lanes": 0,
-    "demos.hdf5_path": "",
-    "demos.hdf5_obs_keys": (),
-    "demos.hdf5_filter_key": "",
-    "branches.calls": (),
-    "branches.value_select": "last",
-}
-
-
-
-
 def _canonical(value: Any) -> Any:
   if isinstance(value, ml_collections.ConfigDict):
     return {k: _canonical(value[k]) for k in sorted(value.keys())}
@@ -62,11 +41,12 @@ def _canonical(value: Any) -> Any:
 
 
 def _is_neutral(path: str, value: Any) -> bool:
-  return path in LEGACY_NEUTRAL and _canonical(value) == _canonical(LEGACY_NEUTRAL[path])
+  as_before = config_lib.AS_BEFORE
+  return path in as_before and _canonical(value) == _canonical(as_before[path])
 
 
 def _hashed(value: Any, path: str) -> Any:
-  """``_canonical(value)`` without the LEGACY_NEUTRAL fields at their neutral value."""
+  """``_canonical(value)`` without the fields of ``config.AS_BEFORE`` at their "as before" value."""
   if isinstance(value, ml_collections.ConfigDict):
     return {k: _hashed(value[k], f"{path}.{k}") for k in sorted(value.keys())
             if not _is_neutral(f"{path}.{k}", value[k])}
@@ -79,30 +59,27 @@ _ABSENT = object()
 def _field(cfg: ml_collections.ConfigDict, name: str) -> Any:
   """``cfg[name]`` as hashed; "a.b" is a field of section a, "a.-b,c" section a without b, c.
 
-  Returns _ABSENT for a field that is absent or at its LEGACY_NEUTRAL value.
+  Returns _ABSENT for a field at its ``config.AS_BEFORE`` value. Every field must be there (a
+  config.json that predates one is migrated when read).
   """
   if "." not in name:
-    if name not in cfg:
-      return _ABSENT if name in LEGACY_NEUTRAL else cfg[name]  # a missing old field is an error
     return _ABSENT if _is_neutral(name, cfg[name]) else _hashed(cfg[name], name)
   section, field = name.split(".", 1)
   if field.startswith("-"):
     dropped = set(field[1:].split(","))
     return {k: v for k, v in _hashed(cfg[section], section).items() if k not in dropped}
   path = f"{section}.{field}"
-  if field not in cfg[section]:
-    return _ABSENT if path in LEGACY_NEUTRAL else cfg[section][field]
   value = cfg[section][field]
   return _ABSENT if _is_neutral(path, value) else _hashed(value, path)
 
 
 def _key(name: str) -> str:
-  """The name a field is hashed under: a drop list ("a.-b,c") without its LEGACY_NEUTRAL fields,
-  so that dropping a new field from a section leaves the section's hash as it was."""
+  """The name a field is hashed under: a drop list ("a.-b,c") without its ``config.AS_BEFORE``
+  fields, so that dropping a new field from a section leaves the section's hash as it was."""
   section, _, field = name.partition(".")
   if not field.startswith("-"):
     return name
-  return f"{section}.-" + ",".join(f for f in field[1:].split(",") if f"{section}.{f}" not in LEGACY_NEUTRAL)
+  return f"{section}.-" + ",".join(f for f in field[1:].split(",") if f"{section}.{f}" not in config_lib.AS_BEFORE)
 
 
 def _hash(obj: dict) -> str:
