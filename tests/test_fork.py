@@ -137,3 +137,34 @@ def test_clustered_difference_on_synthetic_outcomes():
     r = stats.clustered_difference(b, o)
     hits += r["ci_low"] <= 0.1 <= r["ci_high"]
   assert 0.92 <= hits / 400 <= 0.98, hits / 400
+
+
+def test_control_table_averages_the_shift_over_executed_calls_only():
+  """experiments.control's rows on synthetic cells: the every-call shift is the mean over the calls
+  that ran (huge values on the masked calls would show), NaN for a cell saved without it, and the
+  table gets its column only when some cell has it."""
+  from experiments import control
+  c_, e, l, tp, a = 2, 6, 5, 4, 2
+  ok = np.ones((c_, e), bool)
+  valid = np.zeros((c_, e, l), bool)
+  valid[..., :3] = True  # 3 of 5 calls ran
+  shift = np.where(valid, 0.2, 1e6).astype(np.float32)
+  shift[0, 0, 0] = 0.8  # one call moved more: mean (0.8 + 35 x 0.2) / 36
+  first = np.zeros((c_, e, tp, a), np.float32)
+  results = {"DP": {"success": ok, "route": None, "first_chunk": first, "call_shift": np.zeros_like(shift),
+                    "call_valid": valid},
+             "PPGuide w_fr=1": {"success": ok, "route": None, "first_chunk": first + 0.5, "call_shift": shift,
+                                "call_valid": valid},
+             "PPGuide-random w_fr=1": {"success": ok, "route": None, "first_chunk": first}}
+  cells = [control.Cell("DP", "DP"), control.Cell("PPGuide w_fr=1", "PPGuide", w_fr=1.0),
+           control.Cell("PPGuide-random w_fr=1", "PPGuide-random", w_fr=1.0)]
+  rows = {r["cell"]: r for r in control.summarise(cells, results)}
+  assert rows["DP"]["call_shift"] == 0.0
+  assert rows["PPGuide w_fr=1"]["call_shift"] == pytest.approx((0.8 + 35 * 0.2) / 36, rel=1e-6)
+  assert rows["PPGuide w_fr=1"]["measured_shift"] == pytest.approx(0.5)
+  assert np.isnan(rows["PPGuide-random w_fr=1"]["call_shift"])
+  text = control.markdown(list(rows.values()), c_, e, "toy")
+  assert "| shift | shift, every call |" in text and "| 0.500 | 0.217 |" in text and "| 0.000 | nan |" in text
+  del results["DP"]["call_shift"], results["PPGuide w_fr=1"]["call_shift"]
+  plain = control.markdown(control.summarise(cells, results), c_, e, "toy")
+  assert "every call" not in plain

@@ -342,8 +342,9 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   not do as well. Deterministic in its seeds."""
   from ppguide_jax.analysis import stats
   root, _ = uninterrupted
+  # The every-call shift (one more sampler pass per call) is tested in test_rollout and test_fork.
   cmd = [sys.executable, "-m", "experiments.control", f"--workdir={root / 'a'}", "--w_fr=0.25", "--shift=0.3",
-         "--candidates=0"]
+         "--candidates=0", "--call_shift=false"]
   env = sweep_env(root / "cache")
   proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
   assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
@@ -363,9 +364,6 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   # kept DP's empty step mask, and PPGuide's rows equalled DP's).
   assert "PPGuide w_fr=0.25" in rows and "PPGuide-random w_fr=0.25" in rows
   assert rows["PPGuide w_fr=0.25"]["measured_shift"] > 0
-  # The shift of every call: 0 for DP, positive for every guided cell, in the table's last column.
-  assert dp["call_shift"] == 0.0 and all(r["call_shift"] > 0 for r in rows.values() if r["cell"] != "DP")
-  assert "shift, every call |" in (root / "a" / "control" / "control.md").read_text()
   # Every finished cell is saved: the same command again runs none and writes the same table; other
   # flags are refused in one line and the cells are kept.
   text = (root / "a" / "control" / "control.md").read_text()
