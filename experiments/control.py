@@ -119,15 +119,14 @@ def _run_chunked(run, keys: np.ndarray, chunk: int) -> dict:
   parts = []
   for i in range(0, padded.shape[0], chunk):
     r = jax.device_get(run(jnp.asarray(padded[i:i + chunk])))
-    route = r.metrics.get("route") if isinstance(r.metrics, dict) else None
-    shift = None if r.call_shift is None else np.asarray(r.call_shift)
-    parts.append((np.asarray(r.success), None if route is None else np.asarray(route),
-                  np.asarray(r.bags.act_chunks[:, :, 0]), shift, np.asarray(r.bags.mask)))
-  join = lambda j: None if parts[0][j] is None else np.concatenate([p[j] for p in parts], 1)[:, :e]
-  out = {"success": join(0), "route": join(1), "first_chunk": join(2)}
-  if parts[0][3] is not None:
-    out["call_shift"], out["call_valid"] = join(3), join(4)
-  return out
+    part = {"success": r.success, "route": r.metrics.get("route") if isinstance(r.metrics, dict) else None,
+            "first_chunk": r.bags.act_chunks[:, :, 0]}
+    if r.call_shift is not None:
+      part.update(call_shift=r.call_shift, call_valid=r.bags.mask)
+    parts.append(part)
+  join = lambda name: None if parts[0][name] is None else np.concatenate(
+      [np.asarray(p[name]) for p in parts], 1)[:, :e]
+  return {name: join(name) for name in parts[0]}
 
 
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,

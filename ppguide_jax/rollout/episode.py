@@ -194,9 +194,9 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
                                    stochastic_steps=stochastic_steps, score_fn=score_fn,
                                    num_candidates=num_candidates)
 
-    def shift_from_unguided(carry, key_call, chunk):
-      cond = policy.cond_from_obs(params, carry.history[None])
-      ref = policy.sample_chunk(params, cond, key_call, stochastic_steps=stochastic_steps)[0]
+    def shift_from_unguided(key_call, obs_chunk, chunk):
+      # obs_chunk is the call's own normalised condition, reshaped: the same state, the same key.
+      ref = policy.sample_chunk(params, obs_chunk.reshape(1, -1), key_call, stochastic_steps=stochastic_steps)[0]
       return jnp.sqrt(jnp.mean(jnp.square(chunk - ref)))
 
     def body(carry, xs):
@@ -204,7 +204,7 @@ def make_episode(env: Env, policy: DiffusionPolicy, *, horizon: int, stochastic_
       new, out = policy_call(carry, key_call)
       if progress is not None:
         jax.debug.callback(progress, i)
-      shift = shift_from_unguided(carry, key_call, out[1]) if measure_shift else None
+      shift = shift_from_unguided(key_call, out[0], out[1]) if measure_shift else None
       return new, (out, carry if record else None, shift)
 
     final, ((obs_chunks, act_chunks, mask), before, shifts) = jax.lax.scan(
