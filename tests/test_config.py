@@ -160,3 +160,59 @@ def test_preset_table():
       c = preset_config(task, preset)
       assert c.preset == preset
       validate_config(c)
+
+
+def _config_files():
+  return sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "configs")) if f.endswith(".py") and f != "table.py")
+
+
+def test_typed_config_holds_every_field_of_every_config_file_and_preset():
+  """sections.RunConfig lists the same fields as config.py's sections, for every task's config file
+  and preset, with the same values (sequences as tuples); it is frozen, and building it twice is
+  the identity."""
+  import dataclasses
+  from ppguide_jax.sections import RunConfig, SECTIONS
+  for task in _config_files():
+    for preset in ("full", "smoke", "ci"):
+      c = preset_config(task, preset)
+      run = RunConfig.of(c)
+      typed = {f.name: getattr(run, f.name) for f in dataclasses.fields(run)}
+      typed = {k: dataclasses.asdict(v) if k in SECTIONS else dict(v) if k == "env" else v for k, v in typed.items()}
+      assert typed == c.to_dict(), (task, preset)
+      assert RunConfig.of(run) is run
+  assert set(SECTIONS) == {k for k, v in default_config("square").items() if hasattr(v, "items")} - {"env"}
+  with pytest.raises(dataclasses.FrozenInstanceError):
+    run.mil.num_steps = 1
+  with pytest.raises(TypeError):
+    run.env["episode_length"] = 3
+
+
+def test_typed_config_names_an_unknown_or_missing_field():
+  from ppguide_jax.sections import RunConfig
+  c = base_config("square", "ci")
+  c.mil.num_stepz = 3
+  with pytest.raises(ValueError, match=r"config\.mil: unknown field 'num_stepz'"):
+    RunConfig.of(c)
+  c = base_config("square", "ci")
+  del c.eval["lanes"]
+  with pytest.raises(ValueError, match=r"config\.eval: no field 'lanes'"):
+    RunConfig.of(c)
+  c = base_config("square", "ci")
+  c.extra = 1
+  with pytest.raises(ValueError, match=r"config: unknown field 'extra'"):
+    RunConfig.of(c)
+
+
+def test_typed_config_of_an_old_config_json():
+  """A config.json written before the later fields and sections existed is migrated when read and
+  then builds the typed config like any other."""
+  import json
+  from ppguide_jax import config as config_lib
+  from ppguide_jax.sections import RunConfig
+  d = json.loads(json.dumps(base_config("square", "ci").to_dict()))
+  for section, field in (p.split(".") for p in config_lib.AS_BEFORE):
+    d[section].pop(field, None)
+  del d["branches"], d["videos"]
+  run = RunConfig.of(config_lib.config_from_dict(d))
+  assert not run.branches.enabled and not run.videos.enabled and run.eval.lanes == 0
+  assert run.classifier.mode == "noise_aware" and isinstance(run.eval.methods, tuple)

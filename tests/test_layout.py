@@ -20,7 +20,7 @@ LAYERS = (
     ("data",),
     ("analysis",),
     ("evaluate",),
-    ("config",),
+    ("config", "sections"),
     ("report", "video"),
     ("pipeline",),
     ("table",),

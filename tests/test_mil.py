@@ -7,6 +7,7 @@ import pytest
 from ppguide_jax.mil.bags import Bags
 from ppguide_jax.mil.model import GatedAttentionMIL, masked_softmax
 from ppguide_jax.mil.train import MILConfig, bag_loss, fit_mil, mil_attention, mil_predict, train_mil
+from ppguide_jax.sections import RunConfig
 
 T_O, OBS_DIM, T_P, ACT_DIM = 2, 3, 4, 2
 
@@ -248,7 +249,7 @@ def test_stage_mil_held_out_accuracy_measures_generalisation(tmp_path, signal):
   cfg.mil.num_steps, cfg.mil.val_fraction = 400, 0.25
   out = tmp_path / "mil"
   out.mkdir()
-  summary = stage_mil(cfg, str(rollouts), str(out))
+  summary = stage_mil(RunConfig.of(cfg), str(rollouts), str(out))
   assert summary["num_val_bags"] == 40
   assert summary["select"] == "last" and summary["selected_step"] == 400
   assert 1 <= summary["val_loss_min_step"] <= 400 and summary["val_loss_min"] <= summary["val_loss"] + 1e-5
@@ -281,7 +282,7 @@ def test_stage_mil_warns_about_too_few_bags_of_one_outcome(tmp_path, capsys):
   cfg.mil.num_steps, cfg.mil.val_fraction = 20, 0.2
   out = tmp_path / "mil"
   out.mkdir()
-  summary = stage_mil(cfg, str(rollouts), str(out))
+  summary = stage_mil(RunConfig.of(cfg), str(rollouts), str(out))
   captured = capsys.readouterr()
   text = captured.out + captured.err
   assert "only 3 of 48 rollout bags are successful: too few" in text

@@ -270,8 +270,9 @@ def test_rollouts_and_branches_without_recorded_states_run_again(uninterrupted, 
   from ppguide_jax.envs import make_env
   from ppguide_jax.pipeline import rollouts, stages, workdir as workdir_lib
   from ppguide_jax.pipeline.adapters import policy_config
+  from ppguide_jax.sections import RunConfig
   root, _ = uninterrupted
-  cfg = workdir_lib.open_workdir(str(root / "a"))[0]
+  cfg = RunConfig.of(workdir_lib.open_workdir(str(root / "a"))[0])
   env = make_env(cfg.task)
   policy = DiffusionPolicy(policy_config(cfg, env))
   assert rollouts.stale(cfg, env, policy, str(root / "a" / "rollouts")) is None

@@ -14,6 +14,7 @@ from ppguide_jax.data import robomimic as rm
 from ppguide_jax.data.demos import Demos
 from ppguide_jax.data.replay import Replay
 from ppguide_jax.diffusion.windows import make_windows
+from ppguide_jax.sections import RunConfig
 
 SQUARE_KEYS = ["eef_pos", "eef_yaw_cs", "fingers", "nut_pos", "nut_quat", "handle_rel", "nut_to_peg"]
 
@@ -222,7 +223,7 @@ def test_demos_stage_trains_on_an_hdf5_file(square, tmp_path):
   validate_config(cfg)
   out = tmp_path / "stage"
   out.mkdir()
-  summary = stage_demos(cfg, square, str(out))
+  summary = stage_demos(RunConfig.of(cfg), square, str(out))
   assert summary["source"] == str(path) and len(summary["source_sha256"]) == 64
   assert summary["num_successful"] == 5 and summary["num_train_demos"] == 5
   train = load_demos(str(out / "train.npz"))
@@ -234,7 +235,7 @@ def test_demos_stage_trains_on_an_hdf5_file(square, tmp_path):
   # Keys that do not make the env's observation: named, with the sizes.
   cfg.demos.hdf5_obs_keys = ("eef_pos", "fingers")
   with pytest.raises(rm.RobomimicFormatError, match="have 5 values per step.*hdf5_obs_keys"):
-    stage_demos(cfg, square, str(out))
+    stage_demos(RunConfig.of(cfg), square, str(out))
   cfg.demos.hdf5_path = str(tmp_path / "missing.hdf5")
   with pytest.raises(ValueError, match="demos.hdf5_path.*no such file"):
     validate_config(cfg)

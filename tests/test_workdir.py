@@ -9,6 +9,7 @@ from ppguide_jax import config as config_lib
 from ppguide_jax.config import config_from_dict
 from ppguide_jax.pipeline import stages, workdir
 from ppguide_jax.pipeline.workdir import Stage, fingerprints
+from ppguide_jax.sections import RunConfig
 
 # The config.json that the single-module pipeline.py (before ppguide_jax/pipeline/ and before any
 # field of config.AS_BEFORE) wrote for configs/square.py's presets, and the fingerprints it computed:
@@ -238,7 +239,7 @@ def test_a_finished_stage_is_cached_unless_its_stale_rule_gives_a_reason(tmp_pat
 def test_the_report_is_stale_once_a_stage_it_reads_ran_in_this_process():
   from ppguide_jax import config as config_lib
   cfg = config_lib.base_config("square", "ci")
-  ctx = stages.Context(cfg=cfg, env=None, policy=None, root="", dirs={}, timings={})
+  ctx = stages.Context(cfg=RunConfig.of(cfg), env=None, policy=None, root="", dirs={}, timings={})
   report = stages.STAGE_BY_NAME["report"]
   assert report.stale(ctx, "", {}) is None
   ctx.ran.add("policy")  # not read by the report: its inputs are the stages after it

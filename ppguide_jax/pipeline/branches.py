@@ -44,6 +44,7 @@ from ppguide_jax.pipeline import rollouts as rollouts_stage
 from ppguide_jax.rollout import branch as branch_lib
 from ppguide_jax.rollout import rollout
 from ppguide_jax.mil.bags import Bags, flatten_instances
+from ppguide_jax.sections import RunConfig
 
 _KEY_STATES, _KEY_BRANCH, _KEY_STATS, _KEY_VALUE, _KEY_OBS_ONLY, _KEY_EPISODES = 0, 1, 2, 3, 4, 5
 
@@ -239,7 +240,7 @@ def _gradient_anatomy(cfg, policy, rollouts_dir, relabel_dir, cls_params) -> tup
   return anatomy, recall
 
 
-def stage_branches(cfg, env, policy, rollouts_dir: str, policy_dir: str, mil_dir: str, relabel_dir: str,
+def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: str, mil_dir: str, relabel_dir: str,
                    classifiers_dir: str, out: str) -> dict:
   b = cfg.branches
   key = stage_key(cfg, "branches")

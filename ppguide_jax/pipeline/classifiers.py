@@ -13,9 +13,10 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.guidance.classifier import train_guide_classifiers
 from ppguide_jax.pipeline.adapters import guide_config, stage_key
 from ppguide_jax.pipeline.artifacts import load_bags
+from ppguide_jax.sections import RunConfig
 
 
-def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
+def stage_classifiers(cfg: RunConfig, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   labels = checkpoint.load_arrays(os.path.join(relabel_dir, "labels.npz"))["labels"]
   obs, act, _ = flatten_instances(bags)
@@ -37,5 +38,5 @@ def stage_classifiers(cfg, policy: DiffusionPolicy, rollouts_dir: str, relabel_d
   return {"final_loss": float(np.asarray(losses)[:, -1].mean()), "train_recall_SR_FR_IR": recall}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   return f"trains {len(cfg.z_grid)} guide classifiers (one per z) in one vmap, {cfg.classifier.num_steps} steps"

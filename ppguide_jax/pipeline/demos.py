@@ -19,6 +19,7 @@ import numpy as np
 from ppguide_jax import envs
 from ppguide_jax.data import demos as demos_lib
 from ppguide_jax.pipeline.adapters import log, stage_key
+from ppguide_jax.sections import RunConfig
 
 
 def hdf5_path(cfg) -> str:
@@ -48,7 +49,7 @@ def _sha256(path: str) -> str:
   return h.hexdigest()
 
 
-def stage_demos(cfg, env, out: str) -> dict:
+def stage_demos(cfg: RunConfig, env, out: str) -> dict:
   key = stage_key(cfg, "demos")
   key_gen, key_subset = jax.random.split(key)
   extra = {}
@@ -78,7 +79,7 @@ def stage_demos(cfg, env, out: str) -> dict:
           **extra}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   if hdf5_path(cfg):
     return (f"demonstrations read from {hdf5_path(cfg)} (robomimic format; the policy trains on "
             f"{cfg.demos.fraction:g} of the successful ones)")

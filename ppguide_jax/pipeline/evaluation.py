@@ -20,9 +20,10 @@ from ppguide_jax.evaluate import TEST_SPLIT, VAL_SPLIT, call_shape, evaluator_ke
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.pipeline.adapters import episode_keys, log, make_evaluator
 from ppguide_jax.pipeline.chunks import chunk_wall_s, clear_chunks, run_cell, run_items
+from ppguide_jax.sections import RunConfig
 
 
-def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, out: str,
+def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: str, out: str,
                      branches_dir: str | None = None, order: tuple[str, ...] = ()) -> dict:
   """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
 
@@ -104,7 +105,7 @@ def stage_evaluation(cfg, env, policy, policy_dir: str, classifiers_dir: str, ou
   return {"test_success": summary, "wall_s_by_method": timing}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   n = sum(method_episodes(cfg, get_method(m)) for m in cfg.eval.methods)
   return (f"{len(cfg.eval.methods)} methods on checkpoints {tuple(cfg.eval.epochs)}: {n} episodes x "
           f"{env.episode_length} steps (validation grid, then each method's chosen cell on "

@@ -11,6 +11,7 @@ from ppguide_jax import checkpoint
 from ppguide_jax.mil.train import bag_loss, fit_mil, mil_predict
 from ppguide_jax.pipeline.adapters import log, mil_config, stage_key
 from ppguide_jax.pipeline.artifacts import load_bags
+from ppguide_jax.sections import RunConfig
 
 
 def mil_split(num_bags: int, val_fraction: float, key: jax.Array,
@@ -35,7 +36,7 @@ def mil_split(num_bags: int, val_fraction: float, key: jax.Array,
 MIN_MINORITY_BAGS = 10
 
 
-def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
+def stage_mil(cfg: RunConfig, rollouts_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   n_success = int(np.sum(bags.success))
   minority = min(n_success, bags.num_bags - n_success)
@@ -86,7 +87,7 @@ def stage_mil(cfg, rollouts_dir: str, out: str) -> dict:
   return summary
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   n = len(tuple(cfg.rollouts.epochs)) * cfg.rollouts.episodes_per_checkpoint
   return (f"gated-attention MIL on the {n} rollout bags ({cfg.mil.val_fraction:g} held out), "
           f"{cfg.mil.num_steps} steps")

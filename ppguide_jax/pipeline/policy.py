@@ -11,9 +11,10 @@ from ppguide_jax.diffusion.windows import make_windows
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.diffusion.train import train_policy
 from ppguide_jax.pipeline.adapters import stage_key, train_config
+from ppguide_jax.sections import RunConfig
 
 
-def stage_policy(cfg, policy: DiffusionPolicy, demos_dir: str, out: str) -> dict:
+def stage_policy(cfg: RunConfig, policy: DiffusionPolicy, demos_dir: str, out: str) -> dict:
   train = demos_lib.load_demos(os.path.join(demos_dir, "train.npz"))
   c = policy.config
   windows = make_windows(train.obs, train.actions, train.length, c.obs_horizon, c.pred_horizon, c.action_horizon)
@@ -25,7 +26,7 @@ def stage_policy(cfg, policy: DiffusionPolicy, demos_dir: str, out: str) -> dict
           "final_loss": float(losses[-1]) if losses else float("nan")}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   t = cfg.train
   return (f"trains the diffusion policy (U-Net {tuple(cfg.policy.down_dims)}), {t.num_epochs} epochs, "
           f"checkpoints at epochs {tuple(t.checkpoint_epochs)}; resumes from its last save")

@@ -9,9 +9,10 @@ import numpy as np
 from ppguide_jax import checkpoint
 from ppguide_jax.mil.relabel import class_counts, relabel
 from ppguide_jax.pipeline.artifacts import load_bags
+from ppguide_jax.sections import RunConfig
 
 
-def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:
+def stage_relabel(cfg: RunConfig, rollouts_dir: str, mil_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   attention = checkpoint.load_arrays(os.path.join(mil_dir, "attention.npz"))["attention"]
   z = jnp.asarray(cfg.z_grid, jnp.float32)
@@ -21,5 +22,5 @@ def stage_relabel(cfg, rollouts_dir: str, mil_dir: str, out: str) -> dict:
   return {"counts_SR_FR_IR": {str(zz): counts[i].tolist() for i, zz in enumerate(cfg.z_grid)}}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   return f"labels every instance SR / FR / IR from the MIL attention, for z in {tuple(cfg.z_grid)}"

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 from ppguide_jax import report as report_lib
+from ppguide_jax.sections import RunConfig
 
 
-def stage_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
+def stage_report(cfg: RunConfig, root: str, dirs: dict, timings: dict, out: str) -> dict:
   return report_lib.write_report(cfg, root, dirs, timings, out)
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   return "Table I with 95% intervals and paired tests, results.csv and plots"

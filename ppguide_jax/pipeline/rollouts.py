@@ -16,6 +16,7 @@ from ppguide_jax import checkpoint
 from ppguide_jax.pipeline.adapters import log, stage_key
 from ppguide_jax.pipeline.artifacts import load_policy_series, save_states, saved_state_calls
 from ppguide_jax.rollout import num_calls, rollout
+from ppguide_jax.sections import RunConfig
 
 
 def branch_calls(cfg, env, policy) -> tuple[int, ...]:
@@ -40,7 +41,7 @@ def recorded_calls(cfg, env, policy) -> tuple[int, ...]:
   return branch_calls(cfg, env, policy)
 
 
-def stale(cfg, env, policy, folder: str) -> str | None:
+def stale(cfg: RunConfig, env, policy, folder: str) -> str | None:
   """Why finished rollouts must run again: the branches need states they did not record (rollouts
   finished before the branches were enabled or their calls changed). Their bags come out the same."""
   need = set(recorded_calls(cfg, env, policy)) - set(saved_state_calls(folder))
@@ -66,7 +67,7 @@ class _Progress:
           f"{eta:.0f} s left)")
 
 
-def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
+def stage_rollouts(cfg: RunConfig, env, policy, policy_dir: str, out: str) -> dict:
   epochs = tuple(cfg.rollouts.epochs)
   params = load_policy_series(policy, policy_dir, epochs)
   n = cfg.rollouts.episodes_per_checkpoint
@@ -97,7 +98,7 @@ def stage_rollouts(cfg, env, policy, policy_dir: str, out: str) -> dict:
           "num_bags": int(arrays["mask"].shape[0])}
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   epochs = tuple(cfg.rollouts.epochs)
   n = cfg.rollouts.episodes_per_checkpoint
   return (f"closed-loop rollouts of checkpoints {epochs}: {len(epochs)} x {n} = {len(epochs) * n} episodes "

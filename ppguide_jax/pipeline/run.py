@@ -28,6 +28,7 @@ from ppguide_jax.pipeline.adapters import log, make_task_env, policy_config
 from ppguide_jax.pipeline.errors import PipelineError
 from ppguide_jax.pipeline.stages import STAGE_TABLE, STAGES, Context, Stage
 from ppguide_jax.pipeline.workdir import Workdir, fingerprints, save_config
+from ppguide_jax.sections import RunConfig
 
 # Reference U-Net, DDPM 100 steps, batch 28, on 2 CPU cores (benchmarks/RESULTS.md, "CPU reference").
 _CPU_CHUNKS_PER_S = 1.9
@@ -56,10 +57,11 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
       raise PipelineError(f"--eval_order: {m!r} is not one of eval.methods {tuple(cfg.eval.methods)}")
   if len(set(eval_order)) != len(eval_order):
     raise PipelineError(f"--eval_order names a method twice: {eval_order}")
-  env = _build("env", lambda: make_task_env(cfg))
-  policy = _build("policy", lambda: DiffusionPolicy(policy_config(cfg, env)))
-  plan = _plan(cfg, until)
-  warning = gpu_preset_on_cpu_warning(cfg, env)
+  typed = RunConfig.of(cfg)  # what the stages read, built once
+  env = _build("env", lambda: make_task_env(typed))
+  policy = _build("policy", lambda: DiffusionPolicy(policy_config(typed, env)))
+  plan = _plan(typed, until)
+  warning = gpu_preset_on_cpu_warning(typed, env)
   if warning:
     log(warning)
   wd = Workdir(root, fingerprints(cfg))
@@ -71,8 +73,9 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
         raise
       return _read_only(wd, plan, e)
     _enable_compilation_cache(root)
-    d, timings = _run_plan(wd, plan, Context(cfg=cfg, env=env, policy=policy, root=wd.root, dirs={}, timings={},
-                                             eval_order=eval_order))
+    save_config(wd.root, cfg)
+    d, timings = _run_plan(wd, plan, Context(cfg=typed, env=env, policy=policy, root=wd.root, dirs={},
+                                             timings={}, eval_order=eval_order))
   if "report" in d:
     log(f"report: {os.path.join(d['report'], 'report.md')}")
   else:
@@ -113,7 +116,7 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   tmp = out + ".tmp"
   shutil.rmtree(tmp, ignore_errors=True)
   os.makedirs(tmp)
-  report_lib.write_report(cfg, root, dirs, timings, tmp)
+  report_lib.write_report(RunConfig.of(cfg), root, dirs, timings, tmp)
   shutil.rmtree(out, ignore_errors=True)
   os.replace(tmp, out)
   log(f"partial report: {os.path.join(out, 'report.md')}")
@@ -129,7 +132,7 @@ def _build(section: str, make):
 
 
 def _plan(cfg, until: str | None) -> list[Stage]:
-  plan = []
+  cfg, plan = RunConfig.of(cfg), []
   for stage in STAGE_TABLE:
     if stage.runs_for(cfg):
       plan.append(stage)
@@ -140,7 +143,6 @@ def _plan(cfg, until: str | None) -> list[Stage]:
 
 def _run_plan(wd: Workdir, plan: list[Stage], ctx: Context) -> tuple[dict, dict]:
   """Runs or finds every stage of ``plan`` (the lock held); prints the stage times."""
-  save_config(wd.root, ctx.cfg)
   start = time.time()
   for i, stage in enumerate(plan, 1):
     ctx.dirs[stage.name] = _run_stage(wd, stage, ctx, i, len(plan))

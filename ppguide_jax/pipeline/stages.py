@@ -9,17 +9,18 @@ import dataclasses
 import os
 from typing import Any, Callable
 
-import ml_collections
 
 from ppguide_jax.evaluate.methods import METHODS
+from ppguide_jax.sections import RunConfig
 from ppguide_jax.pipeline import (artifacts, branches, classifiers, demos, evaluation, mil, policy, relabel, report,
                                   rollouts, videos)
 
 
 @dataclasses.dataclass(frozen=True)
 class Context:
-  """What a stage function gets besides its output folder."""
-  cfg: ml_collections.ConfigDict
+  """What a stage function gets besides its output folder: ``cfg`` is the run's typed, frozen config
+  (``sections.RunConfig``, built once by the runner from the validated ConfigDict)."""
+  cfg: RunConfig
   env: Any
   policy: Any                       # DiffusionPolicy
   root: str                         # the work directory
@@ -42,15 +43,17 @@ class Stage:
   folders it reads, a tuple or ``cfg -> tuple`` (the optional stages among them count in its
   fingerprint only when enabled and read). fn: ``fn(ctx, out) -> summary dict``, writing into
   the folder ``out``. enabled: None for a stage that always runs (the legacy chain), else
-  ``cfg -> bool``. about, rerun_if_changed, stale: see below.
+  ``cfg -> bool``. about, rerun_if_changed, stale: see below. The callables read the config by
+  attribute only: the runner hands them the typed RunConfig, the fingerprints (``workdir.py``) the
+  ConfigDict they hash, which may hold fields a RunConfig does not know yet.
   """
   name: str
   fields: tuple[str, ...]
-  reads: tuple[str, ...] | Callable[[ml_collections.ConfigDict], tuple[str, ...]]
+  reads: tuple[str, ...] | Callable[[RunConfig], tuple[str, ...]]
   fn: Callable[[Context, str], dict]
-  enabled: Callable[[ml_collections.ConfigDict], bool] | None = None
+  enabled: Callable[[RunConfig], bool] | None = None
   # (cfg, env) -> what the stage does and its size, printed when it starts.
-  about: Callable[[ml_collections.ConfigDict, Any], str] | None = None
+  about: Callable[[RunConfig, Any], str] | None = None
   # A finished stage whose files no longer match their checksums re-runs; False for a stage too
   # costly to redo unasked (the policy's training): the run stops and says what to delete.
   rerun_if_changed: bool = True

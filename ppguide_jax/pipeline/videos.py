@@ -33,6 +33,7 @@ from ppguide_jax.evaluate import TEST_SPLIT, GuideItem, evaluator_key, get_metho
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.pipeline.adapters import episode_keys, log, method_policy_args
 from ppguide_jax.rollout import make_episode
+from ppguide_jax.sections import RunConfig
 
 VIDEOS_FILE = "videos.json"
 
@@ -49,7 +50,7 @@ def _picked(cfg, evaluation_dir: str, name: str) -> tuple[dict, np.ndarray]:
   return r, np.asarray(list(picks.values()), np.int32)
 
 
-def stage_videos(cfg, env, policy, policy_dir: str, classifiers_dir: str, evaluation_dir: str, out: str,
+def stage_videos(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: str, evaluation_dir: str, out: str,
                  branches_dir: str | None = None) -> dict:
   """Renders the picked test episodes of every method into ``out``; writes ``videos.json``.
 
@@ -153,6 +154,6 @@ def load_videos(videos_dir: str) -> dict:
     return json.load(f)
 
 
-def about(cfg, env) -> str:
+def about(cfg: RunConfig, env) -> str:
   return (f"renders {cfg.videos.per_outcome} successful and failed test episode(s) of "
           f"{', '.join(_methods(cfg)) or 'no method'} (MuJoCo renderer, EGL or OSMesa)")
