@@ -6,6 +6,23 @@ The pipeline file runs the whole sweep and takes about half of the suite's time,
 and the other worker takes the rest; started last, it alone would decide the wall time.
 """
 import os
+import shutil
+import tempfile
+
+# Compile-time settings of the test processes (the sweeps they start inherit them). Most of the
+# suite's time on 2 CPU cores is XLA compiling small programs that then run for milliseconds, many
+# of them the same program built again by another test. So: XLA's CPU backend without its costly
+# LLVM passes (slower code, faster compiles: -18% on test_rollout.py + test_branch.py), and one
+# persistent compilation cache for the whole run, shared by both workers (another -23% there), in a
+# fresh temporary folder so that no earlier run's entries are used. Neither changes what a test
+# checks. Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override them.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+_OWN_CACHE = None  # the folder this process made (the controller's), removed when the run ends
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # inherited by the workers it starts
+  _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="ppguide_jax_test_cache_")
+  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 # Longest files first (durations on the 2-core CI kind); the others keep their order.
 FIRST = ("test_pipeline.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py", "test_fork.py")
@@ -32,6 +49,11 @@ _CONFIG = []
 
 def pytest_configure(config):
   _CONFIG[:] = [config]
+
+
+def pytest_unconfigure(config):
+  if _OWN_CACHE is not None:
+    shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_sessionfinish(session, exitstatus):
