@@ -148,6 +148,46 @@ def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
     rollout(drift["env"], drift["policy"], drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
 
 
+def test_an_interrupted_branch_run_resumes_from_its_stored_chunks(drift, tmp_path):
+  """``store``: every chunk run is saved; a second run with the same arguments takes them all back
+  (nothing saved again) and gives the same result; other branch keys (other per-state arguments)
+  run again. The pipeline's store keeps them as files and ignores one cut short or of another run."""
+  from ppguide_jax.pipeline.branches import chunk_store
+  from ppguide_jax.rollout.branch import ChunkStore
+  res, ci, ei, calls = (drift[k] for k in ("res", "ci", "ei", "calls"))
+  states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
+  kept, saves, loads = {}, [], []
+
+  def load(i, digest):
+    loads.append(i)
+    return kept.get((i, digest))
+
+  def save(i, digest, arrays):
+    saves.append(i)
+    kept[(i, digest)] = arrays
+  store = ChunkStore(load=load, save=save)
+  run = lambda key, store: jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, key,
+                                                          ckpt_index=ci, chunk=5, store=store))
+  plain, first = run(drift["branch_key"], None), run(drift["branch_key"], store)
+  n_chunks = len(saves)
+  assert n_chunks >= 2 and sorted(saves) == list(range(n_chunks))
+  again = run(drift["branch_key"], store)
+  assert len(saves) == n_chunks and len(loads) == 2 * n_chunks
+  for a, b, c in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(again)):
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+  run(jax.random.key(12), store)
+  assert len(saves) == 2 * n_chunks
+  files = chunk_store(str(tmp_path))
+  arrays = {k: np.asarray(v) for k, v in kept[next(iter(kept))].items()}
+  files.save(0, "abc", arrays)
+  back = files.load(0, "abc")
+  assert back is not None and all(np.array_equal(back[k], arrays[k]) for k in arrays)
+  assert files.load(0, "other") is None and files.load(1, "abc") is None
+  (tmp_path / "chunks" / "0000.npz").write_bytes(b"cut short")
+  assert files.load(0, "abc") is None
+
+
 def fn_step(d):
   return d["policy"].config.action_horizon
 

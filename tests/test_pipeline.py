@@ -306,6 +306,9 @@ def test_branches_of_a_checkpoint_the_rollouts_did_not_run(uninterrupted):
   assert "[rollouts] cached" in out and "epoch 60 is not a rollouts checkpoint: rolling out 32 episodes of it on fresh seeds" in out
   diag = json.loads((work / "branches" / "diagnostics.json").read_text())
   assert diag["epoch"] == 60 and diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
+  # The chunks kept for a resume are gone once branches.npz holds them (and not among its files).
+  assert not (work / "branches" / "chunks").exists()
+  assert not any(f.startswith("chunks") for f in json.loads((work / "branches" / "stage.json").read_text())["files"])
 
 
 def test_read_only_finished_workdir(uninterrupted, monkeypatch, capsys):

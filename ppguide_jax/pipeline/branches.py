@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -96,9 +97,36 @@ def _episodes(cfg, env, policy, rollouts_dir: str, params, key) -> tuple:
   return np.arange(n_per), key, arrays, states
 
 
-def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) -> tuple:
+_CHUNKS = "chunks"  # finished chunks of branch episodes while the stage runs (removed when it ends)
+
+
+def chunk_store(out: str) -> branch_lib.ChunkStore:
+  """The branch chunks kept in ``<out>/chunks/``: a run of the stage cut short (its folder is kept
+  while the fingerprint is the same) resumes after its last finished chunk."""
+  folder = os.path.join(out, _CHUNKS)
+
+  def path(i: int) -> str:
+    return os.path.join(folder, f"{i:04d}.npz")
+
+  def load(i: int, digest: str):
+    if not os.path.exists(path(i)):
+      return None
+    try:
+      arrays = checkpoint.load_arrays(path(i))
+    except checkpoint.CheckpointError:  # a file cut by the interruption: run the chunk again
+      return None
+    return arrays if str(arrays.pop("digest", "")) == digest else None
+
+  def save(i: int, digest: str, arrays: dict) -> None:
+    os.makedirs(folder, exist_ok=True)
+    checkpoint.save_arrays(path(i), dict(arrays, digest=np.asarray(digest)))
+  return branch_lib.ChunkStore(load=load, save=save)
+
+
+def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, store=None) -> tuple:
   """Selects the states, takes each one's recorded carry (or replays its bag's prefix) and runs the
-  branches: (rows, sel, res, state_err, "recorded" or "replayed")."""
+  branches (``store``: a ChunkStore to resume from): (rows, sel, res, state_err, "recorded" or
+  "replayed")."""
   b = cfg.branches
   n_per = int(cfg.rollouts.episodes_per_checkpoint)
   params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, [int(b.epoch)]))
@@ -118,12 +146,14 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key) ->
       f"candidates x {r} continuations = {s * n * r} branch episodes, from the {source} states")
   key_branch = jax.random.fold_in(key, _KEY_BRANCH)
   if states is not None:  # the rollouts' own carries: each branch starts from its bag's exact state
-    res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, chunk=int(b.chunk), desc="branches")
+    res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, chunk=int(b.chunk), desc="branches",
+                                     store=store)
   else:
     # The prefix executes the bag's recorded chunks (no sampling before the branch point): the
     # state is the rollout's own, up to the physics' last bits in another compiled program.
     res = branch_lib.run_branches(fn, params, ep_keys, sel.call, key_branch, prefix_chunks=a["act_chunks"][sel.bag],
-                                  valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches")
+                                  valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches",
+                                  store=store)
   stored_obs = a["obs_chunks"][sel.bag, sel.call]
   # Per state: how far the branched condition is from the rollout's (0 from recorded states). In a
   # replay, contact (a grasp) can amplify the physics' last-bit differences into a different
@@ -244,7 +274,8 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
                    classifiers_dir: str, out: str) -> dict:
   b = cfg.branches
   key = stage_key(cfg, "branches")
-  rows, sel, res, state_err, source = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key)
+  rows, sel, res, state_err, source = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key,
+                                                     chunk_store(out))
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
   replay_err = float(np.max(state_err))
   succ = np.asarray(res.success, bool)
@@ -275,6 +306,7 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
                           "value_loss": np.asarray(value_losses)})
   checkpoint.save_tree(os.path.join(out, "value_guide.msgpack"), value_params)
   checkpoint.save_text(os.path.join(out, "diagnostics.json"), json.dumps(diag, indent=1, default=float))
+  shutil.rmtree(os.path.join(out, _CHUNKS), ignore_errors=True)  # in branches.npz now
   zmid = f"classifier z={float(cfg.z_grid[nearest_z_index(cfg.z_grid, REFERENCE_Z)]):g}"
   return {"states": s, "branch_episodes": int(succ.size), "base_success": float(succ.mean()),
           "relevance_share": float(rel.share), "replay_max_abs_diff": replay_err,

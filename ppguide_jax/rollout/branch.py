@@ -38,7 +38,9 @@ one ``lax.while_loop`` over calls that stops when every lane of the batch is don
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
@@ -449,31 +451,58 @@ def _checkpoint_groups(params: PolicyParams, ckpt_index, calls: np.ndarray) -> l
   return [(ci, idx[np.argsort(calls[idx], kind="stable")]) for ci, idx in groups]
 
 
+class ChunkStore(NamedTuple):
+  """Where finished chunks of a long branch run are kept, so an interrupted run resumes after them
+  (the caller does the file I/O, e.g. ``pipeline/branches.py``). ``load(i, digest)`` returns chunk
+  i's arrays (a dict of BranchResult's fields) if it holds them under ``digest``, else None;
+  ``save(i, digest, arrays)`` keeps them. The digest covers the chunk's per-state arguments."""
+  load: Callable[[int, str], Optional[dict]]
+  save: Callable[[int, str, dict], None]
+
+
+def _chunk_digest(ci, host: list) -> str:
+  h = hashlib.sha256(repr(ci).encode())
+  for leaf in jax.tree.leaves(host):
+    a = np.ascontiguousarray(leaf)
+    h.update(f"{a.dtype}{a.shape}".encode())
+    h.update(a.tobytes())
+  return h.hexdigest()
+
+
 def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
-                num_states: int) -> BranchResult:
+                num_states: int, store: Optional[ChunkStore] = None) -> BranchResult:
   """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
 
   Each chunk is padded to ``size`` states with copies of its first; ``per_state`` holds the
   per-state arrays (or pytrees of them) with a leading (S,) axis, ``fn``'s arguments after the
-  params. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
+  params. With ``store`` a chunk it holds (same digest) is taken from it and every chunk run is
+  saved to it. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
   """
   out, last_ci, p = None, object(), None
-  for ci, idx in work:
-    if ci != last_ci:
-      p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
-      last_ci = ci
+  names = [f.name for f in dataclasses.fields(BranchResult)]
+  for i, (ci, idx) in enumerate(work):
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
-    args = [jax.device_put(jax.tree.map(lambda a: np.asarray(a)[padded], x), sharded) for x in per_state]
-    res = jax.device_get(fn(p, *args))
+    host = [jax.tree.map(lambda a: np.asarray(a)[padded], x) for x in per_state]
+    digest = _chunk_digest(ci, host) if store is not None else ""
+    kept = store.load(i, digest) if store is not None else None
+    if kept is not None:
+      res = BranchResult(**{k: kept[k] for k in names})
+    else:
+      if ci != last_ci:
+        p = jax.device_put(params if ci is None else jax.tree.map(lambda a: a[ci], params), replicated)
+        last_ci = ci
+      res = jax.device_get(fn(p, *[jax.device_put(h, sharded) for h in host]))
+      if store is not None:
+        store.save(i, digest, {k: getattr(res, k) for k in names})
     if out is None:
       out = jax.tree.map(lambda a: np.zeros((num_states,) + a.shape[1:], a.dtype), res)
-    out = jax.tree.map(lambda o, a: _put(o, idx, a[:len(idx)]), out, res)
+    out = jax.tree.map(lambda o, a: _put(o, idx, np.asarray(a)[:len(idx)]), out, res)
   return out
 
 
 def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls, key: jax.Array, *,
                  ckpt_index=None, prefix_chunks=None, valid_length=None, chunk: int = 256,
-                 desc: Optional[str] = None) -> BranchResult:
+                 desc: Optional[str] = None, store: Optional[ChunkStore] = None) -> BranchResult:
   """Runs the branches of S states: vmapped chunks of states, sharded over the local devices.
 
   Params per state: with ``ckpt_index`` the states are grouped by checkpoint on the host and each
@@ -498,6 +527,8 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
       a call at or past it raises.
     chunk: at most this many states per compiled call.
     desc: a tqdm progress-bar label, or None for no bar.
+    store: optional ChunkStore: each finished chunk is kept there, and a chunk it already holds
+      with the same per-state arguments is taken from it instead of run (an interrupted run resumes).
 
   Returns:
     BranchResult of NumPy arrays with a leading state axis S, in the order of ``calls``.
@@ -505,11 +536,12 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   calls, episode_keys, prefix_chunks = _check_states(branch_fn, calls, episode_keys, prefix_chunks, valid_length)
   start = "resample" if prefix_chunks is None else "prefix"
   return _run_states(branch_fn, start, params, calls, key, ckpt_index, chunk, desc,
-                     (episode_keys,), () if prefix_chunks is None else (prefix_chunks,))
+                     (episode_keys,), () if prefix_chunks is None else (prefix_chunks,), store)
 
 
 def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry, calls, key: jax.Array, *,
-                    ckpt_index=None, chunk: int = 256, desc: Optional[str] = None) -> BranchResult:
+                    ckpt_index=None, chunk: int = 256, desc: Optional[str] = None,
+                    store: Optional[ChunkStore] = None) -> BranchResult:
   """``run_branches`` from given states: no prefix replay, each branch starts from ``states``.
 
   Args:
@@ -520,17 +552,18 @@ def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry
     The other arguments and the keys are ``run_branches``': state s uses ``fold_in(key, s)``,
     split into candidate and continuation keys as ``BranchFn.at_state`` does, so a state whose
     replay is exact gives the same branches either way.
+    store: a ChunkStore: finished chunks are kept there and a rerun takes them back (resume).
   """
   calls = _check_call_array(calls)
   _check_call_range(branch_fn, calls)
   lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(states)}
   if lead != {calls.size}:
     raise ValueError(f"states must have a leading axis S={calls.size} (one carry per call), got {sorted(lead, key=str)}")
-  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, chunk, desc, (states,), ())
+  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, chunk, desc, (states,), (), store)
 
 
 def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key, ckpt_index, chunk: int, desc,
-                before: tuple, after: tuple) -> BranchResult:
+                before: tuple, after: tuple, store: Optional[ChunkStore] = None) -> BranchResult:
   """The chunked, sharded run of ``_batched(branch_fn, start)`` on S states; per-state arguments
   ``before`` + (calls, branch keys) + ``after``."""
   S = calls.shape[0]
@@ -544,7 +577,7 @@ def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key,
     from tqdm.auto import tqdm
     work = tqdm(work, desc=desc, unit="chunk", leave=False)
   per_state = before + (calls.astype(np.int32), state_keys) + after
-  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S)
+  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
