@@ -13,8 +13,9 @@ with a ``stage.json`` holding its fingerprint (a hash of the config fields it re
 fingerprints of the stages before it), its wall time and a summary. A rerun skips every stage
 whose fingerprint matches; a changed config field re-runs the stages that read it and those after
 them. A process killed at any moment loses at most the stage in progress, and less for the long
-ones: training resumes from its last orbax save and evaluation from its last finished chunk of a
-method's items. ``partial_report`` writes a report from what is finished so far.
+ones: training resumes from its last orbax save, the branches from their last finished chunk of
+states and the evaluation from its last finished chunk of a method's items. The stages read the
+config as ``sections.RunConfig`` (typed, frozen), built once by the runner. ``partial_report`` writes a report from what is finished so far.
 """
 from ppguide_jax.pipeline.errors import PipelineError
 from ppguide_jax.pipeline.stages import STAGES
