@@ -11,8 +11,7 @@ listed here with their types. The fields' meanings and defaults are in ``config.
 from __future__ import annotations
 
 import dataclasses
-import types
-from typing import Any, Mapping, Optional
+from typing import Any, Optional
 
 Floats = tuple[float, ...]
 Ints = tuple[int, ...]
@@ -140,13 +139,14 @@ SECTIONS: dict[str, type] = {
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-  """A run's whole config, typed and frozen (``RunConfig.of``). ``env`` is the read-only mapping of
-  the task env's overrides (free-form: each task has its own default_config)."""
+  """A run's whole config, typed and frozen (``RunConfig.of``). ``env``: the task env's overrides
+  (free-form: each task has its own default_config) as sorted (name, value) pairs, so that the
+  whole config is hashable; ``dict(run.env)`` gives them as keyword arguments."""
   task: str
   preset: str
   seed: int
   deterministic: bool
-  env: Mapping[str, Any]
+  env: tuple[tuple[str, Any], ...]
   z_grid: Floats
   demos: DemosSection
   policy: PolicySection
@@ -168,7 +168,7 @@ class RunConfig:
     _check_names("", {f.name for f in dataclasses.fields(cls)}, set(cfg.keys()))
     values = {name: _section(name, kind, cfg[name]) for name, kind in SECTIONS.items()}
     values.update({f.name: _frozen(cfg[f.name]) for f in dataclasses.fields(cls) if f.name not in values})
-    values["env"] = types.MappingProxyType(dict(cfg["env"]))
+    values["env"] = tuple(sorted((str(k), _frozen(v)) for k, v in dict(cfg["env"]).items()))
     return cls(**values)
 
 

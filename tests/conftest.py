@@ -9,13 +9,14 @@ import os
 import shutil
 import tempfile
 
-# Compile-time settings of the test processes (the sweeps they start inherit them). Most of the
-# suite's time on 2 CPU cores is XLA compiling small programs that then run for milliseconds, many
-# of them the same program built again by another test. So: XLA's CPU backend without its costly
-# LLVM passes (slower code, faster compiles: -18% on test_rollout.py + test_branch.py), and one
-# persistent compilation cache for the whole run, shared by both workers (another -23% there), in a
-# fresh temporary folder so that no earlier run's entries are used. Neither changes what a test
-# checks. Set XLA_FLAGS or JAX_COMPILATION_CACHE_DIR yourself to override them.
+# Compile-time settings of the test processes. Most of the suite's time on 2 CPU cores is XLA
+# compiling small programs that then run for milliseconds, many of them the same program built
+# again by another test. So: XLA's CPU backend without its costly LLVM passes (slower code, faster
+# compiles: -18% on test_rollout.py + test_branch.py; the sweeps the tests start inherit it), and
+# one persistent compilation cache for the run, shared by both workers (another -23% there), in a
+# fresh temporary folder so that no earlier run's entries are used (the tests' sweeps keep their
+# own, PPGUIDE_JAX_CACHE). Neither changes what a test checks. To opt out, put your own
+# --xla_backend_optimization_level=... in XLA_FLAGS, or set JAX_COMPILATION_CACHE_DIR.
 _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()

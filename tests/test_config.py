@@ -173,7 +173,7 @@ def test_typed_config_holds_every_field_of_every_config_file_and_preset():
   import dataclasses
   from ppguide_jax.sections import RunConfig, SECTIONS
   for task in _config_files():
-    for preset in ("full", "smoke", "ci"):
+    for preset in ("full", "hetero", "smoke", "ci") if task != "fork" else ("full", "smoke", "ci"):
       c = preset_config(task, preset)
       run = RunConfig.of(c)
       typed = {f.name: getattr(run, f.name) for f in dataclasses.fields(run)}
@@ -183,8 +183,8 @@ def test_typed_config_holds_every_field_of_every_config_file_and_preset():
   assert set(SECTIONS) == {k for k, v in default_config("square").items() if hasattr(v, "items")} - {"env"}
   with pytest.raises(dataclasses.FrozenInstanceError):
     run.mil.num_steps = 1
-  with pytest.raises(TypeError):
-    run.env["episode_length"] = 3
+  assert hash(run) == hash(RunConfig.of(c))  # hashable: usable as a static argument or a cache key
+  assert dict(RunConfig.of(base_config("square", "ci")).env) == {"episode_length": 100}
 
 
 def test_typed_config_names_an_unknown_or_missing_field():
@@ -216,3 +216,15 @@ def test_typed_config_of_an_old_config_json():
   run = RunConfig.of(config_lib.config_from_dict(d))
   assert not run.branches.enabled and not run.videos.enabled and run.eval.lanes == 0
   assert run.classifier.mode == "noise_aware" and isinstance(run.eval.methods, tuple)
+
+
+def test_the_runner_refuses_a_field_no_section_has_in_one_line(tmp_path):
+  """A config file that sets a field the config does not have: validation knows nothing of it, the
+  typed view does; the runner stops with one line naming it, before anything is written."""
+  from ppguide_jax import pipeline
+  from ppguide_jax.pipeline.errors import PipelineError
+  c = base_config("square", "ci")
+  c.eval.test_episode = 8  # a typo of test_episodes
+  with pytest.raises(PipelineError, match=r"config\.eval: unknown field 'test_episode'.*--config"):
+    pipeline.run(c, str(tmp_path / "work"))
+  assert not (tmp_path / "work").exists() or not os.listdir(tmp_path / "work")

@@ -306,7 +306,7 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
                           "value_loss": np.asarray(value_losses)})
   checkpoint.save_tree(os.path.join(out, "value_guide.msgpack"), value_params)
   checkpoint.save_text(os.path.join(out, "diagnostics.json"), json.dumps(diag, indent=1, default=float))
-  shutil.rmtree(os.path.join(out, _CHUNKS), ignore_errors=True)  # in branches.npz now
+  shutil.rmtree(os.path.join(out, _CHUNKS))  # in branches.npz now
   zmid = f"classifier z={float(cfg.z_grid[nearest_z_index(cfg.z_grid, REFERENCE_Z)]):g}"
   return {"states": s, "branch_episodes": int(succ.size), "base_success": float(succ.mean()),
           "relevance_share": float(rel.share), "replay_max_abs_diff": replay_err,

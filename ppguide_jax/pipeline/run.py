@@ -57,7 +57,10 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
       raise PipelineError(f"--eval_order: {m!r} is not one of eval.methods {tuple(cfg.eval.methods)}")
   if len(set(eval_order)) != len(eval_order):
     raise PipelineError(f"--eval_order names a method twice: {eval_order}")
-  typed = RunConfig.of(cfg)  # what the stages read, built once
+  try:
+    typed = RunConfig.of(cfg)  # what the stages read, built once
+  except ValueError as e:  # a field no section has (or a partial config): named, one line
+    raise PipelineError(f"{e}; fix the config file or its --config.<section>.<field>=... override") from e
   env = _build("env", lambda: make_task_env(typed))
   policy = _build("policy", lambda: DiffusionPolicy(policy_config(typed, env)))
   plan = _plan(typed, until)

@@ -460,8 +460,8 @@ class ChunkStore(NamedTuple):
   save: Callable[[int, str, dict], None]
 
 
-def _chunk_digest(ci, host: list) -> str:
-  h = hashlib.sha256(repr(ci).encode())
+def _chunk_digest(salt: str, ci, host: list) -> str:
+  h = hashlib.sha256(f"{salt}|{ci!r}".encode())
   for leaf in jax.tree.leaves(host):
     a = np.ascontiguousarray(leaf)
     h.update(f"{a.dtype}{a.shape}".encode())
@@ -470,22 +470,22 @@ def _chunk_digest(ci, host: list) -> str:
 
 
 def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
-                num_states: int, store: Optional[ChunkStore] = None) -> BranchResult:
+                num_states: int, store: Optional[ChunkStore] = None, salt: str = "") -> BranchResult:
   """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
 
   Each chunk is padded to ``size`` states with copies of its first; ``per_state`` holds the
   per-state arrays (or pytrees of them) with a leading (S,) axis, ``fn``'s arguments after the
-  params. With ``store`` a chunk it holds (same digest) is taken from it and every chunk run is
-  saved to it. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
+  params. With ``store`` a chunk it holds (same digest: ``salt``, the checkpoint, the per-state
+  arguments) is taken from it and every chunk run is saved to it. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
   """
   out, last_ci, p = None, object(), None
   names = [f.name for f in dataclasses.fields(BranchResult)]
   for i, (ci, idx) in enumerate(work):
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
     host = [jax.tree.map(lambda a: np.asarray(a)[padded], x) for x in per_state]
-    digest = _chunk_digest(ci, host) if store is not None else ""
+    digest = _chunk_digest(salt, ci, host) if store is not None else ""
     kept = store.load(i, digest) if store is not None else None
-    if kept is not None:
+    if kept is not None and all(k in kept for k in names):
       res = BranchResult(**{k: kept[k] for k in names})
     else:
       if ci != last_ci:
@@ -577,7 +577,10 @@ def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key,
     from tqdm.auto import tqdm
     work = tqdm(work, desc=desc, unit="chunk", leave=False)
   per_state = before + (calls.astype(np.int32), state_keys) + after
-  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store)
+  # What the digest of a stored chunk adds to its per-state arguments: how the branches run.
+  salt = (f"{start}|L={branch_fn.num_calls}|H={branch_fn.horizon}|N={branch_fn.num_candidates}"
+          f"|R={branch_fn.num_continuations}")
+  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store, salt)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
