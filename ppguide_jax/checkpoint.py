@@ -10,6 +10,7 @@ never leaves a half-written checkpoint that looks finished.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -165,3 +166,15 @@ def load_tree(path: str, like: Any) -> Any:
       return serialization.from_bytes(like, f.read())
   except Exception as e:
     raise CheckpointError(f"cannot read {path} (corrupt or of another structure): {e}") from e
+
+
+def array_digest(arrays: Sequence[Any], prefix: str = "", suffix: str = "") -> str:
+  """sha256 (hex) of ``prefix``, each array's dtype, shape and bytes in order, then ``suffix``: the
+  identity of a cached chunk's arguments (``pipeline/chunks.py``, ``rollout.branch.ChunkStore``)."""
+  h = hashlib.sha256(prefix.encode())
+  for a in arrays:
+    a = np.ascontiguousarray(a)
+    h.update(f"{a.dtype}{a.shape}".encode())
+    h.update(a.tobytes())
+  h.update(suffix.encode())
+  return h.hexdigest()

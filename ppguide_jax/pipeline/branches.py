@@ -39,7 +39,7 @@ from ppguide_jax.analysis.branch_summary import (auc_summary, headroom_summary, 
 from ppguide_jax.guidance.classifier import train_guide_classifiers, train_value_guide
 from ppguide_jax.mil.relabel import FR, REFERENCE_Z, SR, nearest_z_index
 from ppguide_jax.mil.train import mil_predict
-from ppguide_jax.pipeline import artifacts
+from ppguide_jax.pipeline import artifacts, chunks
 from ppguide_jax.pipeline.adapters import guide_config, log, mil_config, stage_key, value_guide_config
 from ppguide_jax.pipeline import rollouts as rollouts_stage
 from ppguide_jax.rollout import branch as branch_lib
@@ -108,19 +108,10 @@ def chunk_store(out: str) -> branch_lib.ChunkStore:
   def path(i: int) -> str:
     return os.path.join(folder, f"{i:04d}.npz")
 
-  def load(i: int, digest: str):
-    if not os.path.exists(path(i)):
-      return None
-    try:
-      arrays = checkpoint.load_arrays(path(i))
-    except checkpoint.CheckpointError:  # a file cut by the interruption: run the chunk again
-      return None
-    return arrays if str(arrays.pop("digest", "")) == digest else None
-
   def save(i: int, digest: str, arrays: dict) -> None:
     os.makedirs(folder, exist_ok=True)
     checkpoint.save_arrays(path(i), dict(arrays, digest=np.asarray(digest)))
-  return branch_lib.ChunkStore(load=load, save=save)
+  return branch_lib.ChunkStore(load=lambda i, digest: chunks.load_chunk(path(i), digest, "branches"), save=save)
 
 
 def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, store=None) -> tuple:

@@ -3,7 +3,6 @@ cached in the stage folder so that an interrupted method resumes at its last fin
 from __future__ import annotations
 
 import glob
-import hashlib
 import os
 import time
 
@@ -58,9 +57,9 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
     host = [x[s:s + chunk] for x in arrays]
     path = f"{cache}.{i:03d}.npz" if cache else None
     digest = _chunk_digest(host, mask, min(chunk, n - s)) if cache else ""
-    cached = _load_chunk(path, digest) if cache else None
+    cached = load_chunk(path, digest, "evaluation") if cache else None
     if cached is not None:
-      outs.append(cached)
+      outs.append(cached["success"])
     else:
       start = time.time()
       args = [jax.device_put(x, sharding) for x in host]
@@ -79,28 +78,24 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: in
 
 def _chunk_digest(host: list, mask, num_valid: int) -> str:
   """sha256 of a chunk's per-item arguments, the guided-step mask and the count of real items."""
-  h = hashlib.sha256()
-  for x in host + ([] if mask is None else [np.asarray(mask)]):
-    x = np.ascontiguousarray(x)
-    h.update(f"{x.dtype}{x.shape}".encode())
-    h.update(x.tobytes())
-  h.update(str(num_valid).encode())
-  return h.hexdigest()
+  return checkpoint.array_digest(host + ([] if mask is None else [np.asarray(mask)]), suffix=str(num_valid))
 
 
-def _load_chunk(path: str, digest: str) -> np.ndarray | None:
-  """A cached chunk's (C, chunk) success if the file exists, reads and has this digest, else None."""
+def load_chunk(path: str, digest: str, stage: str) -> dict | None:
+  """A cached chunk's arrays (its ``digest`` entry removed) if the file exists, reads and has this
+  digest, else None (a file the interruption cut, or one written for other items, is said and
+  ignored: the chunk runs again)."""
   if not os.path.exists(path):
     return None
   try:
     r = checkpoint.load_arrays(path)
   except checkpoint.CheckpointError as e:
-    log(f"[evaluation] ignoring unreadable chunk file: {e}")
+    log(f"[{stage}] ignoring unreadable chunk file: {e}")
     return None
-  if str(r.get("digest", "")) != digest:
-    log(f"[evaluation] ignoring {os.path.basename(path)}: written for other items")
+  if str(r.pop("digest", "")) != digest:
+    log(f"[{stage}] ignoring {os.path.basename(path)}: written for other items")
     return None
-  return r["success"]
+  return r
 
 
 def chunk_wall_s(cache: str) -> float:

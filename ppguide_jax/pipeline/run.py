@@ -98,10 +98,11 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   from ppguide_jax import report as report_lib
   root = _check_workdir_path(workdir)
   config_lib.validate_config(cfg)
+  typed = RunConfig.of(cfg)
   wd = Workdir(root, fingerprints(cfg))
   dirs: dict[str, str] = {}
   timings: dict[str, float] = {}
-  for stage in _plan(cfg, None):
+  for stage in _plan(typed, None):
     if stage.name in ("report", "videos"):
       continue
     rec = wd.record(stage.name)
@@ -119,7 +120,7 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   tmp = out + ".tmp"
   shutil.rmtree(tmp, ignore_errors=True)
   os.makedirs(tmp)
-  report_lib.write_report(RunConfig.of(cfg), root, dirs, timings, tmp)
+  report_lib.write_report(typed, root, dirs, timings, tmp)
   shutil.rmtree(out, ignore_errors=True)
   os.replace(tmp, out)
   log(f"partial report: {os.path.join(out, 'report.md')}")
@@ -134,8 +135,8 @@ def _build(section: str, make):
                         f"override)") from e
 
 
-def _plan(cfg, until: str | None) -> list[Stage]:
-  cfg, plan = RunConfig.of(cfg), []
+def _plan(cfg: RunConfig, until: str | None) -> list[Stage]:
+  plan = []
   for stage in STAGE_TABLE:
     if stage.runs_for(cfg):
       plan.append(stage)

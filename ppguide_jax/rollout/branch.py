@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
@@ -49,6 +48,7 @@ import numpy as np
 from brax.envs.base import Env
 from flax import struct
 
+from ppguide_jax import checkpoint
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyParams
 from ppguide_jax.rollout.batching import even_batches
 from ppguide_jax.rollout.episode import (StepCarry, check_env_policy, execute_actions, initial_carry, make_env_step,
@@ -460,15 +460,6 @@ class ChunkStore(NamedTuple):
   save: Callable[[int, str, dict], None]
 
 
-def _chunk_digest(salt: str, ci, host: list) -> str:
-  h = hashlib.sha256(f"{salt}|{ci!r}".encode())
-  for leaf in jax.tree.leaves(host):
-    a = np.ascontiguousarray(leaf)
-    h.update(f"{a.dtype}{a.shape}".encode())
-    h.update(a.tobytes())
-  return h.hexdigest()
-
-
 def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
                 num_states: int, store: Optional[ChunkStore] = None, salt: str = "") -> BranchResult:
   """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
@@ -483,7 +474,7 @@ def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size
   for i, (ci, idx) in enumerate(work):
     padded = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
     host = [jax.tree.map(lambda a: np.asarray(a)[padded], x) for x in per_state]
-    digest = _chunk_digest(salt, ci, host) if store is not None else ""
+    digest = checkpoint.array_digest(jax.tree.leaves(host), prefix=f"{salt}|{ci!r}") if store is not None else ""
     kept = store.load(i, digest) if store is not None else None
     if kept is not None and all(k in kept for k in names):
       res = BranchResult(**{k: kept[k] for k in names})
