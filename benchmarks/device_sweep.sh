@@ -16,6 +16,7 @@
 set -u
 limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}
+config=${CONFIG:-configs/square.py}  # e.g. CONFIG=configs/square.py:hetero WD=workdir/square_hetero
 source benchmarks/device_site.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
@@ -23,17 +24,17 @@ mkdir -p "$wd"
 start=$(date +%s)
 if [ -n "${RESTORE:-}" ] && [ ! -d "$wd/evaluation" ] && [ ! -d "$wd/evaluation.partial" ]; then
   until=branches; [ -f "$RESTORE/branches/stage.json" ] && until=classifiers
-  timeout --kill-after=30 "$limit" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+  timeout --kill-after=30 "$limit" python3 -m experiments.sweep --config="$config" --workdir="$wd" "$@" \
     --until=$until >>"$wd/sweep.log" 2>&1 && python3 -m benchmarks.restore_eval restore --workdir="$wd" --source="$RESTORE"
 fi
 left=$(( limit - ($(date +%s) - start) )); [ "$left" -gt 10 ] || left=10
-timeout --kill-after=30 "$left" python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+timeout --kill-after=30 "$left" python3 -m experiments.sweep --config="$config" --workdir="$wd" "$@" \
   >>"$wd/sweep.log" 2>&1
 echo "sweep rc=$? after $(( $(date +%s) - start )) s"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E '^\s*$|it/s\]|s/it\]|chunk/s\]|s/chunk\]' | tail -n 60
 # A sweep cut by the limit: a report from the finished stages and methods (the real one comes when
 # a later run finishes the evaluation).
-[ -f "$wd/report/report.md" ] || python3 -m experiments.sweep --config=configs/square.py --workdir="$wd" "$@" \
+[ -f "$wd/report/report.md" ] || python3 -m experiments.sweep --config="$config" --workdir="$wd" "$@" \
   --partial_report 2>&1 | tail -n 3
 mkdir -p "$OUT"
 tr '\r' '\n' <"$wd/sweep.log" | grep -v -E 'it/s\]|s/it\]|chunk/s\]|s/chunk\]' >"$OUT/sweep.log"
