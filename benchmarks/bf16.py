@@ -113,8 +113,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     res["max_abs_diff"] = float(np.max(np.abs(a16 - a32)))
     res["rms_diff"] = float(np.sqrt(np.mean((a16 - a32) ** 2)))
     res["out_dtype"] = str(a16.dtype)
-    flops_b = unet_flops(policies["float32"], params, b)["float32"] * steps
+    # FLOPs of a call: the batch-1 count times the batch. XLA's cost analysis of the batch-b program
+    # itself undercounts on the GPU (2.8e11 at batch 1024 against 6.1e13, on an H100): it is kept
+    # beside, not used.
+    flops_b = per_chunk * b
     res["flops_per_call"] = flops_b
+    res["flops_per_call_cost_analysis"] = unet_flops(policies["float32"], params, b)["float32"] * steps
     res["tflops"] = {d: flops_b / res["stats"][d]["median"] / 1e12 for d in DTYPES}
     res["compiled_bytes"] = {d: common.compiled_bytes(fns[d], params, cond, key_sample) for d in DTYPES}
     res["peak_bytes_so_far"] = common.peak_bytes()
