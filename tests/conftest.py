@@ -12,12 +12,15 @@ import tempfile
 # Compile-time settings of the test processes. Most of the suite's time on 2 CPU cores is XLA
 # compiling small programs that then run for milliseconds, many of them the same program built
 # again by another test. So: XLA's CPU backend without its costly LLVM passes (slower code, faster
-# compiles: -18% on test_rollout.py + test_branch.py; the sweeps the tests start inherit it), and
+# compiles: -18% on test_rollout.py + test_branch.py; the sweeps the tests start, which train and
+# evaluate more than they compile, go without: tests/helpers/sweep.py), and
 # one persistent compilation cache for the run, shared by both workers (another -23% there), in a
 # fresh temporary folder so that no earlier run's entries are used (the tests' sweeps keep their
 # own, PPGUIDE_JAX_CACHE). Neither changes what a test checks. To opt out, put your own
 # --xla_backend_optimization_level=... in XLA_FLAGS, or set JAX_COMPILATION_CACHE_DIR.
-_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+from helpers.sweep import FAST_COMPILE_FLAGS  # noqa: E402  (the sweeps the tests start drop them)
+
+_FAST_COMPILE = " ".join(FAST_COMPILE_FLAGS)
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 _OWN_CACHE = None  # the folder this process made (the controller's), removed when the run ends
@@ -26,7 +29,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # inherited by the workers it
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 # Longest files first (durations on the 2-core CI kind); the others keep their order.
-FIRST = ("test_pipeline.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py", "test_fork.py")
+FIRST = ("test_pipeline.py", "test_envs.py", "test_errors.py", "test_branch.py", "test_rollout.py", "test_lanes.py", "test_fork.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

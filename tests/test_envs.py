@@ -1,9 +1,17 @@
 """Every registered task: builds, jits reset and step, declares its observation size, stays
 finite, and its scripted expert solves it.
 
-MJX compiles are slow on CPU (~30-50 s a task), so each task compiles one function: the vmapped
-expert rollout of ``ppguide_jax.data.demos``, which jits reset and step inside it. Horizons are
-cut to what the noise-free expert needs (with margin), not the episode length.
+MJX compiles are slow on CPU (~20 s a task with the tests' compile settings, about half of it
+tracing), so each task compiles one function: the vmapped expert rollout of
+``ppguide_jax.data.demos``, which jits reset and step inside it. Horizons are cut to what the
+noise-free expert needs (with margin), not the episode length.
+
+Three cases per task:
+  trace    reset and step trace with the declared shapes (no compile): in the default run for
+           every task whose expert case is not;
+  expert   the shapes, then a few noise-free expert episodes, each of which must succeed: in the
+           default run for the base tasks of DEFAULT_EXPERTS, slow for the other three;
+  rollout  32 noise-free episodes, >= 90% success, every task (`pytest -m slow`).
 """
 import jax
 import jax.numpy as jnp
@@ -16,16 +24,12 @@ from ppguide_jax.data.demos import generate_demos
 # Control steps the noise-free experts get in this test: their longest episodes, with margin.
 TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 300, "coffee": 130,
                 "coffee_prep": 300, "mug_cleanup": 200, "kitchen": 330}
-# Tasks whose 32-episode expert rollout is too slow for the default suite (~40-60 s each, mostly
-# the compile): the wider-randomisation variants, stack_three (stack's code with a third cube)
-# and coffee_prep (coffee's and mug_cleanup's phases plus lifting the lid); and, to keep the default
-# suite under about 20 minutes on 2 cores, stack, coffee and mug_cleanup (~70 s on an AMD EPYC CI
-# machine, 2026-12-17; square, the pipeline's task, stays); kitchen and kitchen_d1 and transport (the longest
-# experts, ~270 steps: ~60 s each for kitchen; transport, three subtasks and 35 contact pairs,
-# ~100 s). Run them with `pytest -m slow`; their "trace" case always runs.
-SLOW = {"stack", "stack_d1", "stack_three", "stack_three_d1", "transport", "coffee", "coffee_d2", "coffee_prep",
-        "coffee_prep_d1", "mug_cleanup", "mug_cleanup_d1", "kitchen", "kitchen_d1"}
-NUM_EPISODES = 32
+NUM_EPISODES = 32  # the slow rollout case
+EXPERT_EPISODES = 2  # the expert case: mostly its compile, the episodes cost 1-3 s each
+# Base tasks whose expert case runs by default. On 2 CPU cores (AMD EPYC, JAX 0.10.2) with the tests'
+# compile settings each took 37-50 s (3 episodes); the other three, the longest experts (kitchen
+# 57 s, coffee_prep 59 s, transport 70 s), would take the default suite past its 15 minutes.
+DEFAULT_EXPERTS = {"square", "stack", "stack_three", "coffee", "mug_cleanup"}
 # The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
 PHYSICS_FREE = {"fork"}
 MJX_TASKS = [n for n in envs.list_envs() if n not in PHYSICS_FREE]
@@ -38,15 +42,27 @@ def _task(name: str) -> str:
   return name.rsplit("_d", 1)[0] if name[-3:-1] == "_d" else name
 
 
-CASES = [pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS] + [
-    pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow] if n in SLOW else [])
-    for n in MJX_TASKS if n not in TWO_STRATEGIES]
+BASE_TASKS = [n for n in MJX_TASKS if _task(n) == n and n not in TWO_STRATEGIES]
+CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in DEFAULT_EXPERTS]
+         + [pytest.param(n, "expert", id=f"{n}-expert", marks=[] if n in DEFAULT_EXPERTS else [pytest.mark.slow])
+            for n in BASE_TASKS]
+         + [pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow])
+            for n in MJX_TASKS if n not in TWO_STRATEGIES])
+
+
+def test_every_task_has_a_default_run_case():
+  """Every MJX task has a case in the default run (an expert or a trace), and every base task an
+  expert case."""
+  assert set(TEST_HORIZON) == set(BASE_TASKS) and DEFAULT_EXPERTS <= set(BASE_TASKS)
+  default = [p.values[0] for p in CASES if not p.marks]
+  assert sorted(default) == sorted(MJX_TASKS)
+  assert {p.values[0] for p in CASES if p.values[1] == "expert"} == set(BASE_TASKS)
 
 
 @pytest.mark.parametrize("name,mode", CASES)
 def test_env(name, mode):
-  """trace: reset and step trace with the declared shapes (no compile). rollout: the jitted,
-  vmapped expert rollout stays finite and succeeds in >= 90% of 32 noise-free episodes."""
+  """trace: the declared shapes (no compile). expert: the jitted, vmapped expert rollout stays
+  finite, in bounds, and succeeds in each of a few noise-free episodes. rollout: >= 90% of 32."""
   env = envs.make_env(name)
   key = jax.random.key(0)
   state = jax.eval_shape(env.reset, key)
@@ -60,13 +76,18 @@ def test_env(name, mode):
   if mode == "trace":
     return
   horizon = TEST_HORIZON[_task(name)]
-  demos = generate_demos(env, envs.get_expert(name), key, NUM_EPISODES, 0.0, horizon=horizon)
-  assert demos.obs.shape == (NUM_EPISODES, horizon, env.observation_size)
-  assert demos.actions.shape == (NUM_EPISODES, horizon, env.action_size)
+  n = NUM_EPISODES if mode == "rollout" else EXPERT_EPISODES
+  demos = generate_demos(env, envs.get_expert(name), key, n, 0.0, horizon=horizon)
+  assert demos.obs.shape == (n, horizon, env.observation_size)
+  assert demos.actions.shape == (n, horizon, env.action_size)
   assert np.isfinite(np.asarray(demos.obs)).all(), f"{name}: non-finite observations"
   assert np.all(np.abs(np.asarray(demos.actions)) <= 1.0)
-  rate = float(np.mean(np.asarray(demos.success)))
-  assert rate >= 0.9, f"{name}: expert success {rate:.2f} < 0.9 over {NUM_EPISODES} episodes"
+  success = np.asarray(demos.success)
+  if mode == "expert":
+    assert success.all(), f"{name}: the noise-free expert failed episodes {np.flatnonzero(~success)} of {n}"
+  else:
+    rate = float(np.mean(success))
+    assert rate >= 0.9, f"{name}: expert success {rate:.2f} < 0.9 over {n} episodes"
 
 
 def test_registry_errors_name_the_problem():

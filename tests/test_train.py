@@ -80,28 +80,35 @@ def test_rerun_does_not_redo_epochs(trained):
   assert seen == []
 
 
-def test_interrupted_training_resumes_to_identical_weights(trained, tmp_path):
-  policy, ckpt_full, _ = trained
-  cfg = TrainConfig(**{**TRAIN.__dict__, "num_epochs": 40})
+# A short run for the resume test (bitwise resume needs no learning): 256 windows, 4 steps an epoch.
+SHORT = TrainConfig(num_epochs=6, checkpoint_epochs=(3, 6), batch_size=64, learning_rate=3e-3,
+                    warmup_steps=4, resume_every=3)
+
+
+def test_interrupted_training_resumes_to_identical_weights(tmp_path):
+  policy = DiffusionPolicy(POLICY)
+  windows = toy_windows(256, 0)
+  full = str(tmp_path / "full")
+  assert train_policy(policy, windows, SHORT, full, jax.random.key(0), progress=False) == [3, 6]
 
   class Kill(Exception):
     pass
 
-  def die_at_25(epoch, loss):
-    if epoch == 25:
+  def die_at_4(epoch, loss):
+    if epoch == 4:
       raise Kill()
 
+  cut = str(tmp_path / "cut")
   with pytest.raises(Kill):
-    train_policy(policy, toy_windows(2048, 0), cfg, str(tmp_path), jax.random.key(0), progress=False,
-                 log_fn=die_at_25)
-  assert checkpoint.saved_steps(str(tmp_path / "series")) == [20]
+    train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False, log_fn=die_at_4)
+  assert checkpoint.saved_steps(os.path.join(cut, "series")) == [3]
   seen = []
-  train_policy(policy, toy_windows(2048, 0), cfg, str(tmp_path), jax.random.key(0), progress=False,
+  train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False,
                log_fn=lambda e, l: seen.append(e))
-  assert seen == list(range(21, 41))
+  assert seen == list(range(4, 7))
   like = policy_params_like(policy)
-  a = checkpoint.restore(os.path.join(ckpt_full, "series"), 40, like)
-  b = checkpoint.restore(str(tmp_path / "series"), 40, like)
+  a = checkpoint.restore(os.path.join(full, "series"), 6, like)
+  b = checkpoint.restore(os.path.join(cut, "series"), 6, like)
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), a, b)
 
 

@@ -12,6 +12,14 @@ def sweep_argv(*args) -> list:
   return [sys.executable, "-m", "experiments.sweep", *args]
 
 
+# The cheaper-compile XLA flags tests/conftest.py gives the test processes (their small programs
+# compile more than they run). A sweep runs more than it compiles: on 2 CPU cores the fork's ci
+# sweep took 198 s with them and 131 s without, so its process goes without.
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+
+
 def sweep_env(cache) -> dict:
-  """The environment of a test's sweep: the shared XLA compilation cache folder ``cache``."""
-  return dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1")
+  """The environment of a test's sweep: the shared XLA compilation cache folder ``cache``, and
+  XLA_FLAGS without the test processes' cheaper-compile flags."""
+  flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS)
+  return dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1", XLA_FLAGS=flags)
