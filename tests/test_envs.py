@@ -10,7 +10,7 @@ Three cases per task:
   trace    reset and step trace with the declared shapes (no compile): in the default run for
            every task whose expert case is not;
   expert   the shapes, then a few noise-free expert episodes, each of which must succeed: in the
-           default run for the base tasks of DEFAULT_EXPERTS (every base task);
+           default run for the base tasks of DEFAULT_EXPERTS, slow for the other three;
   rollout  32 noise-free episodes, >= 90% success, every task (`pytest -m slow`).
 """
 import jax
@@ -26,10 +26,11 @@ TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 30
                 "coffee_prep": 300, "mug_cleanup": 200, "kitchen": 330}
 NUM_EPISODES = 32  # the slow rollout case
 EXPERT_EPISODES = 2  # the expert case: mostly its compile, the episodes cost 1-3 s each
-# Base tasks whose expert case runs by default: all of them. On 2 CPU cores (AMD EPYC, JAX 0.10.2)
-# with the tests' compile settings each took 34-47 s in the default run (kitchen, coffee_prep and
-# transport, the longest experts, 57-70 s for 3 episodes alone).
-DEFAULT_EXPERTS = set(TEST_HORIZON)
+# Base tasks whose expert case runs by default. On 2 CPU cores (AMD EPYC, JAX 0.10.2) with the tests'
+# compile settings each took 34-47 s in the default run; with the other three, the longest experts
+# (kitchen, coffee_prep and transport: 57-70 s for 3 episodes alone), the default suite took 18 min
+# against 12.5 min without them, past its 15 minutes. Theirs are slow tests.
+DEFAULT_EXPERTS = {"square", "stack", "stack_three", "coffee", "mug_cleanup"}
 # The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
 PHYSICS_FREE = {"fork"}
 MJX_TASKS = [n for n in envs.list_envs() if n not in PHYSICS_FREE]
