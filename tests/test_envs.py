@@ -1,7 +1,7 @@
 """Every registered task: builds, jits reset and step, declares its observation size, stays
 finite, and its scripted expert solves it.
 
-MJX compiles are slow on CPU (~20 s a task with the tests' compile settings, about half of it
+MJX compiles are slow on CPU (~25 s a task alone with the tests' compile settings, a third of it
 tracing), so each task compiles one function: the vmapped expert rollout of
 ``ppguide_jax.data.demos``, which jits reset and step inside it. Horizons are cut to what the
 noise-free expert needs (with margin), not the episode length.
@@ -29,7 +29,7 @@ EXPERT_EPISODES = 2  # the expert case: mostly its compile, the episodes cost 1-
 # Base tasks whose expert case runs by default. On 2 CPU cores (AMD EPYC, JAX 0.10.2) with the tests'
 # compile settings each took 34-47 s in the default run; with the other three, the longest experts
 # (kitchen, coffee_prep and transport: 57-70 s for 3 episodes alone), the default suite took 18 min
-# against 12.5 min without them, past its 15 minutes. Theirs are slow tests.
+# (on a loaded machine, where the five-expert suite took 15.8 min; 12.5 min unloaded), past its 15. Theirs are slow tests.
 DEFAULT_EXPERTS = {"square", "stack", "stack_three", "coffee", "mug_cleanup"}
 # The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
 PHYSICS_FREE = {"fork"}
