@@ -1,17 +1,19 @@
 """Every registered task: builds, jits reset and step, declares its observation size, stays
 finite, and its scripted expert solves it.
 
-MJX compiles are slow on CPU (~25 s a task alone with the tests' compile settings, a third of it
-tracing), so each task compiles one function: the vmapped expert rollout of
-``ppguide_jax.data.demos``, which jits reset and step inside it. Horizons are cut to what the
-noise-free expert needs (with margin), not the episode length.
+MJX traces and compiles are slow on CPU, so each task compiles one function: its expert's episode
+(``ppguide_jax.data.demos.expert_episode``, reset and step inside it), unbatched, which on 2 cores
+traced in 3.8 s and compiled in 15 s for kitchen against 9.3 s and 25 s vmapped over two episodes;
+the few episodes then run one after the other. Horizons are cut to what the noise-free expert needs
+(with margin), not the episode length.
 
 Three cases per task:
   trace    reset and step trace with the declared shapes (no compile): in the default run for
-           every task whose expert case is not;
+           every task without an expert case (the variants and square_bimodal);
   expert   the shapes, then a few noise-free expert episodes, each of which must succeed: in the
-           default run for the base tasks of DEFAULT_EXPERTS, slow for the other three;
-  rollout  32 noise-free episodes, >= 90% success, every task (`pytest -m slow`).
+           default run for every base task;
+  rollout  32 noise-free episodes in one vmapped call (the demos' generator), >= 90% success, every
+           task (`pytest -m slow`).
 """
 import jax
 import jax.numpy as jnp
@@ -19,18 +21,13 @@ import numpy as np
 import pytest
 
 from ppguide_jax import envs
-from ppguide_jax.data.demos import generate_demos
+from ppguide_jax.data.demos import expert_episode, generate_demos
 
 # Control steps the noise-free experts get in this test: their longest episodes, with margin.
 TEST_HORIZON = {"square": 110, "stack": 130, "stack_three": 200, "transport": 300, "coffee": 130,
                 "coffee_prep": 300, "mug_cleanup": 200, "kitchen": 330}
 NUM_EPISODES = 32  # the slow rollout case
-EXPERT_EPISODES = 2  # the expert case: mostly its compile, the episodes cost 1-3 s each
-# Base tasks whose expert case runs by default. On 2 CPU cores (AMD EPYC, JAX 0.10.2) with the tests'
-# compile settings each took 34-47 s in the default run; with the other three, the longest experts
-# (kitchen, coffee_prep and transport: 57-70 s for 3 episodes alone), the default suite took 18 min
-# (on a loaded machine, where the five-expert suite took 15.8 min; 12.5 min unloaded), past its 15. Theirs are slow tests.
-DEFAULT_EXPERTS = {"square", "stack", "stack_three", "coffee", "mug_cleanup"}
+EXPERT_EPISODES = 2  # the expert case: mostly its trace and compile, the episodes cost 1-4 s each
 # The physics-free positive control (2-D point, action size 2, no MJX): tests/test_fork.py.
 PHYSICS_FREE = {"fork"}
 MJX_TASKS = [n for n in envs.list_envs() if n not in PHYSICS_FREE]
@@ -44,26 +41,26 @@ def _task(name: str) -> str:
 
 
 BASE_TASKS = [n for n in MJX_TASKS if _task(n) == n and n not in TWO_STRATEGIES]
-CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in DEFAULT_EXPERTS]
-         + [pytest.param(n, "expert", id=f"{n}-expert", marks=[] if n in DEFAULT_EXPERTS else [pytest.mark.slow])
-            for n in BASE_TASKS]
+CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in BASE_TASKS]
+         + [pytest.param(n, "expert", id=f"{n}-expert") for n in BASE_TASKS]
          + [pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow])
             for n in MJX_TASKS if n not in TWO_STRATEGIES])
 
 
 def test_every_task_has_a_default_run_case():
   """Every MJX task has a case in the default run (an expert or a trace), and every base task an
-  expert case."""
-  assert set(TEST_HORIZON) == set(BASE_TASKS) and DEFAULT_EXPERTS <= set(BASE_TASKS)
+  expert case there."""
+  assert set(TEST_HORIZON) == set(BASE_TASKS)
   default = [p.values[0] for p in CASES if not p.marks]
   assert sorted(default) == sorted(MJX_TASKS)
-  assert {p.values[0] for p in CASES if p.values[1] == "expert"} == set(BASE_TASKS)
+  assert {p.values[0] for p in CASES if p.values[1] == "expert" and not p.marks} == set(BASE_TASKS)
 
 
 @pytest.mark.parametrize("name,mode", CASES)
 def test_env(name, mode):
-  """trace: the declared shapes (no compile). expert: the jitted, vmapped expert rollout stays
-  finite, in bounds, and succeeds in each of a few noise-free episodes. rollout: >= 90% of 32."""
+  """trace: the declared shapes (no compile). expert: the jitted expert episode keeps the declared
+  shapes, stays finite and in bounds, and succeeds in each of a few noise-free episodes. rollout:
+  >= 90% of 32 in the demos' vmapped generator."""
   env = envs.make_env(name)
   key = jax.random.key(0)
   state = jax.eval_shape(env.reset, key)
@@ -71,15 +68,20 @@ def test_env(name, mode):
   assert jax.tree.map(lambda s: (s.shape, s.dtype), env.feature_shapes) == jax.tree.map(
       lambda s: (s.shape, s.dtype), state.info["features"])
   assert env.action_size == 5
-  next_state = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
-  assert next_state.obs.shape == (env.observation_size,)
-  assert next_state.metrics["success"].shape == ()
   if mode == "trace":
+    next_state = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
+    assert next_state.obs.shape == (env.observation_size,)
+    assert next_state.metrics["success"].shape == ()
     return
   horizon = TEST_HORIZON[_task(name)]
-  n = NUM_EPISODES if mode == "rollout" else EXPERT_EPISODES
-  demos = generate_demos(env, envs.get_expert(name), key, n, 0.0, horizon=horizon)
-  assert demos.obs.shape == (n, horizon, env.observation_size)
+  if mode == "expert":  # the step's shapes are the episode's: obs after each step, a scalar success
+    episode = jax.jit(expert_episode(env, envs.get_expert(name), horizon))
+    keys = jax.random.split(key, EXPERT_EPISODES)
+    demos = jax.tree.map(lambda *x: np.stack(x), *[jax.device_get(episode(k, 0.0)) for k in keys])
+  else:
+    demos = generate_demos(env, envs.get_expert(name), key, NUM_EPISODES, 0.0, horizon=horizon)
+  n = demos.success.shape[0]
+  assert demos.obs.shape == (n, horizon, env.observation_size) and demos.success.shape == (n,)
   assert demos.actions.shape == (n, horizon, env.action_size)
   assert np.isfinite(np.asarray(demos.obs)).all(), f"{name}: non-finite observations"
   assert np.all(np.abs(np.asarray(demos.actions)) <= 1.0)

@@ -46,9 +46,12 @@ class Demos:
     return self.obs.shape[1]
 
 
-@functools.lru_cache(maxsize=16)
-def _make_generate(env: Env, expert: Expert, horizon: int):
-  """One compiled generator per (env, expert, horizon); noise_std is traced, so levels share it."""
+def expert_episode(env: Env, expert: Expert, horizon: int) -> Callable[[jax.Array, jax.Array], Demos]:
+  """One episode of the scripted expert, unbatched: ``episode(key, noise_std) -> Demos`` with obs
+  (H, obs_dim), actions (H, act_dim), length () and success (); ``generate_demos`` vmaps it.
+
+  Jitted alone (no vmap) it traces and compiles faster on CPU, for a check of a few episodes.
+  """
 
   def episode(key, noise_std):
     key_reset, key_run = jax.random.split(key)
@@ -68,7 +71,13 @@ def _make_generate(env: Env, expert: Expert, horizon: int):
     length = jnp.where(solved.any(), jnp.argmax(solved) + 1, horizon).astype(jnp.int32)
     return Demos(obs=obs, actions=actions, length=length, success=solved.any())
 
-  return jax.jit(jax.vmap(episode, in_axes=(0, None)))
+  return episode
+
+
+@functools.lru_cache(maxsize=16)
+def _make_generate(env: Env, expert: Expert, horizon: int):
+  """One compiled generator per (env, expert, horizon); noise_std is traced, so levels share it."""
+  return jax.jit(jax.vmap(expert_episode(env, expert, horizon), in_axes=(0, None)))
 
 
 def generate_demos(env: Env, expert: Expert, key: jax.Array, num_episodes: int,
