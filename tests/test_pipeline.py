@@ -21,9 +21,11 @@ import pytest
 from helpers.sweep import ROOT, sweep_argv, sweep_env
 
 
-# The paper's five methods and the value guide (the control's mechanism) on the fork's ci preset.
+# The paper's five methods and the value guide (the control's mechanism) on the fork's ci preset;
+# the stochastic-sampling pair with 2 inner steps per denoising step instead of 4 (their 4x sampling was
+# more than half of the evaluation's time; no test reads their numbers).
 METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift")
-FORK = ("--config=configs/fork.py:ci", f"--config.eval.methods={METHODS}")
+FORK = ("--config=configs/fork.py:ci", f"--config.eval.methods={METHODS}", "--config.eval.ss_steps=2")
 SQUARE = ("--config=configs/square.py:ci",)
 
 

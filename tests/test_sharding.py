@@ -10,12 +10,16 @@ import sys
 import numpy as np
 import pytest
 
+from helpers.sweep import FAST_COMPILE_FLAGS
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def start(tmp_path, devices, mode):
   out = tmp_path / f"items_{mode}_{devices}.npz"
-  env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+  # Mostly compiles: the test workers' cheaper-compile flags, and the host device count.
+  flags = " ".join((f"--xla_force_host_platform_device_count={devices}",) + FAST_COMPILE_FLAGS)
+  env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
   proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "helpers", "sharded_rollout.py"), str(out), mode],
                           cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   return proc, out

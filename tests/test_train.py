@@ -1,5 +1,11 @@
-"""Training: EMA schedule, checkpoint series, resume, and a toy learning test."""
+"""Training: EMA schedule, checkpoint series, resume, and a toy learning test.
+
+The two trainings (the toy policy, the interrupted and resumed short run) run in one process of
+their own, tests/helpers/train_toy.py; the tests read and sample their checkpoints."""
+import json
 import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -7,26 +13,11 @@ import numpy as np
 import pytest
 
 from ppguide_jax import checkpoint
-from ppguide_jax.diffusion.windows import Windows
-from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig
+from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like, train_policy
 
-POLICY = PolicyConfig(obs_dim=1, act_dim=2, obs_horizon=1, pred_horizon=4, action_horizon=2,
-                      down_dims=(32, 64), diffusion_step_embed_dim=32, num_train_steps=20)
-TRAIN = TrainConfig(num_epochs=40, checkpoint_epochs=(20, 40), batch_size=256, learning_rate=3e-3,
-                    warmup_steps=20, resume_every=10)
-CENTER = np.array([0.5, 0.5])
-SLOPE = np.array([0.3, -0.3])
-
-
-def toy_windows(n, seed):
-  """Bimodal 2-D actions: a = m * CENTER + o * SLOPE + noise, mode m = +-1 with p = 1/2, o ~ U(-1, 1)."""
-  rng = np.random.default_rng(seed)
-  o = rng.uniform(-1, 1, size=(n, 1))
-  m = rng.choice([-1.0, 1.0], size=(n, 1))
-  a = m * CENTER + o * SLOPE + 0.05 * rng.normal(size=(n, 2))
-  return Windows(obs=o[:, None, :].astype(np.float32),
-                 actions=np.repeat(a[:, None, :], POLICY.pred_horizon, axis=1).astype(np.float32))
+from helpers.sweep import ROOT, sweep_env
+from helpers.train_toy import CENTER, POLICY, SLOPE, TRAIN, toy_windows
 
 
 def test_ema_decay_matches_reference_schedule():
@@ -44,11 +35,20 @@ def test_bad_train_config():
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-  ckpt = str(tmp_path_factory.mktemp("toy"))
-  policy = DiffusionPolicy(POLICY)
-  epochs = train_policy(policy, toy_windows(2048, 0), TRAIN, ckpt, jax.random.key(0), progress=False)
-  return policy, ckpt, epochs
+def runs(tmp_path_factory):
+  """The helper's trainings (without the test workers' cheaper-compile flags): its folder and runs.json."""
+  out = tmp_path_factory.mktemp("train")
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "helpers", "train_toy.py"), str(out)],
+                        cwd=ROOT, env=sweep_env(out / "cache"), capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+  with open(out / "runs.json") as f:
+    return out, json.load(f)
+
+
+@pytest.fixture(scope="module")
+def trained(runs):
+  out, record = runs
+  return DiffusionPolicy(POLICY), str(out / "toy"), record["toy_epochs"]
 
 
 def test_toy_policy_covers_both_modes(trained):
@@ -80,35 +80,16 @@ def test_rerun_does_not_redo_epochs(trained):
   assert seen == []
 
 
-# A short run for the resume test (bitwise resume needs no learning): 256 windows, 4 steps an epoch.
-SHORT = TrainConfig(num_epochs=6, checkpoint_epochs=(3, 6), batch_size=64, learning_rate=3e-3,
-                    warmup_steps=4, resume_every=3)
-
-
-def test_interrupted_training_resumes_to_identical_weights(tmp_path):
+def test_interrupted_training_resumes_to_identical_weights(runs):
+  """The short run killed in epoch 4 keeps its epoch-3 checkpoint, resumes at epoch 4 and ends with
+  the uninterrupted run's weights."""
+  out, record = runs
+  assert record["full_epochs"] == [3, 6] and record["cut_after_kill"] == [3]
+  assert record["resumed_epochs"] == list(range(4, 7))
   policy = DiffusionPolicy(POLICY)
-  windows = toy_windows(256, 0)
-  full = str(tmp_path / "full")
-  assert train_policy(policy, windows, SHORT, full, jax.random.key(0), progress=False) == [3, 6]
-
-  class Kill(Exception):
-    pass
-
-  def die_at_4(epoch, loss):
-    if epoch == 4:
-      raise Kill()
-
-  cut = str(tmp_path / "cut")
-  with pytest.raises(Kill):
-    train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False, log_fn=die_at_4)
-  assert checkpoint.saved_steps(os.path.join(cut, "series")) == [3]
-  seen = []
-  train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False,
-               log_fn=lambda e, l: seen.append(e))
-  assert seen == list(range(4, 7))
   like = policy_params_like(policy)
-  a = checkpoint.restore(os.path.join(full, "series"), 6, like)
-  b = checkpoint.restore(os.path.join(cut, "series"), 6, like)
+  a = checkpoint.restore(str(out / "full" / "series"), 6, like)
+  b = checkpoint.restore(str(out / "cut" / "series"), 6, like)
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), a, b)
 
 
