@@ -14,10 +14,10 @@ import pytest
 
 from ppguide_jax import checkpoint
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like, train_policy
+from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like
 
 from helpers.sweep import ROOT, sweep_env
-from helpers.train_toy import CENTER, POLICY, SLOPE, TRAIN, toy_windows
+from helpers.train_toy import CENTER, POLICY, SLOPE
 
 
 def test_ema_decay_matches_reference_schedule():
@@ -72,12 +72,8 @@ def test_toy_policy_covers_both_modes(trained):
       np.testing.assert_allclose(a[mode == k].mean(0), centers[k], atol=0.1)
 
 
-def test_rerun_does_not_redo_epochs(trained):
-  policy, ckpt, _ = trained
-  seen = []
-  train_policy(policy, toy_windows(2048, 0), TRAIN, ckpt, jax.random.key(0), progress=False,
-               log_fn=lambda e, l: seen.append(e))
-  assert seen == []
+def test_rerun_does_not_redo_epochs(runs):
+  assert runs[1]["toy_rerun_epochs"] == []
 
 
 def test_interrupted_training_resumes_to_identical_weights(runs):

@@ -7,7 +7,7 @@ Training runs far more than it compiles, so the process goes without the test wo
 cheaper-compile XLA flags (tests/helpers/sweep.py): on 2 CPU cores tests/test_train.py took 151 s
 with them and 73 s without. Writes OUT_DIR/toy (the toy run's checkpoints), OUT_DIR/full and
 OUT_DIR/cut (the short run whole, and killed after epoch 3 then resumed) and OUT_DIR/runs.json
-(the toy run's saved epochs, the epochs the resumed run trained).
+(the toy run's saved epochs, the epochs its rerun and the resumed run trained).
 """
 import json
 import os
@@ -49,6 +49,9 @@ def main(out):
   policy = DiffusionPolicy(POLICY)
   toy = train_policy(policy, toy_windows(2048, 0), TRAIN, os.path.join(out, "toy"), jax.random.key(0),
                      progress=False)
+  rerun = []  # the finished run again: no epoch
+  train_policy(policy, toy_windows(2048, 0), TRAIN, os.path.join(out, "toy"), jax.random.key(0), progress=False,
+               log_fn=lambda e, l: rerun.append(e))
   windows = toy_windows(256, 0)
   full = train_policy(policy, windows, SHORT, os.path.join(out, "full"), jax.random.key(0), progress=False)
 
@@ -68,7 +71,7 @@ def main(out):
   train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False,
                log_fn=lambda e, l: resumed.append(e))
   with open(os.path.join(out, "runs.json"), "w") as f:
-    json.dump({"toy_epochs": toy, "full_epochs": full, "cut_after_kill": after_kill,
+    json.dump({"toy_epochs": toy, "toy_rerun_epochs": rerun, "full_epochs": full, "cut_after_kill": after_kill,
                "resumed_epochs": resumed}, f)
 
 
