@@ -4,8 +4,8 @@ finite, and its scripted expert solves it.
 MJX traces and compiles are slow on CPU, so each task compiles one function: its expert's episode
 (``ppguide_jax.data.demos.expert_episode``, reset and step inside it), unbatched: on 2 cores, first
 in its process, kitchen's traced in 4-4.5 s and compiled in 15-19 s, against 10 s and 20 s vmapped
-over two episodes; the few episodes then run one after the other. Horizons are cut to what the noise-free expert needs
-(with margin), not the episode length.
+over two episodes; the few episodes then run one after the other. Horizons are cut to what the
+noise-free expert needs (with margin), not the episode length.
 
 Three cases per task:
   trace    reset and step trace with the declared shapes (no compile): in the default run for
