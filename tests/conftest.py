@@ -12,9 +12,10 @@ import tempfile
 # Compile-time settings of the test processes. Most of the suite's time on 2 CPU cores is XLA
 # compiling small programs that then run for milliseconds, many of them the same program built
 # again by another test. So: XLA's CPU backend without its costly LLVM passes (slower code, faster
-# compiles: -18% on test_rollout.py + test_branch.py; the sweeps the tests start, which train and
-# evaluate more than they compile, go without: tests/helpers/sweep.py), and
-# one persistent compilation cache for the run, shared by both workers (another -23% there), in a
+# compiles: -18% on test_rollout.py + test_branch.py; the sweeps the tests start and the training
+# tests' runs (tests/helpers/train_toy.py), which train and evaluate more than they compile, go
+# without: tests/helpers/sweep.py; the sharding test's processes keep them), and one persistent
+# compilation cache for the run, shared by both workers (another -23% there), in a
 # fresh temporary folder so that no earlier run's entries are used (the tests' sweeps keep their
 # own, PPGUIDE_JAX_CACHE). Neither changes what a test checks. To opt out, put your own
 # --xla_backend_optimization_level=... in XLA_FLAGS, or set JAX_COMPILATION_CACHE_DIR.
