@@ -74,13 +74,12 @@ def test_env(name, mode):
     assert next_state.metrics["success"].shape == ()
     return
   horizon = TEST_HORIZON[_task(name)]
+  n = NUM_EPISODES if mode == "rollout" else EXPERT_EPISODES
   if mode == "expert":  # the step's shapes are the episode's: obs after each step, a scalar success
     episode = jax.jit(expert_episode(env, envs.get_expert(name), horizon))
-    keys = jax.random.split(key, EXPERT_EPISODES)
-    demos = jax.tree.map(lambda *x: np.stack(x), *[jax.device_get(episode(k, 0.0)) for k in keys])
+    demos = jax.tree.map(lambda *x: np.stack(x), *[jax.device_get(episode(k, 0.0)) for k in jax.random.split(key, n)])
   else:
-    demos = generate_demos(env, envs.get_expert(name), key, NUM_EPISODES, 0.0, horizon=horizon)
-  n = demos.success.shape[0]
+    demos = generate_demos(env, envs.get_expert(name), key, n, 0.0, horizon=horizon)
   assert demos.obs.shape == (n, horizon, env.observation_size) and demos.success.shape == (n,)
   assert demos.actions.shape == (n, horizon, env.action_size)
   assert np.isfinite(np.asarray(demos.obs)).all(), f"{name}: non-finite observations"

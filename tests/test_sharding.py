@@ -10,9 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from helpers.sweep import FAST_COMPILE_FLAGS
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers.sweep import FAST_COMPILE_FLAGS, ROOT
 
 
 def start(tmp_path, devices, mode):

@@ -1,7 +1,7 @@
 """Training: EMA schedule, checkpoint series, resume, and a toy learning test.
 
-The two trainings (the toy policy, the interrupted and resumed short run) run in one process of
-their own, tests/helpers/train_toy.py; the tests read and sample their checkpoints."""
+The trainings (the toy policy and its rerun, the interrupted and resumed short run) run in one
+process of their own, tests/helpers/train_toy.py; the tests read and sample their checkpoints."""
 import json
 import os
 import subprocess
@@ -16,7 +16,7 @@ from ppguide_jax import checkpoint
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like
 
-from helpers.sweep import ROOT, sweep_env
+from helpers.sweep import ROOT, full_compile_env
 from helpers.train_toy import CENTER, POLICY, SLOPE
 
 
@@ -39,7 +39,7 @@ def runs(tmp_path_factory):
   """The helper's trainings (without the test workers' cheaper-compile flags): its folder and runs.json."""
   out = tmp_path_factory.mktemp("train")
   proc = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "helpers", "train_toy.py"), str(out)],
-                        cwd=ROOT, env=sweep_env(out / "cache"), capture_output=True, text=True, timeout=900)
+                        cwd=ROOT, env=full_compile_env(), capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
   with open(out / "runs.json") as f:
     return out, json.load(f)

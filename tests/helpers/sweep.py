@@ -1,6 +1,7 @@
 """How the end-to-end tests start `experiments.sweep`: one command line and one environment (a
 compilation cache shared by the test's runs, unbuffered output) for tests/test_pipeline.py and
-tests/test_errors.py."""
+tests/test_errors.py; the environment without the cheaper-compile flags also serves
+tests/test_train.py's training helper."""
 import os
 import sys
 
@@ -18,8 +19,14 @@ def sweep_argv(*args) -> list:
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 
 
-def sweep_env(cache) -> dict:
-  """The environment of a test's sweep: the shared XLA compilation cache folder ``cache``, and
-  XLA_FLAGS without the test processes' cheaper-compile flags."""
+def full_compile_env() -> dict:
+  """The environment of a test's process that runs more than it compiles (a sweep, the training
+  helper): XLA_FLAGS without the test processes' cheaper-compile flags, unbuffered output."""
   flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS)
-  return dict(os.environ, PPGUIDE_JAX_CACHE=str(cache), PYTHONUNBUFFERED="1", XLA_FLAGS=flags)
+  return dict(os.environ, PYTHONUNBUFFERED="1", XLA_FLAGS=flags)
+
+
+def sweep_env(cache) -> dict:
+  """The environment of a test's sweep: ``full_compile_env`` and the shared XLA compilation cache
+  folder ``cache``."""
+  return dict(full_compile_env(), PPGUIDE_JAX_CACHE=str(cache))

@@ -4,8 +4,8 @@ interrupted-then-resumed short run (tests/test_train.py).
     python tests/helpers/train_toy.py OUT_DIR
 
 Training runs far more than it compiles, so the process goes without the test workers'
-cheaper-compile XLA flags (tests/helpers/sweep.py): on 2 CPU cores tests/test_train.py took 151 s
-with them and 73 s without. Writes OUT_DIR/toy (the toy run's checkpoints), OUT_DIR/full and
+cheaper-compile XLA flags (tests/helpers/sweep.py): on 2 CPU cores this script took 108 s with
+them and 76 s without. Writes OUT_DIR/toy (the toy run's checkpoints), OUT_DIR/full and
 OUT_DIR/cut (the short run whole, and killed after epoch 3 then resumed) and OUT_DIR/runs.json
 (the toy run's saved epochs, the epochs its rerun and the resumed run trained).
 """
@@ -16,6 +16,7 @@ import sys
 import jax
 import numpy as np
 
+from ppguide_jax import checkpoint
 from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig
 from ppguide_jax.diffusion.train import TrainConfig, train_policy
 from ppguide_jax.diffusion.windows import Windows
@@ -47,11 +48,10 @@ class Kill(Exception):
 
 def main(out):
   policy = DiffusionPolicy(POLICY)
-  toy = train_policy(policy, toy_windows(2048, 0), TRAIN, os.path.join(out, "toy"), jax.random.key(0),
-                     progress=False)
+  toy_data, toy_dir = toy_windows(2048, 0), os.path.join(out, "toy")
+  toy = train_policy(policy, toy_data, TRAIN, toy_dir, jax.random.key(0), progress=False)
   rerun = []  # the finished run again: no epoch
-  train_policy(policy, toy_windows(2048, 0), TRAIN, os.path.join(out, "toy"), jax.random.key(0), progress=False,
-               log_fn=lambda e, l: rerun.append(e))
+  train_policy(policy, toy_data, TRAIN, toy_dir, jax.random.key(0), progress=False, log_fn=lambda e, l: rerun.append(e))
   windows = toy_windows(256, 0)
   full = train_policy(policy, windows, SHORT, os.path.join(out, "full"), jax.random.key(0), progress=False)
 
@@ -65,7 +65,6 @@ def main(out):
     raise AssertionError("the short run was not interrupted")
   except Kill:
     pass
-  from ppguide_jax import checkpoint
   after_kill = checkpoint.saved_steps(os.path.join(cut, "series"))
   resumed = []
   train_policy(policy, windows, SHORT, cut, jax.random.key(0), progress=False,
