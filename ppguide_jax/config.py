@@ -531,6 +531,9 @@ def _check_grid(c: ConfigDict) -> None:
   for m in c.eval.methods:
     if m not in METHODS:
       _fail("eval.methods", f"unknown method {m!r}; expected some of {list(METHODS)}")
+    src = METHODS[m].cell_of
+    if src and src not in tuple(c.eval.methods):
+      _fail("eval.methods", f"{m!r} runs at the cell {src!r} chose, so {src!r} must be in eval.methods too")
   grids = {"eval.w_sr_grid": c.eval.w_sr_grid, "eval.w_fr_grid": c.eval.w_fr_grid, "z_grid": c.z_grid,
            "eval.epochs": c.eval.epochs, "rollouts.epochs": c.rollouts.epochs}
   for field, values in grids.items():

@@ -7,7 +7,9 @@ config is skipped; one that fails is recorded and the others go on), then assemb
 finished (``assemble``; a task whose evaluation is partial contributes the methods it finished):
 success with its 95% interval, the paired difference to DP on the same test seeds with its
 interval and the exact McNemar p (the rows of ``report.table_rows``), next to the paper's number
-for that cell. ``write_table`` writes ``table.md`` and ``table.csv``; missing cells are listed.
+for that cell. ``write_table`` writes ``table.md``, ``table.csv`` and ``table.png`` (``plot_table``); missing
+cells are listed. The table config's ``common_overrides`` (Table I) and ``hetero_overrides``
+(Table II) apply to every task of their table, before the task's own ``overrides``.
 """
 from __future__ import annotations
 
@@ -119,6 +121,7 @@ def plan(table_cfg, workdir: str) -> list[TaskRun]:
   known = set(list_envs())
   workdir = os.path.abspath(workdir)  # the sweeps run with the repository as their folder
   runs = []
+  common = {"I": tuple(table_cfg.get("common_overrides", ())), "II": tuple(table_cfg.get("hetero_overrides", ()))}
   for table, tasks, preset in (("I", tuple(table_cfg.tasks), table_cfg.preset),
                                ("II", tuple(table_cfg.hetero_tasks), table_cfg.hetero_preset)):
     for task in tasks:
@@ -127,7 +130,8 @@ def plan(table_cfg, workdir: str) -> list[TaskRun]:
       path = task_config_path(task)
       if not os.path.isfile(path):
         raise ValueError(f"table config: task {task!r} has no config file {path}")
-      overrides = tuple(table_cfg.get("overrides", {}).get(task, ()))
+      # The table's settings for every task of its table, then the task's own (which win).
+      overrides = common[table] + tuple(table_cfg.get("overrides", {}).get(task, ()))
       try:
         cfg = load_task_config(path, preset, overrides)
         config_lib.validate_config(cfg)
@@ -259,13 +263,15 @@ def _pct(x) -> str:
 
 def _md_table(rows: list[dict], title: str) -> list[str]:
   lines = [f"## {title}", "", "| task | epoch | method | success % (95% CI) | episodes | vs DP, points (95% CI) | "
-           "p (McNemar) | p (Holm) | paper % | paper vs DP |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "MDE, points | p (McNemar) | p (Holm) | paper % | paper vs DP |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for r in rows:
     diff = "" if "diff_low" not in r else f"{_pct(r['diff_vs_dp'])} ({_pct(r['diff_low'])}, {_pct(r['diff_high'])})"
     p = "" if "p_vs_dp" not in r else f"{r['p_vs_dp']:.3g}"
     ph = "" if "p_holm" not in r else f"{r['p_holm']:.3g}"
+    mde = _pct(r.get("mde"))
     lines.append(f"| {r['task']} | {r['epoch']} | {r['method']} | {_pct(r['success'])} ({_pct(r['ci_low'])}, "
-                 f"{_pct(r['ci_high'])}) | {r['episodes']} | {diff} | {p} | {ph} | {_pct(r['paper'])} | "
+                 f"{_pct(r['ci_high'])}) | {r['episodes']} | {diff} | {mde} | {p} | {ph} | {_pct(r['paper'])} | "
                  f"{_pct(r['paper_diff_vs_dp'])} |")
   return lines
 
@@ -286,7 +292,9 @@ def write_table(workdir: str, runs: Sequence[TaskRun], statuses: Sequence[TaskSt
   lines += ["## Sweeps", "", "| table | task | preset | state | wall time this run (s) | note |", "| --- | --- | --- | --- | --- | --- |"]
   for s in statuses:
     lines.append(f"| {s.run.table} | {s.run.task} | {s.run.preset} | {s.state} | {s.wall_s:.0f} | {s.error} |")
-  lines += ["", "Missing cells: " + ("none." if not missing else ", ".join(missing) + ".")]
+  lines += ["", "The MDE is the paired difference this many episodes detects with 80% power at the observed "
+            "discordance (two-sided 5%); a cell whose interval covers 0 and whose MDE is large says little.",
+            "", "Missing cells: " + ("none." if not missing else ", ".join(missing) + ".")]
   checkpoint.save_text(os.path.join(workdir, "table.md"), "\n".join(lines) + "\n")
   buf = io.StringIO()
   w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
@@ -294,4 +302,44 @@ def write_table(workdir: str, runs: Sequence[TaskRun], statuses: Sequence[TaskSt
   for r in rows:
     w.writerow({k: r.get(k, "") for k in COLUMNS})
   checkpoint.save_text(os.path.join(workdir, "table.csv"), buf.getvalue())
+  if rows:
+    plot_table(rows, os.path.join(workdir, "table.png"))
   return {"rows": len(rows), "missing": missing, "failed": [s.run.name for s in statuses if s.state == "failed"]}
+
+
+def plot_table(rows: list[dict], path: str) -> None:
+  """One figure: success per task (a panel each, Table I then II) and method, with the 95% interval,
+  one marker per evaluation checkpoint; the paper's number as a cross where it has one."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  panels = list(dict.fromkeys((r["table"], r["task"]) for r in rows))
+  cols = min(4, len(panels))
+  nrows = -(-len(panels) // cols)
+  fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 3.0 * nrows), squeeze=False)
+  for ax, (table, task) in zip(axes.flat, panels):
+    part = [r for r in rows if r["table"] == table and r["task"] == task and r["epoch"] != "all"]
+    methods = list(dict.fromkeys(r["method"] for r in part))
+    epochs = list(dict.fromkeys(r["epoch"] for r in part))
+    for j, epoch in enumerate(epochs):
+      off = (j - (len(epochs) - 1) / 2) * 0.18
+      sel = [r for r in part if r["epoch"] == epoch]
+      x = [methods.index(r["method"]) + off for r in sel]
+      y = [100 * r["success"] for r in sel]
+      err = [[100 * (r["success"] - r["ci_low"]) for r in sel], [100 * (r["ci_high"] - r["success"]) for r in sel]]
+      ax.errorbar(x, y, yerr=err, fmt="o", ms=4, capsize=2, label=f"epoch {epoch}")
+      paper = [(xi, 100 * r["paper"]) for xi, r in zip(x, sel) if not math.isnan(r.get("paper", float("nan")))]
+      if paper:
+        ax.plot(*zip(*paper), "x", color="k", ms=5, label="paper" if j == 0 else None)
+    ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{task} (Table {table})", fontsize=9)
+    ax.set_ylabel("success %", fontsize=8)
+    ax.legend(fontsize=6)
+  for ax in list(axes.flat)[len(panels):]:
+    ax.set_visible(False)
+  fig.tight_layout()
+  tmp = path + ".tmp.png"
+  fig.savefig(tmp, dpi=110)
+  plt.close(fig)
+  os.replace(tmp, path)

@@ -15,6 +15,11 @@ from ppguide_jax.pipeline.workdir import STAGE_FILE, fingerprints
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def table_methods():
+  from ppguide_jax.evaluate import TABLE_METHODS
+  return TABLE_METHODS
+
+
 def table_config(arg="ci"):
   return table.load_task_config(os.path.join(ROOT, "configs", "table.py"), arg)
 
@@ -72,11 +77,13 @@ def test_run_skip_fail_and_assemble(tmp_path):
   assert any("stack_d1:ci: FAILED" in line and "going on" in line for line in logs)
   out = table.write_table(str(tmp_path), runs, statuses)
   assert out["failed"] == ["stack_d1:ci"]
-  methods = table.load_task_config(runs[0].config_path, "ci").eval.methods
+  methods = runs[0].config().eval.methods
+  assert tuple(methods) == table_methods() and runs[0].config().branches.enabled is False
   assert out["rows"] == 2 * len(methods)  # square: 2 checkpoints x methods (no pooled row)
   assert len(out["missing"]) == 2 * len(methods) and "stack_d1 4 DP" in out["missing"]
   md = (tmp_path / "table.md").read_text()
   assert "| square | 4 | DP |" in md and "| I | stack_d1 | ci | failed |" in md
+  assert "MDE, points" in md and (tmp_path / "table.png").stat().st_size > 10_000  # the figure
   rows = list(__import__("csv").DictReader(open(tmp_path / "table.csv")))
   dp = next(r for r in rows if r["method"] == "DP" and r["epoch"] == "4")
   other = next(r for r in rows if r["method"] == methods[-1] and r["epoch"] == "4")
@@ -135,7 +142,7 @@ def test_a_changed_config_is_not_finished_and_its_old_results_are_not_shown(tmp_
                              log=lambda _: None)
   assert calls == ["square"] and statuses[0].state == "failed"
   rows, missing = table.task_rows(changed[0])
-  assert rows == [] and len(missing) == 2 * 5  # the old config's evaluation is not this config's
+  assert rows == [] and len(missing) == 2 * len(table_methods())  # the old config's evaluation is not this config's
   # A relative --workdir is made absolute (the sweeps run in the repository folder).
   monkeypatch.chdir(tmp_path)
   assert table.plan(cfg, "rel")[0].workdir == str(tmp_path / "rel" / "square_ci")

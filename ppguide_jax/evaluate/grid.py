@@ -70,7 +70,8 @@ def call_shape(cfg, n_test: int, ndev: int) -> tuple[int, int]:
 
 
 def method_episodes(cfg, method: Method) -> int:
-  """Episodes a method runs: its validation cells (if any) and the test cell, on every eval checkpoint."""
-  on_val = method.guided or bool(cfg.eval.baselines_on_val)
+  """Episodes a method runs: its validation cells (if any; none for a ``cell_of`` method) and the test
+  cell, on every eval checkpoint."""
+  on_val = (method.guided and not method.cell_of) or (not method.guided and bool(cfg.eval.baselines_on_val))
   cells = method_cells(cfg, method).shape[0] if on_val else 0
   return len(tuple(cfg.eval.epochs)) * (cells * cfg.eval.val_episodes + cfg.eval.test_episodes)

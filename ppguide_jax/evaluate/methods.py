@@ -32,6 +32,10 @@ schedule and the size are the guided method's. A guide helps only if it beats it
 | PPGuide-shift-random | PPGuide-shift |
 | Value-shift-random | Value-shift    |
 
+The tables' control, ``PPGuide-random-matched``, is PPGuide's control at the cell PPGuide chose on
+the validation seeds (``cell_of``), run on the test seeds only: the control at the chosen cell's
+strength, with no validation search of its own (which would pick the control's least harmful cell).
+
 Gradient methods with the same (stochastic steps, attraction) share one compiled rollout: the
 schedule mask, the weights, the repulsion and the strength form are traced per item.
 """
@@ -63,6 +67,8 @@ class Method:
       change of x0_hat per guided step: eval.shift_grid, direction w_sr : w_fr = eval.sr_fr_ratio : 1).
     direction: "guide" (the guide's gradient) or "random" (the random-direction control of the
       same size, ``guidance.controls.make_random_direction``).
+    cell_of: the method whose validation-chosen cell this one runs on the test seeds ("" for its
+      own grid search); that method runs first in the evaluation.
   """
   name: str
   guided: bool
@@ -73,6 +79,8 @@ class Method:
   repulsion: str = "log_p"
   strength: str = "weights"
   direction: str = "guide"
+  # The method whose chosen cell this one takes (no validation search of its own), or "".
+  cell_of: str = ""
 
   def stochastic_steps(self, ss_steps: int) -> int:
     return ss_steps if self.stochastic else 1
@@ -100,10 +108,13 @@ METHODS = {
                direction="random"),
         Method("Value-shift-random", True, "alternating", False, guide="value", repulsion="log_not_p",
                strength="shift", direction="random"),
+        Method("PPGuide-random-matched", True, "alternating", False, direction="random", cell_of="PPGuide"),
     )
 }
 # The paper's methods, the default evaluation set (existing work directories keep their fingerprints).
 PAPER_METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide")
+# The tables' methods: the paper's five and PPGuide's random-direction control at its chosen cell.
+TABLE_METHODS = PAPER_METHODS + ("PPGuide-random-matched",)
 
 
 def get_method(name: str) -> Method:

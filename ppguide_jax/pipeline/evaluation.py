@@ -29,7 +29,8 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
 
   The methods run in ``eval.methods`` order, those named in ``order`` first. Each method's
   episodes use the same seeds whatever runs before it (the pairing with DP), so the order changes
-  no number.
+  no number. A ``cell_of`` method (the tables' matched control) runs right after its source method,
+  on the test seeds only, at the cell that method chose.
 
   Writes ``<method>.npz`` per method (resumable): ``val`` (C, G, E_val) success over the grid
   cells (guided methods; DP and DP-SS with G = 1 when ``eval.baselines_on_val``), ``cell_values``
@@ -45,8 +46,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   batch, lanes = call_shape(cfg, n_test, ndev)
   evaluators = {}
   summary, timing = {}, {}
-  order = tuple(order)
-  names = order + tuple(m for m in cfg.eval.methods if m not in order)
+  names = run_order(cfg.eval.methods, order)
   for name in names:
     path = os.path.join(out, f"{name}.npz")
     if os.path.exists(path):
@@ -72,7 +72,10 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     earlier_s = sum(chunk_wall_s(c) for c in caches)
     start = time.time()
     result = {}
-    if method.guided or baselines_on_val:
+    if method.cell_of:  # the source method's chosen cell (it ran before: run_order), no search
+      best = int(checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"])
+      result.update(best=np.int32(best))
+    elif method.guided or baselines_on_val:
       g = cells.shape[0]
       keys = np.concatenate([val_keys] * g)  # item = cell * n_val + episode
       col = lambda j, dt: np.repeat(cells[:, j], n_val).astype(dt)
@@ -103,6 +106,18 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     summary[name] = float(r["test"].mean())
     timing[name] = float(r["wall_s"])
   return {"test_success": summary, "wall_s_by_method": timing}
+
+
+def run_order(methods, order=()) -> tuple[str, ...]:
+  """The evaluation's order: ``order``'s methods first, then the rest of ``methods`` in theirs, a
+  ``cell_of`` method moved right after the method whose chosen cell it takes."""
+  names = tuple(order) + tuple(m for m in methods if m not in tuple(order))
+  out = [m for m in names if not get_method(m).cell_of]
+  for m in names:
+    src = get_method(m).cell_of
+    if src:
+      out.insert(out.index(src) + 1 if src in out else len(out), m)
+  return tuple(out)
 
 
 def about(cfg: RunConfig, env) -> str:
