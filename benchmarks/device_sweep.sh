@@ -42,7 +42,7 @@ python3 -m benchmarks.stages_json "$wd" "$OUT/stages.json"
 python3 -m benchmarks.sweep --workdir="$wd" --out="$OUT/sweep_figure.json" 2>&1 | grep -v -i warp  # figure 4's table
 # The small results in one archive: the report, every stage's stage.json, the evaluation's
 # per-method files (another machine resumes from them with RESTORE) and the branches stage's
-# outcomes and diagnostics.
+# outcomes and diagnostics, and digests.json (below).
 pack=$(mktemp -d)/sweep
 mkdir -p "$pack"
 [ -d "$wd/report" ] && cp -r "$wd/report" "$pack/"
@@ -59,5 +59,8 @@ for n in demos policy rollouts; do
   [ -f "$wd/$n/stage.json" ] && mkdir -p "$pack/$n" && cp "$wd/$n/stage.json" "$pack/$n/"
 done
 cp "$wd/config.json" "$pack/" 2>/dev/null
+# The content digests of the stages the evaluation reads: a later RESTORE=<this pack, unpacked>
+# checks a fresh machine's rebuilt stages against them before it takes the evaluation's files.
+python3 -m benchmarks.restore_eval digest --workdir="$wd" --out="$pack/digests.json" 2>&1 | grep -v -i warp
 tar czf "$OUT/sweep.tgz" -C "$(dirname "$pack")" sweep
 ls -la "$OUT"

@@ -158,18 +158,35 @@ def is_finished(run: TaskRun) -> bool:
   return rec.get("fingerprint") == fingerprints(cfg)["report"]
 
 
-def sweep_command(run: TaskRun) -> list[str]:
-  return [sys.executable, "-m", "experiments.sweep", f"--config={run.config_path}:{run.preset}",
-          f"--workdir={run.workdir}", *run.overrides]
+def sweep_command(run: TaskRun, until: str | None = None) -> list[str]:
+  """The task's sweep command line (``until``: stop after that stage)."""
+  return ([sys.executable, "-m", "experiments.sweep", f"--config={run.config_path}:{run.preset}",
+           f"--workdir={run.workdir}", *run.overrides] + ([f"--until={until}"] if until else []))
 
 
-def subprocess_runner(run: TaskRun, log: Callable[[str], None]) -> tuple[int, str]:
+def select(runs: Sequence[TaskRun], only: Sequence[str]) -> list[TaskRun]:
+  """The runs named in ``only`` ("task" for its every table, "task:I" / "task:II" for one), in
+  the table's order; all when ``only`` is empty. Raises ValueError naming an entry that matches none."""
+  if not only:
+    return list(runs)
+  picked = []
+  for entry in only:
+    task, _, which = str(entry).partition(":")
+    hits = [r for r in runs if r.task == task and (not which or r.table == which)]
+    if not hits:
+      raise ValueError(f"--only: {entry!r} names no sweep of this table config (its sweeps: "
+                       f"{', '.join(f'{r.task}:{r.table}' for r in runs)})")
+    picked += [r for r in hits if r not in picked]
+  return [r for r in runs if r in picked]
+
+
+def subprocess_runner(run: TaskRun, log: Callable[[str], None], until: str | None = None) -> tuple[int, str]:
   """Runs one task's sweep in its own process (a crash or OOM cannot take the table down);
   streams its output to ``<workdir>.log``; returns (exit status, its last line)."""
   os.makedirs(os.path.dirname(os.path.abspath(run.workdir)), exist_ok=True)
   last = ""
   with open(run.workdir.rstrip("/") + ".log", "a") as logf:
-    proc = subprocess.Popen(sweep_command(run), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    proc = subprocess.Popen(sweep_command(run, until), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:
       for line in proc.stdout:
@@ -187,18 +204,20 @@ def subprocess_runner(run: TaskRun, log: Callable[[str], None]) -> tuple[int, st
   return proc.returncode, last
 
 
-def run_tasks(runs: Sequence[TaskRun], runner=subprocess_runner, log: Callable[[str], None] = print) -> list[TaskStatus]:
-  """Runs or resumes every task in order; finished ones are skipped, a failure does not stop the rest."""
+def run_tasks(runs: Sequence[TaskRun], runner=subprocess_runner, log: Callable[[str], None] = print,
+              until: str | None = None) -> list[TaskStatus]:
+  """Runs or resumes every task in order; finished ones are skipped, a failure does not stop the rest.
+  ``until``: each sweep stops after that stage (e.g. rebuilding the stages before a restore)."""
   statuses = []
   for i, run in enumerate(runs):
     if is_finished(run):
       log(f"[table] {i + 1}/{len(runs)} {run.name}: finished, skipped")
       statuses.append(TaskStatus(run, "skipped"))
       continue
-    log(f"[table] {i + 1}/{len(runs)} {run.name}: {' '.join(sweep_command(run)[1:])}")
+    log(f"[table] {i + 1}/{len(runs)} {run.name}: {' '.join(sweep_command(run, until)[1:])}")
     start = time.time()
     try:
-      code, last = runner(run, log)
+      code, last = runner(run, log, until) if until else runner(run, log)
     except Exception as e:  # a runner that cannot even start the sweep: report, go on
       code, last = 1, f"{type(e).__name__}: {e}"
     wall = time.time() - start

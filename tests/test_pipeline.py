@@ -175,6 +175,14 @@ def test_kill_and_resume_gives_identical_numbers(uninterrupted):
     for name in a.files:
       if name != "wall_s":
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"{m}:{name}")
+  # The tables read the same: the resumed task's rows in experiments.table equal the uninterrupted one's.
+  from ppguide_jax import table
+  runs = [table.TaskRun("I", "fork", "ci", table.task_config_path("fork"), str(d), overrides=o)
+          for d, o in ((root / "a", FORK[1:]), (work, (only,)))]
+  (a_tab, _), (b_tab, b_missing) = (table.task_rows(r) for r in runs)
+  nan_free = lambda v: None if isinstance(v, float) and np.isnan(v) else v  # NaN != NaN
+  strip = lambda rows: [{k: nan_free(v) for k, v in r.items() if k != "p_holm"} for r in rows if r["method"] in methods]
+  assert not b_missing and len(strip(b_tab)) == 3 * 2 and strip(b_tab) == strip(a_tab)
 
 
 @pytest.mark.slow  # a re-run, a replay and the rendering: ~100 s alone, ~140 s in the suite (2 cores)
