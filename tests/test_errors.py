@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from ppguide_jax.pipeline import errors, workdir as workdir_lib
@@ -95,6 +96,17 @@ def test_ctrl_c_says_how_to_resume_and_keeps_finished_stages(work):
   assert "[demos] done" in work["interrupted"]
   out = work["resumed"].stdout
   assert "[demos] cached" in out and "[policy] resuming after 1 interrupted run(s)" in out
+
+
+def test_resumed_policy_keeps_the_whole_loss_curve(work):
+  """The interrupted and resumed training writes every epoch's loss (the resumed process restarts at
+  its last resume save and knows the earlier epochs from the stage's partial curve)."""
+  rec = stage_json(work["work"], "policy")
+  curve = np.load(os.path.join(work["work"], "policy", "losses.npz"))["loss"]
+  assert curve.shape == (16,) and np.all(np.isfinite(curve))
+  assert rec["summary"]["final_loss"] == pytest.approx(float(curve[-1]))
+  assert "losses.partial.npz" not in rec["files"] and not os.path.exists(
+      os.path.join(work["work"], "policy", "losses.partial.npz"))
 
 
 def test_stage_time_is_summed_over_the_runs_that_worked_on_it(work):
