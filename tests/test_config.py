@@ -228,3 +228,25 @@ def test_the_runner_refuses_a_field_no_section_has_in_one_line(tmp_path):
   with pytest.raises(PipelineError, match=r"config\.eval: unknown field 'test_episode'.*--config"):
     pipeline.run(c, str(tmp_path / "work"))
   assert not (tmp_path / "work").exists() or not os.listdir(tmp_path / "work")
+
+
+def test_matched_control_runs_after_its_source_and_needs_it():
+  """PPGuide-random-matched takes the cell PPGuide chose: it runs right after PPGuide, whatever the
+  order asked, and a config without PPGuide is refused in one line."""
+  from ppguide_jax.evaluate import TABLE_METHODS, get_method, method_episodes
+  from ppguide_jax.pipeline.evaluation import run_order
+  assert run_order(("DP", "PPGuide-random-matched", "PPGuide-CG", "PPGuide")) == (
+      "DP", "PPGuide-CG", "PPGuide", "PPGuide-random-matched")
+  assert run_order(TABLE_METHODS, order=("PPGuide-random-matched", "DP")) == (
+      "DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "PPGuide-random-matched")
+  assert run_order(("DP", "PPGuide"), order=("PPGuide",)) == ("PPGuide", "DP")
+  c = base_config("square", "ci")
+  c.eval.methods = ("DP", "PPGuide-random-matched")
+  with pytest.raises(ValueError, match=r"'PPGuide-random-matched' runs at the cell 'PPGuide' chose"):
+    validate_config(c)
+  c.eval.methods = TABLE_METHODS
+  validate_config(c)
+  # No validation search of its own: its test seeds only.
+  epochs, n_test = len(c.eval.epochs), c.eval.test_episodes
+  assert method_episodes(c, get_method("PPGuide-random-matched")) == epochs * n_test
+  assert method_episodes(c, get_method("PPGuide-random")) > epochs * n_test
