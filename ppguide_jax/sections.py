@@ -1,17 +1,30 @@
-"""Typed, frozen views of a run's config: one dataclass per section, built once per run.
+"""The run config's sections, typed and frozen: each setting's one default, comment and check.
 
-The ConfigDict of ``ppguide_jax.config`` stays what the user edits, what ``config.json`` stores and
-what the stage fingerprints hash. ``RunConfig.of(cfg)`` turns a validated one into these frozen
-dataclasses (sequences as tuples), which the runner hands to the stages: a stage reads
-``run.mil.num_steps`` as before, but it cannot change the config under the next stage, a field
-that does not exist is an AttributeError at its first read, and the fields of every section are
-listed here with their types. The fields' meanings and defaults are in ``config.py`` beside them
-(``_demos()``, ``_policy()``, ...); ``tests/test_config.py`` checks that both list the same fields.
+A run config is a ``RunConfig``: a few top-level fields and one frozen dataclass per section
+(``SECTIONS``). Where the library has a dataclass for a section, that dataclass is the section
+(``PolicyConfig``, ``TrainConfig``, ``MILConfig``, the guide's ``ClassifierConfig``, the
+evaluation's ``EvalConfig``); the stages without one have theirs here. The ml_collections
+ConfigDict that the CLI overrides, config.json stores and the stage fingerprints hash is derived
+from these dataclasses (``config_dict``); presets (``ppguide_jax/config.py``, ``configs/``) override
+a few of its fields, and ``RunConfig.of(cfg)`` turns it back into the typed view that the runner
+hands to the stages, running each section's checks. A new setting is one field on one section
+(``ppguide_jax/settings.py`` says how to mark a field that is not a setting, or one added after work
+directories were written).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+import functools
+from typing import Any
+
+import ml_collections
+
+from ppguide_jax import settings
+from ppguide_jax.diffusion.policy import PolicyConfig
+from ppguide_jax.diffusion.train import TrainConfig
+from ppguide_jax.evaluate.section import EvalConfig
+from ppguide_jax.guidance.classifier import ClassifierConfig
+from ppguide_jax.mil.train import MILConfig
 
 Floats = tuple[float, ...]
 Ints = tuple[int, ...]
@@ -19,171 +32,235 @@ Ints = tuple[int, ...]
 
 @dataclasses.dataclass(frozen=True)
 class DemosSection:
-  num_episodes: int
-  noise_std: float
-  fraction: float
-  batch_size: int
-  hdf5_path: str
-  hdf5_obs_keys: tuple[str, ...]
-  hdf5_filter_key: str
+  """Expert demonstrations; the base policy trains on ``fraction`` of the successful ones.
 
+  Attributes:
+    num_episodes: expert episodes to generate.
+    noise_std: the expert's action noise.
+    fraction: share of the successful demos the policy trains on.
+    batch_size: episodes per compiled expert rollout (0 = all at once). The CPU presets use 50:
+      jaxlib 0.10's batched CPU Cholesky (MJX's Newton solver) was seen to deadlock at 100+
+      parallel episodes.
+    hdf5_path: a low-dim robomimic-format file to train on instead of the scripted expert's
+      demos ("" = the expert); hdf5_obs_keys: its obs keys in order (empty: the order the file
+      stores); hdf5_filter_key: an optional mask/ split.
+  """
+  num_episodes: int = 200
+  noise_std: float = 0.1
+  fraction: float = 0.1
+  batch_size: int = 0
+  hdf5_path: str = settings.added("", as_before="")
+  hdf5_obs_keys: tuple[str, ...] = settings.added((), as_before=())
+  hdf5_filter_key: str = settings.added("", as_before="")
 
-@dataclasses.dataclass(frozen=True)
-class PolicySection:
-  obs_horizon: int
-  pred_horizon: int
-  action_horizon: int
-  down_dims: Ints
-  diffusion_step_embed_dim: int
-  kernel_size: int
-  n_groups: int
-  num_train_steps: int
-  schedule: str
-  sampler: str
-  num_inference_steps: Optional[int]
-  conv_impl: str
-  inference_dtype: str
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainSection:
-  num_epochs: int
-  checkpoint_epochs: Ints
-  batch_size: int
-  learning_rate: float
-  weight_decay: float
-  warmup_steps: int
-  resume_every: int
+  def __post_init__(self):
+    check = functools.partial(settings.check, owner=self)
+    settings.check_at_least_one(self, "num_episodes")
+    check(0.0 < self.fraction <= 1.0, field="fraction", msg=f"must be in (0, 1], got {self.fraction}")
+    check(self.noise_std >= 0, field="noise_std", msg=f"must be >= 0, got {self.noise_std}")
+    for name in ("hdf5_obs_keys", "hdf5_filter_key"):
+      check(not getattr(self, name) or bool(self.hdf5_path), field=name,
+            msg="set only with demos.hdf5_path (the file to read from)")
+    check(int(self.batch_size) >= 0, field="batch_size",
+          msg=f"must be >= 0 (0 = all episodes at once), got {self.batch_size}")
 
 
 @dataclasses.dataclass(frozen=True)
 class RolloutsSection:
-  epochs: Ints
-  episodes_per_checkpoint: int
+  """Rollouts of early checkpoints: the MIL's training bags.
 
+  Attributes:
+    epochs: the rolled-out policy checkpoints.
+    episodes_per_checkpoint: episodes (bags) per checkpoint.
+  """
+  epochs: Ints = (250, 300, 350, 400, 450)
+  episodes_per_checkpoint: int = 100
 
-@dataclasses.dataclass(frozen=True)
-class MilSection:
-  encoder_dims: Ints
-  attention_dim: int
-  num_steps: int
-  learning_rate: float
-  weight_decay: float
-  val_fraction: float
-  select: str
-  skip_calls: int
-
-
-@dataclasses.dataclass(frozen=True)
-class ClassifierSection:
-  hidden_dims: Ints
-  num_steps: int
-  batch_size: int
-  learning_rate: float
-  imbalance: str
-  noise_actions: bool
-  mode: str
+  def __post_init__(self):
+    settings.check(len(self.epochs) > 0, self, "epochs", "empty grid")
+    settings.check_at_least_one(self, "episodes_per_checkpoint")
 
 
 @dataclasses.dataclass(frozen=True)
 class BranchesSection:
-  enabled: bool
-  epoch: int
-  num_states: int
-  num_candidates: int
-  num_continuations: int
-  positions: Floats
-  calls: Ints
-  chunk: int
-  value_steps: int
-  value_hidden_dims: Ints
-  value_select: str
+  """Counterfactual branch rollouts (ppguide_jax/rollout/branch.py, stage ``branches``).
 
+  The stage runs after ``classifiers``: from ``num_states`` states along the episodes of
+  checkpoint ``epoch`` (any saved checkpoint: the rollouts stage's episodes when it is one of
+  ``rollouts.epochs``, else the stage's own rollout of it on fresh seeds; either way each branch
+  starts from its episode's recorded state), at relative positions ``positions`` of the episodes
+  (or at the call indices ``calls``), ``num_candidates`` policy chunks each, executed and
+  continued with the unguided policy under ``num_continuations`` seeds. Gives the ground truth of
+  whether the action matters and whether the guide ranks actions, and trains the action-value
+  guide of the Value-* methods.
 
-@dataclasses.dataclass(frozen=True)
-class EvalSection:
-  epochs: Ints
-  methods: tuple[str, ...]
-  w_sr_grid: Floats
-  w_fr_grid: Floats
-  scale_by_sigma: bool
-  ss_steps: int
-  val_episodes: int
-  test_episodes: int
-  chunk: int
-  z_choices: Floats
-  shift_grid: Floats
-  sr_fr_ratio: float
-  rerank_candidates: int
-  lanes: int
-  baselines_on_val: bool
+  Attributes:
+    epoch: the branched checkpoint (``config.default_config`` sets the first evaluation one).
+    calls: absolute call indices (decision states); when set, used instead of positions.
+    chunk: states per compiled call (each state runs num_candidates x num_continuations lanes).
+    value_steps: Adam steps of the action-value guide; value_hidden_dims: its widths.
+    value_select: Adam steps chosen on the out-of-fold loss ("last": all value_steps).
+  """
+  enabled: bool = True
+  epoch: int = 450
+  num_states: int = 200
+  num_candidates: int = 8
+  num_continuations: int = 4
+  positions: Floats = (0.1, 0.3, 0.5, 0.7, 0.9)
+  calls: Ints = settings.added((), as_before=())
+  chunk: int = 64
+  value_steps: int = 2000
+  value_hidden_dims: Ints = (256, 256)
+  value_select: str = settings.added("held_out", as_before="last")
+
+  def __post_init__(self):
+    if not self.enabled:
+      return
+    check = functools.partial(settings.check, owner=self)
+    settings.check_at_least_one(self, "num_states", "num_candidates", "num_continuations", "chunk", "value_steps")
+    check(all(int(q) == q and q >= 0 for q in self.calls), field="calls",
+          msg=f"call indices must be integers >= 0, got {tuple(self.calls)}")
+    check(self.value_select in ("held_out", "last"), field="value_select",
+          msg=f"must be 'held_out' or 'last', got {self.value_select!r}")
+    check(bool(self.positions) and all(0.0 <= q < 1.0 for q in self.positions), field="positions",
+          msg=f"relative call positions must lie in [0, 1), got {tuple(self.positions)}")
 
 
 @dataclasses.dataclass(frozen=True)
 class VideosSection:
-  enabled: bool
-  methods: tuple[str, ...]
-  per_outcome: int
-  fps: float
-  stride: int
-  width: int
-  height: int
+  """Videos (stage ``videos``, after ``evaluation``); off on the CPU presets.
+
+  Per method of ``methods``, the first ``per_outcome`` successful and failed test episodes on the
+  first evaluation checkpoint, re-run and rendered with MuJoCo's renderer (EGL, else OSMesa, or
+  MUJOCO_GL's backend) into the report; without a GL backend the report says why none was
+  rendered.
+
+  Attributes:
+    methods: one compiled episode serves both defaults.
+    stride: every stride-th env step (played at fps / stride).
+  """
+  enabled: bool = True
+  methods: tuple[str, ...] = ("DP", "PPGuide")
+  per_outcome: int = 1
+  fps: float = 20.0
+  stride: int = 2
+  width: int = 320
+  height: int = 240
+
+  def __post_init__(self):
+    if not self.enabled:
+      return
+    settings.check_at_least_one(self, "per_outcome", "stride", "width", "height")
+    settings.check(self.fps > 0, self, "fps", f"must be > 0, got {self.fps}")
 
 
+# Section name -> its dataclass, in the order of the ConfigDict; "optional" sections (an
+# ``enabled`` field) that a config.json written before them lacks read as off (``config.migrate``).
 SECTIONS: dict[str, type] = {
-    "demos": DemosSection, "policy": PolicySection, "train": TrainSection, "rollouts": RolloutsSection,
-    "mil": MilSection, "classifier": ClassifierSection, "branches": BranchesSection, "eval": EvalSection,
+    "demos": DemosSection, "policy": PolicyConfig, "train": TrainConfig, "rollouts": RolloutsSection,
+    "mil": MILConfig, "classifier": ClassifierConfig, "eval": EvalConfig, "branches": BranchesSection,
     "videos": VideosSection,
 }
+ADDED_SECTIONS = ("branches", "videos")
+
+
+class FieldNameError(ValueError):
+  """A config field that no section has, or a section without one of its fields."""
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-  """A run's whole config, typed and frozen (``RunConfig.of``). ``env``: the task env's overrides
-  (free-form: each task has its own default_config) as sorted (name, value) pairs, so that the
-  whole config is hashable; ``dict(run.env)`` gives them as keyword arguments."""
+  """A run's whole config, typed and frozen (``RunConfig.of``); its fields in the ConfigDict's order.
+
+  Attributes:
+    task: the registered env (``envs.list_envs()``).
+    preset: the preset that built the config (``config.PRESETS``).
+    seed: every stage's PRNG stream derives from it (``pipeline.adapters.STREAMS``).
+    deterministic: deterministic XLA:GPU kernels (ppguide_jax/runtime.py): same config and seed,
+      same numbers on the GPU too. Set False to trade that for the speed of XLA's default GPU
+      kernels.
+    env: the task env's overrides of its default_config() (e.g. episode_length; free-form:
+      each task has its own) as sorted (name, value) pairs, so that the whole config is
+      hashable; ``dict(run.env)`` gives them as keyword arguments.
+    z_grid: the MIL's z-score relabelling grid: one guide classifier per threshold.
+    demos ... videos: the sections (``SECTIONS``).
+  """
   task: str
-  preset: str
-  seed: int
-  deterministic: bool
-  env: tuple[tuple[str, Any], ...]
-  z_grid: Floats
-  demos: DemosSection
-  policy: PolicySection
-  train: TrainSection
-  rollouts: RolloutsSection
-  mil: MilSection
-  classifier: ClassifierSection
-  branches: BranchesSection
-  eval: EvalSection
-  videos: VideosSection
+  preset: str = "full"
+  seed: int = 0
+  deterministic: bool = True
+  env: tuple[tuple[str, Any], ...] = ()
+  demos: DemosSection = dataclasses.field(default_factory=DemosSection)
+  policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+  train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+  rollouts: RolloutsSection = dataclasses.field(default_factory=RolloutsSection)
+  mil: MILConfig = dataclasses.field(default_factory=MILConfig)
+  z_grid: Floats = (1.5, 1.75, 2.0, 2.25)
+  classifier: ClassifierConfig = dataclasses.field(default_factory=ClassifierConfig)
+  eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+  branches: BranchesSection = dataclasses.field(default_factory=BranchesSection)
+  videos: VideosSection = dataclasses.field(default_factory=VideosSection)
+
+  def __post_init__(self):
+    settings.check(len(self.z_grid) > 0, self, "z_grid", "empty grid")
+    settings.check(all(0.0 < z < 5.0 for z in self.z_grid), self, "z_grid",
+                   f"z thresholds must lie in (0, 5), got {tuple(self.z_grid)}")
+
+  @classmethod
+  def defaults(cls, task: str) -> "RunConfig":
+    """Every field at its default (the sections of ``SECTIONS``)."""
+    return cls(task=task, **{name: kind() for name, kind in SECTIONS.items()})
 
   @classmethod
   def of(cls, cfg) -> "RunConfig":
     """The typed view of ``cfg`` (a ConfigDict or nested mapping with every field; a config.json read
     back is migrated first, see ``config.config_from_dict``); a RunConfig is returned as it is.
-    Raises ValueError naming a field that is missing or that no section has."""
+
+    Raises:
+      FieldNameError: a field that is missing or that no section has, named.
+      ValueError: "config.<section>.<field>: ..." for a setting out of range.
+    """
     if isinstance(cfg, RunConfig):
       return cfg
-    _check_names("", {f.name for f in dataclasses.fields(cls)}, set(cfg.keys()))
+    _check_names("", set(_TOP) | set(SECTIONS), set(cfg.keys()))
     values = {name: _section(name, kind, cfg[name]) for name, kind in SECTIONS.items()}
-    values.update({f.name: _frozen(cfg[f.name]) for f in dataclasses.fields(cls) if f.name not in values})
+    values.update({name: _frozen(cfg[name]) for name in _TOP})
     values["env"] = tuple(sorted((str(k), _frozen(v)) for k, v in dict(cfg["env"]).items()))
-    return cls(**values)
+    with _named(""):
+      return cls(**values)
+
+
+_TOP = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name not in SECTIONS)
 
 
 def _check_names(where: str, expected: set[str], got: set[str]) -> None:
   extra, missing = sorted(got - expected), sorted(expected - got)
   if extra:
-    raise ValueError(f"config{where}: unknown field {extra[0]!r} (known: {sorted(expected)})")
+    raise FieldNameError(f"config{where}: unknown field {extra[0]!r} (known: {sorted(expected)})")
   if missing:
-    raise ValueError(f"config{where}: no field {missing[0]!r} (a partial config? build it with config.base_config)")
+    raise FieldNameError(f"config{where}: no field {missing[0]!r} (a partial config? build it with config.base_config)")
+
+
+class _named:
+  """Re-raises a section's SettingError as "config.<section>.<field>: ..." (the field the CLI sets)."""
+
+  def __init__(self, section: str):
+    self.prefix = f"{section}." if section else ""
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, kind, e, tb):
+    if isinstance(e, settings.SettingError):
+      raise ValueError(f"config.{self.prefix}{e.field}: {e}") from e
+    return False
 
 
 def _section(name: str, kind: type, values) -> Any:
-  fields = {f.name for f in dataclasses.fields(kind)}
-  _check_names(f".{name}", fields, set(values.keys()))
-  return kind(**{f: _frozen(values[f]) for f in fields})
+  names = settings.setting_names(kind)
+  _check_names(f".{name}", set(names), set(values.keys()))
+  with _named(name):
+    return kind(**{f: _frozen(values[f]) for f in names})
 
 
 def _frozen(value):
@@ -191,3 +268,41 @@ def _frozen(value):
   if isinstance(value, (list, tuple)):
     return tuple(_frozen(v) for v in value)
   return value
+
+
+def section_dict(section: Any) -> ml_collections.ConfigDict:
+  """The ConfigDict section of a section instance: its settings in declaration order (a None
+  default of an ``optional`` field as a typed placeholder)."""
+  d = ml_collections.ConfigDict()
+  for f in settings.setting_fields(type(section)):
+    value = getattr(section, f.name)
+    kind = settings.placeholder_type(f)
+    d[f.name] = ml_collections.config_dict.placeholder(kind) if value is None and kind else value
+  return d
+
+
+def config_dict(run: RunConfig) -> ml_collections.ConfigDict:
+  """The ConfigDict of a RunConfig: what the CLI overrides, config.json stores and the stage
+  fingerprints hash; ``RunConfig.of`` of it gives ``run`` back."""
+  c = ml_collections.ConfigDict()
+  for f in dataclasses.fields(run):
+    value = getattr(run, f.name)
+    if f.name in SECTIONS:
+      c[f.name] = section_dict(value)
+    elif f.name == "env":
+      c.env = ml_collections.ConfigDict(dict(value))
+    else:
+      c[f.name] = value
+  return c
+
+
+def default_section(name: str) -> ml_collections.ConfigDict:
+  """The ConfigDict section ``name`` at its defaults."""
+  return section_dict(SECTIONS[name]())
+
+
+def as_before() -> dict[str, Any]:
+  """"section.field" -> the value that a config.json without the field means, for every field
+  declared with ``settings.added``."""
+  return {f"{name}.{field}": value for name, kind in SECTIONS.items()
+          for field, value in settings.as_before(kind).items()}

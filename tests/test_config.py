@@ -167,18 +167,20 @@ def _config_files():
 
 
 def test_typed_config_holds_every_field_of_every_config_file_and_preset():
-  """sections.RunConfig lists the same fields as config.py's sections, for every task's config file
-  and preset, with the same values (sequences as tuples); it is frozen, and building it twice is
-  the identity."""
+  """sections.RunConfig lists the same fields as the ConfigDict, for every task's config file and
+  preset, with the same values (sequences as tuples); the ConfigDict derived from it is the config
+  itself; it is frozen, and building it twice is the identity."""
   import dataclasses
-  from ppguide_jax.sections import RunConfig, SECTIONS
+  from ppguide_jax.settings import settings_of
+  from ppguide_jax.sections import RunConfig, SECTIONS, config_dict
   for task in _config_files():
     for preset in ("full", "hetero", "smoke", "ci") if task != "fork" else ("full", "smoke", "ci"):
       c = preset_config(task, preset)
       run = RunConfig.of(c)
       typed = {f.name: getattr(run, f.name) for f in dataclasses.fields(run)}
-      typed = {k: dataclasses.asdict(v) if k in SECTIONS else dict(v) if k == "env" else v for k, v in typed.items()}
+      typed = {k: settings_of(v) if k in SECTIONS else dict(v) if k == "env" else v for k, v in typed.items()}
       assert typed == c.to_dict(), (task, preset)
+      assert config_dict(run).to_dict() == c.to_dict(), (task, preset)
       assert RunConfig.of(run) is run
   assert set(SECTIONS) == {k for k, v in default_config("square").items() if hasattr(v, "items")} - {"env"}
   with pytest.raises(dataclasses.FrozenInstanceError):
@@ -228,3 +230,59 @@ def test_the_runner_refuses_a_field_no_section_has_in_one_line(tmp_path):
   with pytest.raises(PipelineError, match=r"config\.eval: unknown field 'test_episode'.*--config"):
     pipeline.run(c, str(tmp_path / "work"))
   assert not (tmp_path / "work").exists() or not os.listdir(tmp_path / "work")
+
+
+def test_a_setting_is_one_field_on_its_section(monkeypatch):
+  """A field on a section's dataclass is all a new setting takes: it appears in the ConfigDict (its
+  default, overridable), in the typed view and in the fingerprint of the stage that reads the
+  section; declared with ``settings.added``, old work directories keep their fingerprints."""
+  import dataclasses
+  from ppguide_jax import config as config_lib
+  from ppguide_jax import sections, settings
+  from ppguide_jax.mil.train import MILConfig
+  from ppguide_jax.sections import RunConfig
+
+  @dataclasses.dataclass(frozen=True)
+  class MILWithTemperature(MILConfig):
+    temperature: float = 1.0
+
+  before = fingerprints(base_config("square", "ci"))
+  monkeypatch.setitem(sections.SECTIONS, "mil", MILWithTemperature)
+  c = base_config("square", "ci")
+  assert c.mil.temperature == 1.0
+  run = validate_config(c)
+  assert isinstance(run.mil, MILWithTemperature) and run.mil.temperature == 1.0
+  after = fingerprints(c)
+  assert all(after[s] == before[s] for s in ("demos", "policy", "rollouts")) and after["mil"] != before["mil"]
+  c.mil.temperature = 2.0  # as --config.mil.temperature=2.0
+  assert RunConfig.of(c).mil.temperature == 2.0 and fingerprints(c)["mil"] != after["mil"]
+
+  @dataclasses.dataclass(frozen=True)
+  class MILWithAdded(MILConfig):
+    temperature: float = settings.added(1.0, as_before=1.0)
+
+  monkeypatch.setitem(sections.SECTIONS, "mil", MILWithAdded)
+  # config.AS_BEFORE is derived from the sections when the module loads; here the section changed later.
+  monkeypatch.setattr(config_lib, "AS_BEFORE", sections.as_before())
+  assert config_lib.AS_BEFORE["mil.temperature"] == 1.0
+  assert fingerprints(base_config("square", "ci")) == before
+  old = config_lib.config_from_dict(_without_temperature())
+  assert old.mil.temperature == 1.0 and fingerprints(old) == before
+
+
+def _without_temperature():
+  """square ci's config.json as written before mil.temperature existed."""
+  d = base_config("square", "ci").to_dict()
+  del d["mil"]["temperature"]
+  return d
+
+
+def test_settings_not_in_the_config_dict():
+  """Env-derived and library-only fields of a section are not settings: not in the ConfigDict."""
+  c = base_config("square", "full")
+  for section, name in (("policy", "obs_dim"), ("policy", "act_dim"), ("policy", "cond_predict_scale"),
+                        ("train", "ema_power"), ("train", "adam_b1"), ("mil", "batch_size")):
+    assert name not in c[section], (section, name)
+  assert c.policy.num_inference_steps is None
+  c.policy.num_inference_steps = 10  # a typed placeholder: an int override parses
+  assert validate_config(c).policy.num_inference_steps == 10

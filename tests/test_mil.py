@@ -99,7 +99,7 @@ def _planted_bags(key, n=96, l=10):
 
 def test_training_attends_to_the_planted_instance():
   bags, pos = _planted_bags(jax.random.key(7))
-  cfg = MILConfig(encoder_dims=(64,), attention_dim=32, steps=300, batch_size=32)
+  cfg = MILConfig(encoder_dims=(64,), attention_dim=32, num_steps=300, batch_size=32)
   params, losses = train_mil(jax.random.key(8), bags, cfg, learning_rate=3e-3)
   losses = np.asarray(losses)
   assert losses.shape == (300,) and np.isfinite(losses).all()
@@ -118,7 +118,7 @@ def test_training_attends_to_the_planted_instance():
 
 def test_bad_inputs_raise():
   bags, _ = _planted_bags(jax.random.key(10), n=4, l=6)
-  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, steps=2)
+  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, num_steps=2)
   key = jax.random.key(0)
   with pytest.raises(ValueError, match="obs_chunks"):
     train_mil(key, bags.replace(obs_chunks=bags.obs_chunks[:, :5]), cfg)
@@ -127,7 +127,7 @@ def test_bad_inputs_raise():
   with pytest.raises(ValueError, match="act_chunks.*NaN"):
     train_mil(key, bags.replace(act_chunks=bags.act_chunks.at[0, 0, 0, 0].set(jnp.nan)), cfg)
   with pytest.raises(ValueError, match="steps"):
-    train_mil(key, bags, MILConfig(steps=0))
+    train_mil(key, bags, MILConfig(num_steps=0))
   with pytest.raises(ValueError, match="learning_rate"):
     train_mil(key, bags, cfg, learning_rate=0.0)
   with pytest.raises(ValueError, match="learning_rate"):
@@ -149,7 +149,7 @@ def _random_label_bags(key, n):
 def test_fit_mil_tracks_held_out_loss_and_selects_its_best_step():
   train = _random_label_bags(jax.random.key(20), 64)
   val = _random_label_bags(jax.random.key(21), 32)
-  cfg = MILConfig(encoder_dims=(32,), attention_dim=16, steps=200)
+  cfg = MILConfig(encoder_dims=(32,), attention_dim=16, num_steps=200)
   key = jax.random.key(22)
   last, hist = fit_mil(key, train, cfg, val_bags=val, learning_rate=3e-3)
   base_params, base_losses = train_mil(key, train, cfg, learning_rate=3e-3)
@@ -177,7 +177,7 @@ def test_fit_mil_tracks_held_out_loss_and_selects_its_best_step():
 
 def test_fit_mil_bad_select_and_val_bags_raise():
   bags, _ = _planted_bags(jax.random.key(10), n=4, l=6)
-  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, steps=2)
+  cfg = MILConfig(encoder_dims=(8,), attention_dim=4, num_steps=2)
   key = jax.random.key(0)
   with pytest.raises(ValueError, match="select"):
     fit_mil(key, bags, cfg, val_bags=bags, select="best")

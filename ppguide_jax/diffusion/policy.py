@@ -7,6 +7,7 @@ belong to the observed past.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Optional, Sequence
 
 import jax
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ppguide_jax import settings
 from ppguide_jax.diffusion import sampler as sampler_lib
 from ppguide_jax.diffusion import schedule as sched_lib
 from ppguide_jax.diffusion.unet import COMPUTE_DTYPES, CONV_IMPLS, ConditionalUnet1D
@@ -21,10 +23,12 @@ from ppguide_jax.diffusion.unet import COMPUTE_DTYPES, CONV_IMPLS, ConditionalUn
 
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig:
-  """Static description of a diffusion policy (hashable: closed over by jitted factories).
+  """Static description of a diffusion policy (hashable: closed over by jitted factories); the
+  run config's ``policy`` section (Diffusion Policy's low-dim CNN defaults).
 
   Attributes:
-    obs_dim, act_dim: observation and action sizes.
+    obs_dim, act_dim: observation and action sizes; None in the run config's section (the
+      pipeline sets them from the task env), required to build a policy.
     obs_horizon: T_o, observations the policy conditions on.
     pred_horizon: T_p, actions predicted per call.
     action_horizon: T_a, actions executed per call.
@@ -34,12 +38,13 @@ class PolicyConfig:
     sampler: "ddpm" or "ddim".
     num_inference_steps: denoising steps at inference (None = N; DDIM typically 10-16).
     conv_impl: "im2col" or "xla".
-    inference_dtype: computation dtype of the U-Net when sampling, "float32" or "bfloat16"
-      (matmuls and activations in bf16; GroupNorm statistics, the sampler's update and the
-      returned eps in float32). Training always computes in float32.
+    inference_dtype: computation dtype of the U-Net when sampling (rollouts, evaluation),
+      "float32" or "bfloat16" (matmuls and activations in bf16; GroupNorm statistics, the
+      sampler's update and the returned eps in float32). Training always computes in float32,
+      so this field does not re-train the policy.
   """
-  obs_dim: int
-  act_dim: int
+  obs_dim: Optional[int] = settings.derived()
+  act_dim: Optional[int] = settings.derived()
   obs_horizon: int = 2
   pred_horizon: int = 16
   action_horizon: int = 8
@@ -47,48 +52,45 @@ class PolicyConfig:
   diffusion_step_embed_dim: int = 256
   kernel_size: int = 5
   n_groups: int = 8
-  cond_predict_scale: bool = True
+  cond_predict_scale: bool = settings.fixed(True)
   num_train_steps: int = 100
   schedule: str = "squaredcos_cap_v2"
   sampler: str = "ddpm"
-  num_inference_steps: Optional[int] = None
+  num_inference_steps: Optional[int] = settings.optional(int)
   conv_impl: str = "im2col"
-  inference_dtype: str = "float32"
+  inference_dtype: str = settings.added("float32", as_before="float32")
 
   def __post_init__(self):
     object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
+    check = functools.partial(settings.check, owner=self)
     for name in ("obs_dim", "act_dim", "obs_horizon", "pred_horizon", "action_horizon",
                  "num_train_steps", "kernel_size", "n_groups", "diffusion_step_embed_dim"):
       value = getattr(self, name)
-      if not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"PolicyConfig.{name} must be a positive integer, got {value!r}")
-    if self.action_horizon > self.pred_horizon:
-      raise ValueError(f"PolicyConfig.action_horizon (T_a={self.action_horizon}) must be <= "
-                       f"pred_horizon (T_p={self.pred_horizon})")
-    if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
-      raise ValueError(f"PolicyConfig: executed actions chunk[T_o-1 : T_o-1+T_a] = "
-                       f"[{self.obs_horizon - 1}:{self.obs_horizon - 1 + self.action_horizon}] "
-                       f"exceed pred_horizon T_p={self.pred_horizon}")
-    if self.schedule not in sched_lib.SCHEDULE_KINDS:
-      raise ValueError(f"PolicyConfig.schedule {self.schedule!r} unknown; expected one of "
-                       f"{sched_lib.SCHEDULE_KINDS}")
-    if self.sampler not in sampler_lib.SAMPLER_METHODS:
-      raise ValueError(f"PolicyConfig.sampler {self.sampler!r} unknown; expected one of "
-                       f"{sampler_lib.SAMPLER_METHODS}")
-    if self.conv_impl not in CONV_IMPLS:
-      raise ValueError(f"PolicyConfig.conv_impl {self.conv_impl!r} unknown; expected one of {CONV_IMPLS}")
-    if self.inference_dtype not in COMPUTE_DTYPES:
-      raise ValueError(f"PolicyConfig.inference_dtype {self.inference_dtype!r} unknown; expected one of "
-                       f"{tuple(COMPUTE_DTYPES)}")
-    if not self.down_dims or any(d % self.n_groups for d in self.down_dims):
-      raise ValueError(f"PolicyConfig.down_dims {self.down_dims} must be non-empty and divisible "
-                       f"by n_groups={self.n_groups}")
-    if self.pred_horizon % (2 ** (len(self.down_dims) - 1)):
-      raise ValueError(f"PolicyConfig.pred_horizon={self.pred_horizon} must be divisible by "
-                       f"2**(len(down_dims)-1)={2 ** (len(self.down_dims) - 1)}")
-    if self.num_inference_steps is not None and not 1 <= self.num_inference_steps <= self.num_train_steps:
-      raise ValueError(f"PolicyConfig.num_inference_steps={self.num_inference_steps} must be in "
-                       f"[1, num_train_steps={self.num_train_steps}]")
+      if value is None and name in ("obs_dim", "act_dim"):
+        continue  # the run config's section: set from the env
+      check(isinstance(value, (int, np.integer)) and value >= 1, field=name,
+            msg=f"must be a positive integer, got {value!r}")
+    check(self.action_horizon <= self.pred_horizon, field="action_horizon",
+          msg=f"(T_a={self.action_horizon}) must be <= pred_horizon (T_p={self.pred_horizon})")
+    check(self.obs_horizon - 1 + self.action_horizon <= self.pred_horizon, field="action_horizon",
+          msg=f"with obs_horizon: executed actions chunk[T_o-1 : T_o-1+T_a] = "
+              f"[{self.obs_horizon - 1}:{self.obs_horizon - 1 + self.action_horizon}] "
+              f"exceed pred_horizon T_p={self.pred_horizon}")
+    check(self.schedule in sched_lib.SCHEDULE_KINDS, field="schedule",
+          msg=f"{self.schedule!r} unknown; expected one of {sched_lib.SCHEDULE_KINDS}")
+    check(self.sampler in sampler_lib.SAMPLER_METHODS, field="sampler",
+          msg=f"{self.sampler!r} unknown; expected one of {sampler_lib.SAMPLER_METHODS}")
+    check(self.conv_impl in CONV_IMPLS, field="conv_impl",
+          msg=f"{self.conv_impl!r} unknown; expected one of {CONV_IMPLS}")
+    check(self.inference_dtype in COMPUTE_DTYPES, field="inference_dtype",
+          msg=f"{self.inference_dtype!r} unknown; expected one of {tuple(COMPUTE_DTYPES)}")
+    check(bool(self.down_dims) and not any(d % self.n_groups for d in self.down_dims), field="down_dims",
+          msg=f"{self.down_dims} must be non-empty and divisible by n_groups={self.n_groups}")
+    check(not self.pred_horizon % (2 ** (len(self.down_dims) - 1)), field="pred_horizon",
+          msg=f"={self.pred_horizon} must be divisible by 2**(len(down_dims)-1)={2 ** (len(self.down_dims) - 1)}")
+    check(self.num_inference_steps is None or 1 <= self.num_inference_steps <= self.num_train_steps,
+          field="num_inference_steps",
+          msg=f"={self.num_inference_steps} must be in [1, num_train_steps={self.num_train_steps}]")
 
   @property
   def cond_dim(self) -> int:

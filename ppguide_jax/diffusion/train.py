@@ -8,6 +8,7 @@ One epoch is one jitted ``lax.scan`` over its minibatches.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from typing import Callable, Optional, Sequence
@@ -18,7 +19,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppguide_jax import checkpoint
+from ppguide_jax import checkpoint, settings
 from ppguide_jax.diffusion.windows import Windows
 from ppguide_jax.diffusion import schedule as sched_lib
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyParams, fit_normalizer
@@ -26,37 +27,46 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyPara
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-  """Optimisation settings (defaults are the Diffusion Policy reference's)."""
+  """Training of the base policy: its epochs, the saved checkpoints and the optimiser; the run
+  config's ``train`` section (defaults are the Diffusion Policy reference's).
+
+  Attributes:
+    num_epochs: passes over the training windows.
+    checkpoint_epochs: epochs whose EMA parameters are saved (kept sorted).
+    batch_size: windows per step.
+    learning_rate, weight_decay, warmup_steps: AdamW with linear warm-up and cosine decay.
+    adam_b1, adam_b2, ema_*: the reference's optimiser and EMA (not run settings).
+    resume_every: also save the resumable state every this many epochs.
+  """
   num_epochs: int = 550
   checkpoint_epochs: Sequence[int] = (250, 300, 350, 400, 450, 500, 550)
   batch_size: int = 256
   learning_rate: float = 1e-4
-  adam_b1: float = 0.95
-  adam_b2: float = 0.999
+  adam_b1: float = settings.fixed(0.95)
+  adam_b2: float = settings.fixed(0.999)
   weight_decay: float = 1e-6
   warmup_steps: int = 500
-  ema_power: float = 0.75
-  ema_inv_gamma: float = 1.0
-  ema_min: float = 0.0
-  ema_max: float = 0.9999
-  resume_every: int = 50  # also save the resumable state every this many epochs
+  ema_power: float = settings.fixed(0.75)
+  ema_inv_gamma: float = settings.fixed(1.0)
+  ema_min: float = settings.fixed(0.0)
+  ema_max: float = settings.fixed(0.9999)
+  resume_every: int = 50
 
   def __post_init__(self):
     object.__setattr__(self, "checkpoint_epochs", tuple(sorted(int(e) for e in self.checkpoint_epochs)))
-    if not self.learning_rate > 0:
-      raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate}")
+    check = functools.partial(settings.check, owner=self)
+    check(self.learning_rate > 0, field="learning_rate", msg=f"must be > 0, got {self.learning_rate}")
     for name in ("num_epochs", "batch_size", "resume_every"):
-      if getattr(self, name) < 1:
-        raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-    if self.warmup_steps < 0 or self.weight_decay < 0:
-      raise ValueError("TrainConfig.warmup_steps and weight_decay must be >= 0")
+      check(getattr(self, name) >= 1, field=name, msg=f"must be >= 1, got {getattr(self, name)}")
+    check(self.warmup_steps >= 0, field="warmup_steps", msg=f"must be >= 0, got {self.warmup_steps}")
+    check(self.weight_decay >= 0, field="weight_decay", msg=f"must be >= 0, got {self.weight_decay}")
     if not 0.0 <= self.ema_min <= self.ema_max < 1.0 or self.ema_power <= 0 or self.ema_inv_gamma <= 0:
       raise ValueError(f"TrainConfig EMA settings invalid: need 0 <= ema_min <= ema_max < 1, power > 0, "
                        f"inv_gamma > 0 (got {self.ema_min}, {self.ema_max}, {self.ema_power}, {self.ema_inv_gamma})")
     bad = [e for e in self.checkpoint_epochs if not 1 <= e <= self.num_epochs]
-    if bad or not self.checkpoint_epochs:
-      raise ValueError(f"TrainConfig.checkpoint_epochs must be non-empty and within [1, num_epochs="
-                       f"{self.num_epochs}], got {self.checkpoint_epochs}")
+    check(not bad and bool(self.checkpoint_epochs), field="checkpoint_epochs",
+          msg=f"must be non-empty and within [1, num_epochs={self.num_epochs}] (epochs beyond "
+              f"train.num_epochs), got {self.checkpoint_epochs}")
 
 
 @struct.dataclass

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ppguide_jax import settings
 from ppguide_jax.mil.relabel import NUM_CLASSES
 
 IMBALANCE_MODES = ("weighted", "balanced", "none")
@@ -162,6 +163,51 @@ def classifier_mode_config(mode: str, *, hidden_dims=(256, 256), steps: int = 20
   return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=32 if noise_actions else 0, steps=steps,
                           batch_size=batch_size, imbalance=imbalance, noise_actions=noise_actions)
 
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassifierConfig:
+  """The guide classifiers, one per z threshold, trained in one vmapped call; the run config's
+  ``classifier`` section (``train_config()`` gives the library's GuideTrainConfig).
+
+  Attributes:
+    hidden_dims: MLP widths.
+    num_steps: Adam steps.
+    batch_size: instances per step.
+    learning_rate: Adam step size (traced in ``train_guide_classifiers``).
+    imbalance: "weighted", "balanced" or "none" (GuideTrainConfig).
+    noise_actions: train on noised chunks x_k at random diffusion steps.
+    mode: "paper": PPGuide's classifier (clean chunks, no step input, plain cross-entropy:
+      imbalance and noise_actions are then ignored); "noise_aware": noised chunks with k as
+      input, ``imbalance`` as set (this library's earlier default; a config without the field
+      means it).
+  """
+  hidden_dims: tuple[int, ...] = (256, 256)
+  num_steps: int = 3000
+  batch_size: int = 512
+  learning_rate: float = 1e-3
+  imbalance: str = "weighted"
+  noise_actions: bool = True
+  mode: str = settings.added("paper", as_before="noise_aware")
+
+  def __post_init__(self):
+    check = functools.partial(settings.check, owner=self)
+    check(self.mode in CLASSIFIER_MODES, field="mode", msg=f"must be 'paper' or 'noise_aware', got {self.mode!r}")
+    check(self.imbalance in IMBALANCE_MODES, field="imbalance",
+          msg=f"must be one of {IMBALANCE_MODES}, got {self.imbalance!r}")
+    settings.check_at_least_one(self, "num_steps", "batch_size")
+    check(all(d >= 1 for d in self.hidden_dims), field="hidden_dims", msg=f"must be positive, got {self.hidden_dims}")
+    check(self.learning_rate > 0, field="learning_rate", msg=f"must be > 0, got {self.learning_rate}")
+
+  def train_config(self, **overrides) -> GuideTrainConfig:
+    """The GuideTrainConfig of this section's mode; ``overrides`` replace hidden_dims, num_steps,
+    batch_size, imbalance or noise_actions (the action-value guide's own widths and steps)."""
+    kw = dict(hidden_dims=self.hidden_dims, num_steps=self.num_steps, batch_size=self.batch_size,
+              imbalance=self.imbalance, noise_actions=self.noise_actions)
+    kw.update(overrides)
+    return classifier_mode_config(self.mode, hidden_dims=tuple(kw["hidden_dims"]), steps=kw["num_steps"],
+                                  batch_size=kw["batch_size"], imbalance=kw["imbalance"],
+                                  noise_actions=kw["noise_actions"])
 
 def class_weights(labels: jax.Array) -> jax.Array:
   """Inverse-frequency class weights from valid labels (sklearn's "balanced" rule).

@@ -16,39 +16,78 @@ import numpy as np
 import optax
 from flax import struct
 
+from ppguide_jax import settings
 from ppguide_jax.mil.bags import Bags, check_bags
 from ppguide_jax.mil.model import GatedAttentionMIL
+
+SELECT_MODES = ("last", "best_val")
 
 
 @dataclasses.dataclass(frozen=True)
 class MILConfig:
-  """Static settings of the MIL model and its training loop.
+  """Static settings of the MIL model and its training loop; the run config's ``mil`` section
+  (gated-attention MIL; the z-score relabelling grid is the run config's top-level ``z_grid``).
 
   Attributes:
     encoder_dims: instance-encoder widths; the last is the embedding size (reference 500).
     attention_dim: gated-attention hidden size (reference 128).
-    steps: number of Adam steps.
+    num_steps: number of Adam steps.
+    learning_rate: Adam step size (Ilse et al. use 5e-4); ``fit_mil`` takes it traced.
+    weight_decay: coupled L2, as the reference's torch Adam(weight_decay=1e-4).
+    val_fraction: share of the bags the pipeline's mil stage holds out of MIL training (a seeded
+      random split) to measure how well its success prediction generalises: train accuracy 1.0
+      next to a held-out one near the majority share means the MIL memorised its bags and its
+      attention is not to be trusted. Held-out bags still get attention and labels. 0 trains on
+      every bag and measures nothing.
+    select: which parameters label the instances: "last" (after num_steps updates, the paper's
+      fixed schedule) or "best_val" (those of the step with the lowest held-out BCE: early
+      stopping, needs val_fraction > 0). The stage summary gives the held-out curve's minimum
+      either way.
+    skip_calls: the pipeline masks the first calls of every bag out of the MIL, relabelling and
+      classifier training (0 = the paper's bags; see pipeline.artifacts.load_bags).
     batch_size: bags per step; None (default) trains full-batch, otherwise each step draws
-      ``batch_size`` distinct bags at random.
+      ``batch_size`` distinct bags at random (not a run setting).
   """
-  encoder_dims: tuple[int, ...] = (500,)
+  encoder_dims: tuple[int, ...] = (256,)
   attention_dim: int = 128
-  steps: int = 1000
-  batch_size: Optional[int] = None
+  num_steps: int = 2000
+  learning_rate: float = 1e-3
+  weight_decay: float = 1e-4
+  val_fraction: float = 0.2
+  select: str = "last"
+  skip_calls: int = 0
+  batch_size: Optional[int] = settings.fixed(None)
+
+  def __post_init__(self):
+    object.__setattr__(self, "encoder_dims", tuple(self.encoder_dims))
+    check = functools.partial(settings.check, owner=self)
+    check(isinstance(self.num_steps, (int, np.integer)) and self.num_steps >= 1, field="num_steps",
+          msg=f"must be a positive integer, got {self.num_steps!r}")
+    check(self.batch_size is None or (isinstance(self.batch_size, (int, np.integer)) and self.batch_size >= 1),
+          field="batch_size", msg=f"must be None or a positive integer, got {self.batch_size!r}")
+    check(self.attention_dim >= 1 and all(d >= 1 for d in self.encoder_dims), field="encoder_dims",
+          msg=f"sizes must be positive, got encoder_dims={self.encoder_dims}, attention_dim={self.attention_dim}")
+    check(self.learning_rate > 0, field="learning_rate", msg=f"must be > 0, got {self.learning_rate}")
+    check(self.weight_decay >= 0, field="weight_decay", msg=f"must be >= 0, got {self.weight_decay}")
+    check(0.0 <= self.val_fraction < 1.0, field="val_fraction", msg=f"must be in [0, 1), got {self.val_fraction}")
+    check(self.select in SELECT_MODES, field="select", msg=f"must be 'last' or 'best_val', got {self.select!r}")
+    check(self.select != "best_val" or self.val_fraction > 0, field="select",
+          msg="'best_val' needs held-out bags: mil.val_fraction > 0")
+    check(self.skip_calls >= 0, field="skip_calls", msg=f"must be >= 0, got {self.skip_calls}")
 
   def model(self) -> GatedAttentionMIL:
     return GatedAttentionMIL(encoder_dims=tuple(self.encoder_dims), attention_dim=self.attention_dim)
 
   def validate(self) -> None:
-    """Raises ValueError naming the field that is out of range."""
-    if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
-      raise ValueError(f"MILConfig.steps must be a positive integer, got {self.steps!r}")
-    if self.batch_size is not None and (not isinstance(self.batch_size, (int, np.integer))
-                                        or self.batch_size < 1):
-      raise ValueError(f"MILConfig.batch_size must be None or a positive integer, got {self.batch_size!r}")
-    if self.attention_dim < 1 or any(d < 1 for d in self.encoder_dims):
-      raise ValueError(f"MILConfig sizes must be positive, got encoder_dims={self.encoder_dims}, "
-                       f"attention_dim={self.attention_dim}")
+    """Raises ValueError naming the field that is out of range (as construction does)."""
+    self.__post_init__()
+
+  def compiled(self) -> "MILConfig":
+    """The fields the compiled loop closes over: the rates (traced) and the stage's split
+    settings at their defaults, so a sweep over them compiles once."""
+    return dataclasses.replace(self, learning_rate=MILConfig.learning_rate, weight_decay=MILConfig.weight_decay,
+                               val_fraction=MILConfig.val_fraction, select=MILConfig.select,
+                               skip_calls=MILConfig.skip_calls)
 
 
 @struct.dataclass
@@ -120,8 +159,6 @@ class MILHistory:
   selected_step: jax.Array
 
 
-SELECT_MODES = ("last", "best_val")
-
 
 @functools.partial(jax.jit, static_argnames=("cfg", "select"))
 def _train_mil(key: jax.Array, bags: Bags, val_bags: Optional[Bags], learning_rate: jax.Array,
@@ -165,7 +202,7 @@ def _train_mil(key: jax.Array, bags: Bags, val_bags: Optional[Bags], learning_ra
   # The best-so-far carry holds parameters only when they are selected by held-out loss.
   best = (jnp.full((), jnp.inf, jnp.float32), jnp.zeros((), jnp.int32),
           params if select == "best_val" and val_bags is not None else None)
-  (state, best), (losses, val_losses) = jax.lax.scan(step, (state, best), None, length=cfg.steps)
+  (state, best), (losses, val_losses) = jax.lax.scan(step, (state, best), None, length=cfg.num_steps)
   best_step = jnp.where(jnp.all(jnp.isnan(val_losses)), 0, jnp.nanargmin(val_losses)).astype(jnp.int32)
   if best[2] is None:
     params, selected = state.params, state.step
@@ -187,22 +224,22 @@ def _check_training_bags(name: str, bags: Bags) -> Bags:
 
 
 def fit_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
-            val_bags: Optional[Bags] = None, select: str = "last",
-            learning_rate: float | jax.Array = 5e-4,
-            weight_decay: float | jax.Array = 1e-4) -> tuple[Any, MILHistory]:
+            val_bags: Optional[Bags] = None, select: Optional[str] = None,
+            learning_rate: Optional[float | jax.Array] = None,
+            weight_decay: Optional[float | jax.Array] = None) -> tuple[Any, MILHistory]:
   """Trains a GatedAttentionMIL on ``bags``, tracking the BCE of held-out ``val_bags``.
 
   Args:
     key: PRNG key (parameter init and minibatch draws).
     bags: training Bags with obs_chunks (N, L, T_o, obs_dim), act_chunks (N, L, T_p, act_dim),
       mask (N, L), success (N,).
-    cfg: static MILConfig (sizes, steps, batch size).
+    cfg: MILConfig (sizes, steps, batch size; the defaults of the three arguments below).
     val_bags: optional held-out Bags (M, L, ...), same instance shapes; never trained on.
-    select: "last" returns the parameters after ``cfg.steps`` updates (the paper's fixed
-      schedule); "best_val" those of the step with the lowest held-out BCE (early stopping;
-      needs ``val_bags``).
-    learning_rate: Adam step size (Ilse et al. use 5e-4); may be traced.
-    weight_decay: L2 coefficient added to the gradient (reference 1e-4); may be traced.
+    select: None (``cfg.select``); "last" returns the parameters after ``cfg.num_steps``
+      updates (the paper's fixed schedule); "best_val" those of the step with the lowest
+      held-out BCE (early stopping; needs ``val_bags``).
+    learning_rate: Adam step size (None: ``cfg.learning_rate``); may be traced.
+    weight_decay: L2 coefficient added to the gradient (None: ``cfg.weight_decay``); may be traced.
 
   Returns:
     params: parameters of ``cfg.model()``.
@@ -214,6 +251,9 @@ def fit_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
       "best_val" without held-out bags.
   """
   cfg.validate()
+  select = cfg.select if select is None else select
+  learning_rate = cfg.learning_rate if learning_rate is None else learning_rate
+  weight_decay = cfg.weight_decay if weight_decay is None else weight_decay
   if select not in SELECT_MODES:
     raise ValueError(f"select must be one of {SELECT_MODES}, got {select!r}")
   if select == "best_val" and val_bags is None:
@@ -229,31 +269,31 @@ def fit_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
   if _is_concrete(weight_decay) and not np.asarray(weight_decay) >= 0:
     raise ValueError(f"weight_decay must be >= 0, got {weight_decay!r}")
   return _train_mil(key, bags, val_bags, jnp.asarray(learning_rate, jnp.float32),
-                    jnp.asarray(weight_decay, jnp.float32), cfg=cfg, select=select)
+                    jnp.asarray(weight_decay, jnp.float32), cfg=cfg.compiled(), select=select)
 
 
 def train_mil(key: jax.Array, bags: Bags, cfg: MILConfig = MILConfig(), *,
-              learning_rate: float | jax.Array = 5e-4,
-              weight_decay: float | jax.Array = 1e-4) -> tuple[Any, jax.Array]:
+              learning_rate: Optional[float | jax.Array] = None,
+              weight_decay: Optional[float | jax.Array] = None) -> tuple[Any, jax.Array]:
   """Trains a GatedAttentionMIL on bags with BCE on the bag success label.
 
   Args:
     key: PRNG key (parameter init and minibatch draws).
     bags: Bags with obs_chunks (N, L, T_o, obs_dim), act_chunks (N, L, T_p, act_dim),
       mask (N, L), success (N,).
-    cfg: static MILConfig (sizes, steps, batch size).
-    learning_rate: Adam step size (Ilse et al. use 5e-4); may be traced.
-    weight_decay: L2 coefficient added to the gradient (reference 1e-4); may be traced.
+    cfg: MILConfig (sizes, steps, batch size).
+    learning_rate: Adam step size (None: ``cfg.learning_rate``); may be traced.
+    weight_decay: L2 coefficient added to the gradient (None: ``cfg.weight_decay``); may be traced.
 
   Returns:
     params: trained parameters of ``cfg.model()``.
-    losses: (cfg.steps,) training loss at each step (before that step's update).
+    losses: (cfg.num_steps,) training loss at each step (before that step's update).
 
   Raises:
     ValueError: inconsistent bag shapes, NaN/inf in valid instances, a non-positive
       step count or learning rate, or a negative weight decay.
   """
-  params, history = fit_mil(key, bags, cfg, learning_rate=learning_rate, weight_decay=weight_decay)
+  params, history = fit_mil(key, bags, cfg, select="last", learning_rate=learning_rate, weight_decay=weight_decay)
   return params, history.train_loss
 
 

@@ -1,11 +1,14 @@
 """Config sections -> library objects, the PRNG streams, and the pipeline's one printing function.
 
-Every stage builds its library objects (PolicyConfig, TrainConfig, MILConfig, GuideTrainConfig,
-the task env, the evaluator) from the run's typed config (``sections.RunConfig``; a ConfigDict with
-the same fields reads the same) through these, so a config field means the same in
-every stage; every stage draws its randomness from its own named stream of ``cfg.seed``.
+The run's typed config (``sections.RunConfig``) holds the library's PolicyConfig, TrainConfig and
+MILConfig as its sections; these add what a section cannot know (the env's sizes) and build the
+rest (GuideTrainConfig, the task env, the evaluator) the same way in every stage (a ConfigDict
+with the same fields reads the same); every stage draws its randomness from its own named stream
+of ``cfg.seed``.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import numpy as np
@@ -13,7 +16,7 @@ import numpy as np
 from ppguide_jax import envs, evaluate
 from ppguide_jax.diffusion.policy import PolicyConfig
 from ppguide_jax.diffusion.train import TrainConfig
-from ppguide_jax.guidance.classifier import GuideTrainConfig, classifier_mode_config
+from ppguide_jax.guidance.classifier import GuideTrainConfig
 from ppguide_jax.mil.train import MILConfig
 from ppguide_jax.sections import RunConfig
 
@@ -24,40 +27,28 @@ def log(msg: str) -> None:
 
 
 def policy_config(cfg: RunConfig, env) -> PolicyConfig:
-  p = cfg.policy
-  return PolicyConfig(obs_dim=env.observation_size, act_dim=env.action_size, obs_horizon=p.obs_horizon,
-                      pred_horizon=p.pred_horizon, action_horizon=p.action_horizon,
-                      down_dims=tuple(p.down_dims), diffusion_step_embed_dim=p.diffusion_step_embed_dim,
-                      kernel_size=p.kernel_size, n_groups=p.n_groups, num_train_steps=p.num_train_steps,
-                      schedule=p.schedule, sampler=p.sampler, num_inference_steps=p.num_inference_steps,
-                      conv_impl=p.conv_impl, inference_dtype=p.inference_dtype)
+  """The run's PolicyConfig (its ``policy`` section) with the env's observation and action sizes."""
+  return dataclasses.replace(RunConfig.of(cfg).policy, obs_dim=env.observation_size, act_dim=env.action_size)
 
 
 def train_config(cfg: RunConfig) -> TrainConfig:
-  t = cfg.train
-  return TrainConfig(num_epochs=t.num_epochs, checkpoint_epochs=tuple(t.checkpoint_epochs),
-                     batch_size=t.batch_size, learning_rate=t.learning_rate, weight_decay=t.weight_decay,
-                     warmup_steps=t.warmup_steps, resume_every=t.resume_every)
+  return RunConfig.of(cfg).train
 
 
 def mil_config(cfg: RunConfig) -> MILConfig:
-  return MILConfig(encoder_dims=tuple(cfg.mil.encoder_dims), attention_dim=cfg.mil.attention_dim,
-                   steps=cfg.mil.num_steps)
+  return RunConfig.of(cfg).mil
 
 
 def guide_config(cfg: RunConfig) -> GuideTrainConfig:
   """The z classifiers' GuideTrainConfig."""
-  c = cfg.classifier
-  return classifier_mode_config(c.mode, hidden_dims=tuple(c.hidden_dims), steps=c.num_steps,
-                                batch_size=c.batch_size, imbalance=c.imbalance, noise_actions=c.noise_actions)
+  return RunConfig.of(cfg).classifier.train_config()
 
 
 def value_guide_config(cfg: RunConfig) -> GuideTrainConfig:
   """The action-value guide's GuideTrainConfig: the classifiers' mode, its own widths and steps."""
-  c, b = cfg.classifier, cfg.branches
-  return classifier_mode_config(c.mode, hidden_dims=tuple(b.value_hidden_dims),
-                                steps=b.value_steps, batch_size=c.batch_size, imbalance="none",
-                                noise_actions=c.noise_actions)
+  run = RunConfig.of(cfg)
+  b = run.branches
+  return run.classifier.train_config(hidden_dims=b.value_hidden_dims, num_steps=b.value_steps, imbalance="none")
 
 
 def make_task_env(cfg: RunConfig):

@@ -52,12 +52,11 @@ def stage_mil(cfg: RunConfig, rollouts_dir: str, out: str) -> dict:
   key_train, key_split = jax.random.split(key)
   # Bag i is episode i % n of its checkpoint: one group per episode seed (same initial state).
   seeds = np.arange(bags.num_bags) % int(cfg.rollouts.episodes_per_checkpoint)
-  train_idx, val_idx = mil_split(bags.num_bags, float(cfg.mil.val_fraction), key_split, groups=seeds)
-  select = str(cfg.mil.select)
+  train_idx, val_idx = mil_split(bags.num_bags, float(mc.val_fraction), key_split, groups=seeds)
+  select = str(mc.select)
   train_bags = jax.tree.map(lambda a: a[train_idx], bags)
   val_bags = jax.tree.map(lambda a: a[val_idx], bags) if val_idx.size else None
-  params, history = fit_mil(key_train, train_bags, mc, val_bags=val_bags, select=select,
-                            learning_rate=cfg.mil.learning_rate, weight_decay=cfg.mil.weight_decay)
+  params, history = fit_mil(key_train, train_bags, mc, val_bags=val_bags)  # mc's select and rates
   losses, val_curve = np.asarray(history.train_loss), np.asarray(history.val_loss)
   logits, attention = mil_predict(params, bags, mc)
   logits, success = np.asarray(logits), np.asarray(bags.success, bool)

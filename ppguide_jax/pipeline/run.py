@@ -28,7 +28,7 @@ from ppguide_jax.pipeline.adapters import log, make_task_env, policy_config
 from ppguide_jax.pipeline.errors import PipelineError
 from ppguide_jax.pipeline.stages import STAGE_TABLE, STAGES, Context, Stage
 from ppguide_jax.pipeline.workdir import Workdir, fingerprints, save_config
-from ppguide_jax.sections import RunConfig
+from ppguide_jax.sections import FieldNameError, RunConfig
 
 # Reference U-Net, DDPM 100 steps, batch 28, on 2 CPU cores (benchmarks/RESULTS.md, "CPU reference").
 _CPU_CHUNKS_PER_S = 1.9
@@ -50,17 +50,16 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
     raise ValueError(f"until must be one of {STAGES}, got {until!r}")
   root = _check_workdir_path(workdir)
   # Everything that can reject the config, before the work directory is touched.
-  config_lib.validate_config(cfg)
+  try:
+    typed = config_lib.validate_config(cfg)  # what the stages read, built once
+  except FieldNameError as e:  # a field no section has (or a partial config): named, one line
+    raise PipelineError(f"{e}; fix the config file or its --config.<section>.<field>=... override") from e
   eval_order = tuple(eval_order)
   for m in eval_order:
     if m not in tuple(cfg.eval.methods):
       raise PipelineError(f"--eval_order: {m!r} is not one of eval.methods {tuple(cfg.eval.methods)}")
   if len(set(eval_order)) != len(eval_order):
     raise PipelineError(f"--eval_order names a method twice: {eval_order}")
-  try:
-    typed = RunConfig.of(cfg)  # what the stages read, built once
-  except ValueError as e:  # a field no section has (or a partial config): named, one line
-    raise PipelineError(f"{e}; fix the config file or its --config.<section>.<field>=... override") from e
   env = _build("env", lambda: make_task_env(typed))
   policy = _build("policy", lambda: DiffusionPolicy(policy_config(typed, env)))
   plan = _plan(typed, until)
@@ -97,8 +96,7 @@ def partial_report(cfg: ml_collections.ConfigDict, workdir: str) -> str:
   """
   from ppguide_jax import report as report_lib
   root = _check_workdir_path(workdir)
-  config_lib.validate_config(cfg)
-  typed = RunConfig.of(cfg)
+  typed = config_lib.validate_config(cfg)
   wd = Workdir(root, fingerprints(cfg))
   dirs: dict[str, str] = {}
   timings: dict[str, float] = {}
