@@ -127,12 +127,14 @@ def test_a_second_process_is_refused_while_one_holds_the_lock(work):
   assert stage_json(work["work"], "policy") == before
 
 
-def test_config_rejected_after_validation_leaves_config_json_alone(work):
+def test_config_rejected_by_its_section_leaves_config_json_alone(work):
+  """A setting its section's dataclass rejects (PolicyConfig.sampler) is named, with its override."""
   path = os.path.join(work["work"], "config.json")
   with open(path) as f:
     before = f.read()
   line = one_error(sweep(work["work"], work["cache"], "--until=policy", "--config.policy.sampler=ddimx", ok=False))
-  assert line.startswith("error: config.policy: ") and "ddimx" in line
+  assert line.startswith("error: config.policy.sampler: ") and "ddimx" in line
+  assert line.endswith("(fix the config file or its --config.policy.sampler=... override)")
   with open(path) as f:
     assert f.read() == before
 

@@ -11,7 +11,7 @@ import pytest
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "ppguide_jax")
 
 LAYERS = (
-    ("runtime", "checkpoint"),
+    ("runtime", "checkpoint", "settings"),
     ("diffusion",),
     ("mil",),
     ("guidance",),
