@@ -167,9 +167,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
   # Both kinds are the sweep's own evaluator (``adapters.make_evaluator`` with the method's
   # evaluator key), the refill one with ``num_lanes`` as the sweep builds it for ``eval.lanes``.
-  _, family, guide, cands, _ = evaluate.evaluator_key(cfg, method)
-  make = lambda dtype, **kw: adapters.make_evaluator(cfg, env, policies[dtype], m_steps, family=family, guide=guide,
-                                                     num_candidates=cands, **kw)
+  ek = evaluate.evaluator_key(cfg, method)
+  make = lambda dtype, **kw: adapters.make_evaluator(cfg, env, policies[dtype], m_steps, family=ek.family,
+                                                     guide=ek.guide, num_candidates=ek.num_candidates, **kw)
   fns, outs = {}, {}
   for v in args.variants:
     dtype = "bfloat16" if v.endswith("bf16") else "float32"

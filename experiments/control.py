@@ -97,10 +97,10 @@ def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidat
   -> RolloutResult`` with leaves (C, E): one compile per evaluator key (methods that share it, e.g. DP
   and PPGuide, share the runner), the strengths, the repulsion form and the step mask traced;
   ``measure_shift``: with the chunk shift of every call (``RolloutResult.call_shift``)."""
-  ss, family, guide, _, direction = evaluator_key(cfg, method)
-  n = candidates if family == "rerank" else 1
+  ek = evaluator_key(cfg, method)
+  n = candidates if ek.family == "rerank" else 1
   episode = make_episode(env, policy, horizon=env.episode_length, measure_shift=measure_shift, **method_policy_args(
-      cfg, policy, ss, family=family, guide=guide, num_candidates=n, direction=direction))
+      cfg, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide, num_candidates=n, direction=ek.direction))
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
     args = GuideItem(guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)

@@ -5,6 +5,7 @@ first; a module may import its own part and any part of a lower layer, never a h
 """
 import ast
 import os
+import re
 
 import pytest
 
@@ -92,3 +93,35 @@ def test_functions_fit_on_a_screen(limit):
         if n > limit:
           long.append(f"{rel}:{node.lineno} {node.name} ({n} lines)")
   assert not long, "\n".join(long)
+
+
+# Grid cells and evaluator keys are named records (evaluate.Cells, evaluate.EvaluatorKey), read by
+# field name: a column index or a key position says nothing of what it reads.
+_POSITIONAL_READS = (
+    re.compile(r"\bcells\[[^\]]*\]"),  # cells[:, j], cells[best]
+    re.compile(r"method_cells\([^()]*\)\["),  # method_cells(cfg, m)[i]
+    re.compile(r"\b(ek|key)\[\d\]"),  # ek[0] .. ek[4]
+    re.compile(r",[^=\n]*=\s*(\w+\.)?(evaluator_key|method_cells)\("),  # a, b, ... = evaluator_key(...)
+)
+_REPO = os.path.dirname(ROOT)
+
+
+def _sources():
+  for top in ("ppguide_jax", "experiments", "benchmarks", "tests"):
+    for d, _, files in os.walk(os.path.join(_REPO, top)):
+      for f in files:
+        path = os.path.join(d, f)
+        if f.endswith(".py") and path != os.path.abspath(__file__):
+          yield os.path.relpath(path, _REPO), open(path).read()
+
+
+def test_cells_and_evaluator_keys_are_read_by_name():
+  from ppguide_jax import evaluate
+  hits = [f"{rel}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(0)}" for rel, text in _sources()
+          for pattern in _POSITIONAL_READS for m in pattern.finditer(text)]
+  assert not hits, "positional reads of grid cells or evaluator keys:\n" + "\n".join(hits)
+  # Neither record is a tuple or an array: a positional read would fail, not read the wrong column.
+  for record in (evaluate.Cells, evaluate.EvaluatorKey, evaluate.Cell):
+    assert not hasattr(record, "__getitem__") and not hasattr(record, "__iter__"), record
+  assert _POSITIONAL_READS[0].search("zi, z = cells[best]") and _POSITIONAL_READS[2].search("ek[3]")
+  assert _POSITIONAL_READS[3].search("_, family, guide, cands, _ = evaluate.evaluator_key(cfg, m)")

@@ -85,6 +85,6 @@ def test_run_items_cache_resumes_at_the_last_finished_chunk(tmp_path):
   np.testing.assert_array_equal(
       chunks.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache), want)
   assert calls == []
-  assert chunks.chunk_wall_s(cache) >= 0.0
-  chunks.clear_chunks(cache)
+  assert chunks.batches_wall_s(cache) >= 0.0
+  chunks.clear_batches(cache)
   assert not list(tmp_path.glob("DP.test.*.npz"))

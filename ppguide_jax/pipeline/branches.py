@@ -111,7 +111,7 @@ def chunk_store(out: str) -> branch_lib.ChunkStore:
   def save(i: int, digest: str, arrays: dict) -> None:
     os.makedirs(folder, exist_ok=True)
     checkpoint.save_arrays(path(i), dict(arrays, digest=np.asarray(digest)))
-  return branch_lib.ChunkStore(load=lambda i, digest: chunks.load_chunk(path(i), digest, "branches"), save=save)
+  return branch_lib.ChunkStore(load=lambda i, digest: chunks.load_batch(path(i), digest, "branches"), save=save)
 
 
 def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, store=None) -> tuple:

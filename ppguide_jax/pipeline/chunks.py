@@ -1,5 +1,10 @@
-"""Running a method's items in equal chunks, sharded over the local devices, each finished chunk
-cached in the stage folder so that an interrupted method resumes at its last finished chunk."""
+"""Running a method's evaluation items in equal batches, sharded over the local devices, each
+finished batch cached in the stage folder so that an interrupted method resumes at its last
+finished batch.
+
+A batch here is a set of evaluation items (cell x episode) run by one compiled call; the config
+calls its size ``eval.chunk`` (a field name the stage fingerprints fix), which is no action chunk.
+"""
 from __future__ import annotations
 
 import glob
@@ -20,77 +25,77 @@ def _mesh_sharding():
   return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("items")), len(devices)
 
 
-def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, chunk: int, desc: str,
+def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, max_items: int, desc: str,
               extra: tuple = (), batch: int | None = None, cache: str | None = None) -> np.ndarray:
-  """Runs items in equal chunks of at most ``chunk`` (one compile), sharded over local devices.
+  """Runs items in equal batches of at most ``max_items`` (one compile), sharded over local devices.
 
   keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr and each array of ``extra`` (further
   per-item arguments of ``fn``, after w_fr): (n,). Returns (C, n) bool.
-  The n items are split into ceil(n / chunk) equal chunks (rounded up to a multiple of the
-  device count), so 1200 items with chunk 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
-  a set smaller than ``chunk`` runs at its own size (one more compiled shape, cached by jit).
-  With ``batch`` every chunk has exactly that size instead (one compiled shape shared by calls
-  with different n, e.g. a method's validation and test items). The last chunk is padded with
+  The n items are split into ceil(n / max_items) equal batches (rounded up to a multiple of the
+  device count), so 1200 items with max_items 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
+  a set smaller than ``max_items`` runs at its own size (one more compiled shape, cached by jit).
+  With ``batch`` every batch has exactly that size instead (one compiled shape shared by calls
+  with different n, e.g. a method's validation and test items). The last batch is padded with
   copies of the first item, whose results are dropped.
-  With ``cache`` (a path prefix) each finished chunk is written to ``<cache>.<i>.npz`` (atomically,
-  with a digest of its items' arguments) and a rerun takes a chunk from there when the digest
-  matches, so an interrupted method resumes at its last finished chunk; ``clear_chunks`` removes
+  With ``cache`` (a path prefix) each finished batch is written to ``<cache>.<i>.npz`` (atomically,
+  with a digest of its items' arguments) and a rerun takes a batch from there when the digest
+  matches, so an interrupted method resumes at its last finished batch; ``clear_batches`` removes
   the files once the method's result is written.
   """
   sharding, ndev = _mesh_sharding()
   n = keys.shape[0]
   if batch is None:
-    chunk, n_pad = even_batches(n, chunk, ndev)
+    size, n_pad = even_batches(n, max_items, ndev)
   else:
-    chunk = -(-int(batch) // ndev) * ndev
-    n_pad = -(-n // chunk) * chunk
+    size = -(-int(batch) // ndev) * ndev
+    n_pad = -(-n // size) * size
   pad = lambda x: np.concatenate([x, np.repeat(x[:1], n_pad - n, axis=0)]) if n_pad > n else x
   arrays = [pad(np.asarray(x)) for x in (keys, z_idx, w_sr, w_fr) + tuple(extra)]
   from tqdm.auto import tqdm
   # Counts episodes (items x checkpoints), so the ETA is in the unit a person plans with; the
-  # first chunk includes the compile.
+  # first batch includes the compile.
   leaves = jax.tree.leaves(params)
   num_ckpt = int(leaves[0].shape[0]) if leaves and getattr(leaves[0], "ndim", 0) else None
   bar = tqdm(total=n * num_ckpt if num_ckpt else None, desc=desc, unit="episode", leave=False)
   outs = []
-  for i, s in enumerate(range(0, n_pad, chunk)):
-    host = [x[s:s + chunk] for x in arrays]
+  for i, s in enumerate(range(0, n_pad, size)):
+    host = [x[s:s + size] for x in arrays]
     path = f"{cache}.{i:03d}.npz" if cache else None
-    digest = _chunk_digest(host, mask, min(chunk, n - s)) if cache else ""
-    cached = load_chunk(path, digest, "evaluation") if cache else None
+    digest = _batch_digest(host, mask, min(size, n - s)) if cache else ""
+    cached = load_batch(path, digest, "evaluation") if cache else None
     if cached is not None:
       outs.append(cached["success"])
     else:
       start = time.time()
       args = [jax.device_put(x, sharding) for x in host]
       # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
-      kw = {"num_valid": min(chunk, n - s)} if getattr(fn, "num_lanes", 0) else {}
+      kw = {"num_valid": min(size, n - s)} if getattr(fn, "num_lanes", 0) else {}
       outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
       if cache:
         checkpoint.save_arrays(path, {"success": outs[-1], "digest": np.asarray(digest),
                                       "wall_s": np.float32(time.time() - start)})
     if bar.total is None:
       bar.total = n * outs[-1].shape[0]
-    bar.update(max(0, min(chunk, n - s)) * outs[-1].shape[0])
+    bar.update(max(0, min(size, n - s)) * outs[-1].shape[0])
   bar.close()
   return np.concatenate(outs, axis=1)[:, :n]
 
 
-def _chunk_digest(host: list, mask, num_valid: int) -> str:
-  """sha256 of a chunk's per-item arguments, the guided-step mask and the count of real items."""
+def _batch_digest(host: list, mask, num_valid: int) -> str:
+  """sha256 of a batch's per-item arguments, the guided-step mask and the count of real items."""
   return checkpoint.array_digest(host + ([] if mask is None else [np.asarray(mask)]), suffix=str(num_valid))
 
 
-def load_chunk(path: str, digest: str, stage: str) -> dict | None:
-  """A cached chunk's arrays (its ``digest`` entry removed) if the file exists, reads and has this
+def load_batch(path: str, digest: str, stage: str) -> dict | None:
+  """A cached batch's arrays (its ``digest`` entry removed) if the file exists, reads and has this
   digest, else None (a file the interruption cut, or one written for other items, is said and
-  ignored: the chunk runs again)."""
+  ignored: the batch runs again)."""
   if not os.path.exists(path):
     return None
   try:
     r = checkpoint.load_arrays(path)
   except checkpoint.CheckpointError as e:
-    log(f"[{stage}] ignoring unreadable chunk file: {e}")
+    log(f"[{stage}] ignoring unreadable batch file: {e}")
     return None
   if str(r.pop("digest", "")) != digest:
     log(f"[{stage}] ignoring {os.path.basename(path)}: written for other items")
@@ -98,8 +103,8 @@ def load_chunk(path: str, digest: str, stage: str) -> dict | None:
   return r
 
 
-def chunk_wall_s(cache: str) -> float:
-  """Seconds the cached chunks of ``cache`` took when they ran (0 if none)."""
+def batches_wall_s(cache: str) -> float:
+  """Seconds the cached batches of ``cache`` took when they ran (0 if none)."""
   total = 0.0
   for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
     try:
@@ -109,12 +114,12 @@ def chunk_wall_s(cache: str) -> float:
   return total
 
 
-def clear_chunks(cache: str) -> None:
+def clear_batches(cache: str) -> None:
   for path in glob.glob(f"{glob.escape(cache)}.*.npz"):
     os.remove(path)
 
 
-def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, chunk: int,
+def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: float, max_items: int,
              desc: str, shift: float = 0.0, rep_alt: bool = False, batch: int | None = None,
              cache: str | None = None) -> np.ndarray:
   """One grid cell (z index, w_sr, w_fr[, shift, repulsion]) on every episode key, as the test split runs it.
@@ -124,5 +129,5 @@ def run_cell(fn, params, guide_params, mask, keys, z_i: int, w_sr: float, w_fr: 
   n = keys.shape[0]
   full = lambda v, dt: np.full((n,), v, dt)
   return run_items(fn, params, guide_params, mask, keys, full(z_i, np.int32), full(w_sr, np.float32),
-                   full(w_fr, np.float32), chunk, desc, extra=(full(shift, np.float32), full(rep_alt, bool)),
+                   full(w_fr, np.float32), max_items, desc, extra=(full(shift, np.float32), full(rep_alt, bool)),
                    batch=batch, cache=cache)

@@ -1,7 +1,7 @@
 """Stage evaluation: the grid search on validation seeds, then each method's cell on test seeds.
 
 The evaluator (``evaluate.make_evaluator``, built from the config by ``adapters.make_evaluator``)
-is one jitted function over (checkpoint, item); ``chunks.run_items`` feeds it equal chunks of
+is one jitted function over (checkpoint, item); ``chunks.run_items`` feeds it equal batches of
 items sharded over the local devices; episode keys depend only on (seed, split, episode), so
 every method and cell sees the same episodes (paired evaluation). The grid of each method is
 ``evaluate.method_cells``.
@@ -19,7 +19,7 @@ from ppguide_jax import checkpoint
 from ppguide_jax.evaluate import TEST_SPLIT, VAL_SPLIT, call_shape, evaluator_key, get_method, method_cells, method_episodes
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.pipeline.adapters import episode_keys, log, make_evaluator
-from ppguide_jax.pipeline.chunks import chunk_wall_s, clear_chunks, run_cell, run_items
+from ppguide_jax.pipeline.chunks import batches_wall_s, clear_batches, run_cell, run_items
 from ppguide_jax.sections import RunConfig
 
 
@@ -55,9 +55,10 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     method = get_method(name)
     ek = evaluator_key(cfg, method)
     if ek not in evaluators:
-      log(f"[evaluation] {name}: compiling its evaluator (the first chunk's progress includes the compile)")
-      evaluators[ek] = make_evaluator(cfg, env, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3],
-                                      num_lanes=lanes, num_groups=ndev if lanes else 1, direction=ek[4])
+      log(f"[evaluation] {name}: compiling its evaluator (the first batch's progress includes the compile)")
+      evaluators[ek] = make_evaluator(cfg, env, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide,
+                                      num_candidates=ek.num_candidates, num_lanes=lanes, direction=ek.direction,
+                                      num_groups=ndev if lanes else 1)
     fn = evaluators[ek]
     guide_params = guides[method.guide]
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
@@ -65,37 +66,36 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     cells = method_cells(cfg, method)
     log(f"[evaluation] method {names.index(name) + 1}/{len(names)} {name}: "
         f"{method_episodes(cfg, method)} episodes")
-    # Each finished chunk of items is kept until the method's file is written, so a method cut
-    # mid-way (a time limit, Ctrl-C) resumes at its last finished chunk; its wall time counts the
-    # earlier runs' chunks.
+    # Each finished batch of items (at most eval.chunk) is kept until the method's file is written,
+    # so a method cut mid-way (a time limit, Ctrl-C) resumes at its last finished batch; its wall
+    # time counts the earlier runs' batches.
     caches = [os.path.join(out, f"{name}.{phase}") for phase in ("val", "test")]
-    earlier_s = sum(chunk_wall_s(c) for c in caches)
+    earlier_s = sum(batches_wall_s(c) for c in caches)
     start = time.time()
     result = {}
     if method.guided or baselines_on_val:
-      g = cells.shape[0]
+      g = len(cells)
       keys = np.concatenate([val_keys] * g)  # item = cell * n_val + episode
-      col = lambda j, dt: np.repeat(cells[:, j], n_val).astype(dt)
-      val = run_items(fn, params, guide_params, mask, keys, col(0, np.int32), col(2, np.float32), col(3, np.float32),
-                      cfg.eval.chunk, f"{name} val",
-                      extra=(col(4, np.float32), np.full((g * n_val,), rep_alt, bool)),
+      items = cells.repeat(n_val)
+      val = run_items(fn, params, guide_params, mask, keys, items.z_index, items.w_sr, items.w_fr,
+                      cfg.eval.chunk, f"{name} val", extra=(items.shift, np.full((g * n_val,), rep_alt, bool)),
                       batch=batch, cache=caches[0]).reshape(len(epochs), g, n_val)
       best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
-      result.update(val=val, cell_values=cells[:, 1:], best=np.int32(best))
+      result.update(val=val, cell_values=cells.values(), best=np.int32(best))
     else:
       best = 0
-    zi, z, w_sr, w_fr, shift = (float(v) for v in cells[best])
-    test = run_cell(fn, params, guide_params, mask, test_keys, int(zi), w_sr, w_fr, cfg.eval.chunk, f"{name} test",
-                    shift=shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
+    cell = cells.cell(best)
+    test = run_cell(fn, params, guide_params, mask, test_keys, cell.z_index, cell.w_sr, cell.w_fr, cfg.eval.chunk,
+                    f"{name} test", shift=cell.shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
     n_items = test.size + (result["val"].size if "val" in result else 0)
     wall = earlier_s + time.time() - start
     guided, weighted = method.guided, method.guided and method.family != "rerank"
-    result.update(test=test, z=np.float32(z if guided else np.nan), w_sr=np.float32(w_sr if weighted else np.nan),
-                  w_fr=np.float32(w_fr if weighted else np.nan), shift=np.float32(shift if weighted and shift > 0 else np.nan),
-                  wall_s=np.float32(wall), episodes=np.int64(n_items))
+    nan = lambda v, real: np.float32(v if real else np.nan)
+    result.update(test=test, z=nan(cell.z, guided), w_sr=nan(cell.w_sr, weighted), w_fr=nan(cell.w_fr, weighted),
+                  shift=nan(cell.shift, weighted and cell.shift > 0), wall_s=np.float32(wall), episodes=np.int64(n_items))
     checkpoint.save_arrays(path, result)
     for c in caches:
-      clear_chunks(c)
+      clear_batches(c)
     log(f"[evaluation] {name}: test success {test.mean():.3f} over {test.size} episodes "
         f"({n_items / wall:.1f} episodes/s incl. compile)")
   for name in cfg.eval.methods:

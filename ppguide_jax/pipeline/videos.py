@@ -80,15 +80,17 @@ def stage_videos(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: 
     r, idx = _picked(cfg, evaluation_dir, name)
     if not idx.size:
       continue
-    zi, _, w_sr, w_fr, shift = (float(x) for x in method_cells(cfg, method)[int(r.get("best", 0))])
+    cell = method_cells(cfg, method).cell(int(r.get("best", 0)))
     ek = evaluator_key(cfg, method)
     if ek not in episodes_fns:
       episode = make_episode(env, policy, horizon=horizon, **method_policy_args(
-          cfg, policy, ek[0], family=ek[1], guide=ek[2], num_candidates=ek[3], direction=ek[4]))
+          cfg, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide, num_candidates=ek.num_candidates,
+          direction=ek.direction))
       run = lambda p, kd, m, a, episode=episode: episode(p, jax.random.wrap_key_data(kd), m, GuideItem(*a, p.net))
       episodes_fns[ek] = jax.jit(jax.vmap(run, in_axes=(None, 0, None, None)))
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
-    args = (guides[method.guide], jnp.int32(zi), jnp.float32(w_sr), jnp.float32(w_fr), jnp.float32(shift),
+    args = (guides[method.guide], jnp.int32(cell.z_index), jnp.float32(cell.w_sr), jnp.float32(cell.w_fr),
+            jnp.float32(cell.shift),
             jnp.asarray(method.repulsion == "log_not_p"))
     res = episodes_fns[ek](params, jnp.asarray(test_keys[idx]), mask, args)
     actions = executed_actions(policy, params, res.bags.act_chunks, horizon)
