@@ -2,7 +2,7 @@
 
     python -m benchmarks.bf16_gate --workdir=workdir/square_full --out=$OUT/bf16_gate.json
 
-DP runs exactly as the sweep's evaluation runs it (``adapters.make_evaluator`` with the config's
+DP runs exactly as the sweep's evaluation runs it (``api.make_evaluator`` with the config's
 lanes, chunk and test seeds) on the trained evaluation checkpoints of --workdir, with
 ``policy.inference_dtype`` bfloat16; the float32 outcomes are the sweep's finished DP results
 (``DP.npz`` of its evaluation, finished or partial, when it holds the same test seeds), or are run
@@ -24,10 +24,10 @@ import numpy as np
 from benchmarks import common
 from benchmarks.evaluation import bf16_gate
 from ppguide_jax import checkpoint
-from ppguide_jax.pipeline import adapters, artifacts, chunks
+from ppguide_jax.pipeline import api
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.evaluate.methods import get_method
-from ppguide_jax.pipeline.evaluation import call_shape
+from ppguide_jax.evaluate import call_shape
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -57,12 +57,12 @@ def run(args: argparse.Namespace) -> dict:
   cfg, wd = common.open_trained_workdir(args.workdir)
   n = int(args.episodes or cfg.eval.test_episodes)
   epochs = tuple(cfg.eval.epochs)
-  env = adapters.make_task_env(cfg)
-  base = adapters.policy_config(cfg, env)
+  env = api.make_task_env(cfg)
+  base = api.policy_config(cfg, env)
   method = get_method("DP")
   ndev = len(jax.local_devices())
   batch, lanes = call_shape(cfg, n, ndev)
-  keys = adapters.episode_keys(cfg, 1, n)
+  keys = api.episode_keys(cfg, 1, n)
   outcomes, runs = {}, {}
   f32, source = (None, "") if args.rerun_float32 else _sweep_dp(wd, cfg, n)
   if f32 is not None:
@@ -73,13 +73,13 @@ def run(args: argparse.Namespace) -> dict:
     if dtype in outcomes:
       continue
     policy = DiffusionPolicy(dataclasses.replace(base, inference_dtype=dtype))
-    params = artifacts.load_policy_series(policy, wd.done_dir("policy"), epochs)
-    guides = artifacts.guide_params_like(cfg, policy)
+    params = api.load_policy_series(policy, wd.done_dir("policy"), epochs)
+    guides = api.guide_params_like(cfg, policy)
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
-    fn = adapters.make_evaluator(cfg, env, policy, method.stochastic_steps(cfg.eval.ss_steps),
+    fn = api.make_evaluator(cfg, env, policy, method.stochastic_steps(cfg.eval.ss_steps),
                                  num_lanes=lanes, num_groups=ndev if lanes else 1)
     start = time.time()
-    out = chunks.run_cell(fn, params, guides, mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, f"DP {dtype}", batch=batch)
+    out = api.run_cell(fn, params, guides, mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, f"DP {dtype}", batch=batch)
     wall = time.time() - start
     outcomes[dtype] = np.asarray(out, bool)
     runs[dtype] = {"source": "run here", "wall_s": wall, "episodes_per_s": out.size / wall}

@@ -322,9 +322,9 @@ def random_cond(key: jax.Array, batch: int, cond_dim: int) -> jax.Array:
 def open_trained_workdir(workdir: str):
   """(config, Workdir) of a sweep whose policy stage is finished; SystemExit naming the problem otherwise."""
   from ppguide_jax import checkpoint
-  from ppguide_jax.pipeline import workdir as workdir_lib
+  from ppguide_jax.pipeline import api
   try:
-    cfg, wd = workdir_lib.open_workdir(workdir)
+    cfg, wd = api.open_workdir(workdir)
   except checkpoint.CheckpointError as e:
     raise SystemExit(f"--workdir: {e}") from e
   if wd.record("policy") is None:

@@ -114,7 +114,7 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
 
   from ppguide_jax import checkpoint
   from ppguide_jax.diffusion.policy import DiffusionPolicy
-  from ppguide_jax.pipeline import adapters, artifacts, chunks
+  from ppguide_jax.pipeline import api
   from ppguide_jax import report as report_lib
   from ppguide_jax.evaluate.methods import get_method
 
@@ -123,8 +123,8 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
   base_sampler = (cfg.policy.sampler, cfg.policy.num_inference_steps)
   n = args.episodes or cfg.eval.test_episodes
   epochs = tuple(cfg.eval.epochs)
-  keys = adapters.episode_keys(cfg, 1, n)  # the sweep's test seeds
-  env = adapters.make_task_env(cfg)
+  keys = api.episode_keys(cfg, 1, n)  # the sweep's test seeds
+  env = api.make_task_env(cfg)
   variants = [("ddpm", None)] + [("ddim", s) for s in args.ddim_steps]
   result = {"figure": "ddim_success", "env": env_info, "flags": vars(args), "task": cfg.task, "epochs": epochs,
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -134,13 +134,13 @@ def run_success(args: argparse.Namespace) -> dict[str, Any]:
     name = f"DDPM {cfg.policy.num_train_steps}" if sampler == "ddpm" else f"DDIM {steps}"
     with cfg.unlocked():
       cfg.policy.sampler, cfg.policy.num_inference_steps = sampler, steps
-    policy = DiffusionPolicy(adapters.policy_config(cfg, env))
-    params = artifacts.load_policy_series(policy, wd.done_dir("policy"), epochs)
-    guide = artifacts.guide_params_like(cfg, policy)  # zeros: DP never calls the classifier
-    fn = adapters.make_evaluator(cfg, env, policy, 1)
+    policy = DiffusionPolicy(api.policy_config(cfg, env))
+    params = api.load_policy_series(policy, wd.done_dir("policy"), epochs)
+    guide = api.guide_params_like(cfg, policy)  # zeros: DP never calls the classifier
+    fn = api.make_evaluator(cfg, env, policy, 1)
     mask = jnp.asarray(get_method("DP").guide_mask(cfg.policy.num_train_steps, steps))
     start = time.perf_counter()
-    out = chunks.run_cell(fn, params, guide, mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, name)
+    out = api.run_cell(fn, params, guide, mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, name)
     wall = time.perf_counter() - start
     success[name] = out
     result["rows"][name] = {"success_by_epoch": out.mean(axis=1).tolist(), "wall_s_incl_compile": wall,

@@ -4,11 +4,11 @@
     python -m benchmarks.evaluation --workdir=workdir/square_full --out=$OUT/evaluation_trained.json
 
 Variants (--variants), timed side by side in interleaved rounds, each call one whole evaluation
-of --episodes items per checkpoint (the sweep's test seeds, ``adapters.episode_keys``):
-  fixed        (a) today's evaluator: ``adapters.make_evaluator`` through ``chunks.run_items``
+of --episodes items per checkpoint (the sweep's test seeds, ``api.episode_keys``):
+  fixed        (a) today's evaluator: ``api.make_evaluator`` through ``api.run_items``
                in chunks of at most --chunk items (the sweep's ``eval.chunk``), every episode
                scanned to the full horizon;
-  refill       (b) the same evaluator with lane refill (``adapters.make_evaluator(num_lanes=
+  refill       (b) the same evaluator with lane refill (``api.make_evaluator(num_lanes=
                --lanes)``, as the sweep builds it for ``eval.lanes``): one call for all items,
                a lane whose episode ended takes the next one;
   refill_bf16  (c) (b) with ``policy.inference_dtype = "bfloat16"``;
@@ -42,7 +42,7 @@ from brax.envs.base import Wrapper
 from benchmarks import common
 from ppguide_jax import config as config_lib
 from ppguide_jax.rollout import lanes
-from ppguide_jax.pipeline import adapters, artifacts, chunks
+from ppguide_jax.pipeline import api
 from ppguide_jax import evaluate
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams
 from ppguide_jax.evaluate.methods import METHODS, get_method
@@ -115,7 +115,7 @@ def _random_setup(args):
   norm = Normalizer(ones(c.obs_dim), zeros(c.obs_dim), ones(c.act_dim), zeros(c.act_dim))
   keys = jax.random.split(jax.random.key(args.seed), args.checkpoints)
   params = jax.tree.map(lambda *x: jnp.stack(x), *[PolicyParams(net=policy.init(k), normalizer=norm) for k in keys])
-  model = adapters.guide_config(cfg).model()
+  model = api.guide_config(cfg).model()
   init = lambda k: model.init(k, jnp.zeros((1, c.obs_horizon, c.obs_dim)), jnp.zeros((1, c.pred_horizon, c.act_dim)),
                               jnp.zeros((1,), jnp.int32))
   guides = jax.vmap(init)(jax.random.split(jax.random.key(args.seed + 1), len(cfg.z_grid)))
@@ -125,10 +125,10 @@ def _random_setup(args):
 def _trained_setup(args):
   from ppguide_jax import checkpoint
   cfg, wd = common.open_trained_workdir(args.workdir)
-  env = adapters.make_task_env(cfg)
-  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
-  params = artifacts.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
-  guides = artifacts.guide_params_like(cfg, policy)
+  env = api.make_task_env(cfg)
+  policy = DiffusionPolicy(api.policy_config(cfg, env))
+  params = api.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
+  guides = api.guide_params_like(cfg, policy)
   if get_method(args.method).guided:
     if wd.record("classifiers") is None:
       raise SystemExit(f"--method={args.method} needs the sweep's finished classifiers stage")
@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
   m_steps = method.stochastic_steps(cfg.eval.ss_steps)
   mask = jnp.asarray(method.guide_mask(c.num_train_steps, c.num_inference_steps))
   n = args.episodes
-  keys = adapters.episode_keys(cfg, 1, n)
+  keys = api.episode_keys(cfg, 1, n)
   z_idx = np.zeros((n,), np.int32)
   w_sr, w_fr = (np.full((n,), W_SR if method.guided else 0.0, np.float32),
                 np.full((n,), W_FR if method.guided else 0.0, np.float32))
@@ -165,17 +165,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           "(the random policy itself never succeeds; see --synthetic).", flush=True)
   print(f"fixed: chunks of at most {args.chunk} items; refill: {args.lanes} lanes, one call.\n", flush=True)
 
-  # Both kinds are the sweep's own evaluator (``adapters.make_evaluator`` with the method's
+  # Both kinds are the sweep's own evaluator (``api.make_evaluator`` with the method's
   # evaluator key), the refill one with ``num_lanes`` as the sweep builds it for ``eval.lanes``.
   ek = evaluate.evaluator_key(cfg, method)
-  make = lambda dtype, **kw: adapters.make_evaluator(cfg, env, policies[dtype], m_steps, family=ek.family,
+  make = lambda dtype, **kw: api.make_evaluator(cfg, env, policies[dtype], m_steps, family=ek.family,
                                                      guide=ek.guide, num_candidates=ek.num_candidates, **kw)
   fns, outs = {}, {}
   for v in args.variants:
     dtype = "bfloat16" if v.endswith("bf16") else "float32"
     if v.startswith("fixed"):
       fn = make(dtype)
-      call = lambda fn=fn, v=v: chunks.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, args.chunk, v)
+      call = lambda fn=fn, v=v: api.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, args.chunk, v)
     else:
       fn = make(dtype, num_lanes=min(args.lanes, n), return_result=True)
       call = lambda fn=fn: fn(params, guides, keys, z_idx, w_sr, w_fr, mask)

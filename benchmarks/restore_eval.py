@@ -29,7 +29,7 @@ import sys
 import numpy as np
 
 from benchmarks import repro
-from ppguide_jax.pipeline.workdir import file_checksums
+from ppguide_jax.pipeline.api import file_checksums
 
 # The stages whose outputs the evaluation reads (demos / policy / rollouts are too large to come
 # back; the classifiers, the MIL and the branches' value guide are computed from them, so a

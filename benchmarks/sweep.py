@@ -73,10 +73,10 @@ def collect(workdir: str) -> dict[str, Any]:
   """
   from ppguide_jax import checkpoint
   from ppguide_jax import pipeline
-  from ppguide_jax.pipeline import workdir as workdir_lib
+  from ppguide_jax.pipeline import api
 
   try:
-    cfg, wd = workdir_lib.open_workdir(workdir)
+    cfg, wd = api.open_workdir(workdir)
   except checkpoint.CheckpointError as e:
     raise SystemExit(f"--workdir: {e}") from e
   stages, missing = {}, []

@@ -39,8 +39,8 @@ from ppguide_jax.analysis import stats
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.evaluate import TEST_SPLIT, GuideItem, Method, evaluator_key, get_method
 from ppguide_jax.mil.relabel import nearest_z_index
-from ppguide_jax.pipeline import adapters, artifacts, workdir
-from ppguide_jax.pipeline.adapters import episode_keys, method_policy_args
+from ppguide_jax.pipeline import api
+from ppguide_jax.pipeline.api import episode_keys, method_policy_args
 from ppguide_jax.pipeline.errors import run_app
 from ppguide_jax.rollout import make_episode
 
@@ -317,17 +317,17 @@ def plot(rows: list[dict], path: str) -> None:
 
 def load_run(root: str, opened=None):
   """(cfg, wd, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory;
-  ``opened``: its ``workdir.open_workdir(root)`` when the caller has it."""
-  cfg, wd = opened or workdir.open_workdir(root)
+  ``opened``: its ``api.open_workdir(root)`` when the caller has it."""
+  cfg, wd = opened or api.open_workdir(root)
   for stage in ("policy", "classifiers"):
     if wd.record(stage) is None:
       raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
-  env = adapters.make_task_env(cfg)
-  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
-  params = artifacts.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
-  guides = {"mil": artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))}
+  env = api.make_task_env(cfg)
+  policy = DiffusionPolicy(api.policy_config(cfg, env))
+  params = api.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))
+  guides = {"mil": api.load_classifiers(cfg, policy, wd.done_dir("classifiers"))}
   if wd.record("branches") is not None:
-    guides["value"] = artifacts.load_value_guide(cfg, policy, wd.done_dir("branches"))
+    guides["value"] = api.load_value_guide(cfg, policy, wd.done_dir("branches"))
   return cfg, wd, env, policy, params, guides
 
 
@@ -336,7 +336,7 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   root = os.path.abspath(_WORKDIR.value)
-  opened = workdir.open_workdir(root)
+  opened = api.open_workdir(root)
   if opened[0].deterministic:  # before load_run starts the backends
     runtime.request_deterministic_gpu()
   cfg, wd, env, policy, params, guides = load_run(root, opened)

@@ -27,7 +27,7 @@ from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.evaluate import TEST_SPLIT, get_method
 from ppguide_jax.guidance.probe import guidance_effect
 from ppguide_jax.mil.relabel import nearest_z_index
-from ppguide_jax.pipeline import adapters, artifacts, chunks, workdir
+from ppguide_jax.pipeline import api
 from ppguide_jax.pipeline.errors import run_app
 from ppguide_jax.mil.bags import flatten_instances
 
@@ -95,15 +95,15 @@ def probe_effect(cfg, wd, policy, probe: Probe, all_guides) -> tuple:
   """The chunk-level effect of guidance on --num_obs observation histories: (effect, from_success
   (O,) bool, wall seconds)."""
   c = policy.config
-  params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, wd.done_dir("policy"), (probe.epoch,)))
+  params = jax.tree.map(lambda x: x[0], api.load_policy_series(policy, wd.done_dir("policy"), (probe.epoch,)))
   guide = jax.tree.map(lambda x: x[probe.z_i], all_guides)
-  apply = adapters.guide_config(cfg).model().apply
+  apply = api.guide_config(cfg).model().apply
   mask = jnp.asarray(probe.method.guide_mask(c.num_train_steps, c.num_inference_steps))
-  bags = artifacts.load_bags(wd.done_dir("rollouts"), cfg.mil.skip_calls)
+  bags = api.load_bags(wd.done_dir("rollouts"), cfg.mil.skip_calls)
   obs, _, valid = flatten_instances(bags)
   outcome = np.repeat(np.asarray(bags.success), bags.mask.shape[1])
   idx = np.flatnonzero(np.asarray(valid))
-  key_pick, key_sample = jax.random.split(adapters.stage_key(cfg, "probe"))
+  key_pick, key_sample = jax.random.split(api.stage_key(cfg, "probe"))
   pick = np.sort(np.asarray(jax.random.choice(key_pick, idx, (min(_NUM_OBS.value, idx.size),), replace=False)))
   cond = jnp.asarray(np.asarray(obs)[pick].reshape(pick.size, c.cond_dim))
   shifts = np.asarray(probe.shift_values, np.float32) if probe.shift_values else None
@@ -149,16 +149,16 @@ def success_rates(cfg, wd, env, policy, probe: Probe, all_guides, n: int) -> dic
   c = policy.config
   w = probe.w_fr.size
   eval_epochs = [int(e) for e in cfg.eval.epochs]
-  eval_params = artifacts.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
-  fn = adapters.make_evaluator(cfg, env, policy, 1)
-  keys = adapters.episode_keys(cfg, TEST_SPLIT, n)  # the sweep's test seeds
+  eval_params = api.load_policy_series(policy, wd.done_dir("policy"), eval_epochs)
+  fn = api.make_evaluator(cfg, env, policy, 1)
+  keys = api.episode_keys(cfg, TEST_SPLIT, n)  # the sweep's test seeds
   dp_mask = jnp.asarray(get_method("DP").guide_mask(c.num_train_steps, c.num_inference_steps))
   mask = jnp.asarray(probe.method.guide_mask(c.num_train_steps, c.num_inference_steps))
   start = time.time()
-  dp = chunks.run_cell(fn, eval_params, all_guides, dp_mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, "probe DP")
+  dp = api.run_cell(fn, eval_params, all_guides, dp_mask, keys, 0, 0.0, 0.0, cfg.eval.chunk, "probe DP")
   items = lambda v: np.repeat(v, n)
   shifts = np.asarray(probe.shift_values, np.float32) if probe.shift_values else np.zeros_like(probe.w_fr)
-  guided = chunks.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w),
+  guided = api.run_items(fn, eval_params, all_guides, mask, np.concatenate([keys] * w),
                             np.full((w * n,), probe.z_i, np.int32), items(probe.w_sr), items(probe.w_fr),
                             cfg.eval.chunk, "probe guided",
                             extra=(items(shifts), np.full((w * n,), _REPULSION.value == "log_not_p", bool))
@@ -178,11 +178,11 @@ def main(argv):
   root = os.path.abspath(_WORKDIR.value)
   if not os.path.isdir(root):
     raise FileNotFoundError(f"--workdir {root}: no such work directory")
-  wd = workdir.Workdir(root, workdir.fingerprints(cfg))
+  wd = api.workdir_of(cfg, root)
   probe = parse_probe(cfg, wd, root)
-  env = adapters.make_task_env(cfg)
-  policy = DiffusionPolicy(adapters.policy_config(cfg, env))
-  all_guides = artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))
+  env = api.make_task_env(cfg)
+  policy = DiffusionPolicy(api.policy_config(cfg, env))
+  all_guides = api.load_classifiers(cfg, policy, wd.done_dir("classifiers"))
   result = effect_result(cfg, probe, *probe_effect(cfg, wd, policy, probe, all_guides))
   write(root, result)  # before the episodes: a run cut short keeps the probe itself
   if _EPISODES.value > 0:

@@ -125,3 +125,38 @@ def test_cells_and_evaluator_keys_are_read_by_name():
     assert not hasattr(record, "__getitem__") and not hasattr(record, "__iter__"), record
   assert _POSITIONAL_READS[0].search("zi, z = cells[best]") and _POSITIONAL_READS[2].search("ek[3]")
   assert _POSITIONAL_READS[3].search("_, family, guide, cands, _ = evaluate.evaluator_key(cfg, m)")
+
+
+# Outside ppguide_jax/pipeline, the pipeline is used through its package (run, partial_report,
+# STAGES), its public module for experiments (api) and the command line's one-line errors.
+_PIPELINE_PUBLIC = {"ppguide_jax.pipeline", "ppguide_jax.pipeline.api", "ppguide_jax.pipeline.errors"}
+
+
+def _pipeline_imports(tree) -> set:
+  names = set()
+  for node in ast.walk(tree):
+    if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+      if node.module == "ppguide_jax.pipeline":
+        names.update(f"ppguide_jax.pipeline.{a.name}" for a in node.names
+                     if a.name not in ("PipelineError", "STAGES", "partial_report", "run"))
+      elif node.module.startswith("ppguide_jax.pipeline"):
+        names.add(node.module)
+    elif isinstance(node, ast.Import):
+      names.update(a.name for a in node.names if a.name.startswith("ppguide_jax.pipeline"))
+  return names - _PIPELINE_PUBLIC
+
+
+def test_experiments_and_benchmarks_use_the_pipelines_public_module():
+  """experiments/, benchmarks/ and the tests' helpers import no internal module of the pipeline
+  (adapters, artifacts, chunks, workdir, a stage): ppguide_jax.pipeline.api re-exports what they use."""
+  internal = []
+  for top in ("experiments", "benchmarks", os.path.join("tests", "helpers")):
+    for d, _, files in os.walk(os.path.join(_REPO, top)):
+      for f in files:
+        if f.endswith(".py"):
+          path = os.path.join(d, f)
+          for name in sorted(_pipeline_imports(ast.parse(open(path).read(), path))):
+            internal.append(f"{os.path.relpath(path, _REPO)} imports {name}")
+  assert not internal, "\n".join(internal)
+  assert _pipeline_imports(ast.parse("from ppguide_jax.pipeline import adapters, run")) == {"ppguide_jax.pipeline.adapters"}
+  assert not _pipeline_imports(ast.parse("from ppguide_jax.pipeline import api\nimport ppguide_jax.pipeline.errors"))

@@ -5,9 +5,11 @@ demos -> policy -> rollouts -> mil -> relabel -> classifiers [-> branches] -> ev
 Each stage is a function of the config and the outputs of earlier stages, one module each
 (``demos.py`` ... ``report.py``), side by side; ``stages.py`` holds the stage table,
 ``artifacts.py`` the loaders of each stage's outputs, ``adapters.py`` the config -> library-object
-adapters and the named PRNG streams (``stage_key``), ``chunks.py`` the chunked, resumable runner
+adapters and the named PRNG streams (``stage_key``), ``chunks.py`` the batched, resumable runner
 of evaluation items, ``workdir.py`` the fingerprints, stage folders and lock, ``run.py`` the
-runner, ``errors.py`` the one-line errors of the command line. A stage works in
+runner, ``errors.py`` the one-line errors of the command line. ``api.py`` is what experiments and
+benchmarks use instead of those internal modules (open a finished work directory, load its
+outputs, build a method's evaluator, run cells resumably). A stage works in
 ``<workdir>/<stage>.partial/`` and, when complete, renames that folder to ``<workdir>/<stage>/``
 with a ``stage.json`` holding its fingerprint (a hash of the config fields it reads and the
 fingerprints of the stages before it), its wall time and a summary. A rerun skips every stage

@@ -1,10 +1,10 @@
-"""Runs rollouts through chunks.run_items, sharded over all local devices, and saves the
+"""Runs rollouts through api.run_items, sharded over all local devices, and saves the
 per-item results; tests/test_sharding.py compares 1 and 4 host devices.
 
     python tests/helpers/sharded_rollout.py OUT.npz {toy,square}
 
 toy (physics-free, fast): the sweep's own evaluator, fixed batch and lane refill with one lane
-pool per device (``adapters.make_evaluator(num_lanes=8, num_groups=devices)``), on guided
+pool per device (``api.make_evaluator(num_lanes=8, num_groups=devices)``), on guided
 items; also each item's summed action chunks (a continuous check). square: MJX's square task
 (a real physics compile), the summed action chunks of make_episode.
 """
@@ -19,7 +19,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from ppguide_jax import config as config_lib  # noqa: E402
 from ppguide_jax import make_env  # noqa: E402
-from ppguide_jax.pipeline import adapters, chunks  # noqa: E402
+from ppguide_jax.pipeline import api  # noqa: E402
 from ppguide_jax.diffusion.policy import PolicyConfig  # noqa: E402
 from ppguide_jax.diffusion.sampler import make_guide_mask  # noqa: E402
 from ppguide_jax.rollout import make_episode  # noqa: E402
@@ -38,7 +38,7 @@ def chunk_sums(env, cfg, n, horizon, chunk):
   fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, None)),
                         in_axes=(0, None, None, None, None, None, None)))
   keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(3), n)))
-  return policy, stacked, chunks.run_items(
+  return policy, stacked, api.run_items(
       fn, stacked, None, jnp.zeros((cfg.num_train_steps,), bool), keys, np.arange(n, dtype=np.int32),
       np.full((n,), 0.5, np.float32), np.zeros((n,), np.float32), chunk=chunk, desc="items")
 
@@ -61,7 +61,7 @@ def main(out, mode):
     # (a single row takes another path; see tests/test_lanes.py), and 2 lanes per device pool.
     policy, params, sums = chunk_sums(env, cfg, n, horizon=H, chunk=8)
     sweep_cfg = config_lib.base_config("square", "ci")
-    model = adapters.guide_config(sweep_cfg).model()
+    model = api.guide_config(sweep_cfg).model()
     init = lambda k: model.init(k, jnp.zeros((1, cfg.obs_horizon, cfg.obs_dim)),
                                 jnp.zeros((1, cfg.pred_horizon, cfg.act_dim)), jnp.zeros((1,), jnp.int32))
     guides = jax.vmap(init)(jax.random.split(jax.random.key(99), 2))
@@ -70,9 +70,9 @@ def main(out, mode):
     z_idx = rng.integers(0, 2, n).astype(np.int32)
     w_sr, w_fr = (rng.uniform(0, 0.5, n).astype(np.float32) for _ in range(2))
     mask = jnp.asarray(make_guide_mask("alternating", cfg.num_train_steps))
-    fixed = adapters.make_evaluator(sweep_cfg, env, policy, 1)
-    refill = adapters.make_evaluator(sweep_cfg, env, policy, 1, num_lanes=8, num_groups=ndev)
-    run = lambda fn: chunks.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "eval")
+    fixed = api.make_evaluator(sweep_cfg, env, policy, 1)
+    refill = api.make_evaluator(sweep_cfg, env, policy, 1, num_lanes=8, num_groups=ndev)
+    run = lambda fn: api.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "eval")
     np.savez(out, sums=sums, fixed=run(fixed), refill=run(refill))
   print("devices", ndev)
 

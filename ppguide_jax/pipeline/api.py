@@ -1,0 +1,72 @@
+"""What experiments and benchmarks use of a sweep: its work directory, outputs and evaluator.
+
+The mains under ``experiments/`` and ``benchmarks/`` import this module (and ``ppguide_jax.pipeline``
+for ``run``, ``errors.run_app`` for their one-line errors), never the pipeline's internal modules,
+so those can change without breaking them. Everything here reads or runs exactly as the sweep
+does, so a number measured through it is comparable with the sweep's.
+
+A finished work directory:
+  ``open_workdir(root) -> (cfg, wd)``: the config its config.json holds (migrated, see
+    ``config.config_from_dict``) and its ``Workdir`` (``wd.done_dir(stage)``, ``wd.record(stage)``
+    None unless the stage is finished for that config); ``workdir_of(cfg, root)`` for a config
+    given on the command line; ``fingerprints(cfg)``; ``file_checksums(folder)``.
+  The stages' outputs: ``load_policy_series`` (params stacked over checkpoints), ``load_bags``,
+    ``load_classifiers``, ``load_value_guide``, ``load_guides``, ``guide_params_like``.
+Objects built from the config as every stage builds them: ``make_task_env``, ``policy_config``,
+  ``guide_config``, ``stage_key`` (a named PRNG stream), ``episode_keys`` (the paired evaluation
+  seeds), ``method_policy_args``, ``make_evaluator`` and ``method_evaluator`` (the compiled
+  evaluator of a method, by its ``evaluate.EvaluatorKey``).
+Running items (cell x episode) on an evaluator, in batches of at most ``max_items`` (the config's
+  ``eval.chunk``), resumable from a cache prefix: ``run_items``, ``run_cell`` and ``run_method_cell``
+  (one ``evaluate.Cell`` of a method, its guided-step mask and repulsion form as the evaluation
+  uses them).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ppguide_jax.evaluate import Cell, Method, evaluator_key
+from ppguide_jax.pipeline.adapters import (episode_keys, guide_config, make_evaluator, make_task_env,
+                                           method_policy_args, policy_config, stage_key)
+from ppguide_jax.pipeline.artifacts import (guide_params_like, load_bags, load_classifiers, load_guides,
+                                            load_policy_series, load_value_guide)
+from ppguide_jax.pipeline.chunks import run_cell, run_items
+from ppguide_jax.pipeline.workdir import Workdir, file_checksums, fingerprints, open_workdir
+
+__all__ = ["Workdir", "episode_keys", "file_checksums", "fingerprints", "guide_config", "guide_params_like",
+           "load_bags", "load_classifiers", "load_guides", "load_policy_series", "load_value_guide",
+           "make_evaluator", "make_task_env", "method_evaluator", "method_policy_args", "open_workdir",
+           "policy_config", "run_cell", "run_items", "run_method_cell", "stage_key", "workdir_of"]
+
+
+def workdir_of(cfg, root: str) -> Workdir:
+  """The Workdir of ``root`` under ``cfg``'s fingerprints (a stage counts as finished only if it
+  ran with this config)."""
+  return Workdir(root, fingerprints(cfg))
+
+
+def method_evaluator(cfg, env, policy, method: Method, **kw):
+  """The sweep's compiled evaluator of ``method`` (``make_evaluator`` with its EvaluatorKey);
+  ``kw``: num_lanes, num_groups, return_result as ``make_evaluator`` takes them."""
+  ek = evaluator_key(cfg, method)
+  return make_evaluator(cfg, env, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide,
+                        num_candidates=ek.num_candidates, direction=ek.direction, **kw)
+
+
+def run_method_cell(fn, params, guides: dict, policy, method: Method, cell: Cell, keys: np.ndarray,
+                    max_items: int, desc: str, *, batch: int | None = None, cache: str | None = None) -> np.ndarray:
+  """``method`` at ``cell`` on every episode key, as the evaluation's test split runs it.
+
+  Args:
+    fn: ``method_evaluator`` of the method (or of one with the same EvaluatorKey).
+    params: PolicyParams stacked over C checkpoints; guides: ``load_guides``' dict.
+    keys: (n, 2) uint32 raw episode keys (``episode_keys``).
+    max_items, batch, cache: as ``run_items`` (a cache prefix makes the run resumable).
+
+  Returns:
+    (C, n) bool success.
+  """
+  mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
+  return run_cell(fn, params, guides[method.guide], mask, keys, cell.z_index, cell.w_sr, cell.w_fr, max_items, desc,
+                  shift=cell.shift, rep_alt=method.repulsion == "log_not_p", batch=batch, cache=cache)
