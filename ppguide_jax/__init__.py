@@ -1,6 +1,6 @@
 """ppguide_jax: PPGuide (Performance Predictive Guidance) for diffusion policies in pure JAX.
 
-Public API (pure functions and linen modules; see DESIGN.md):
+Public API (pure functions and linen modules; docs/architecture.md describes the layout):
   make_schedule, ddpm_step, ddim_step, NoiseSchedule      -- diffusion/schedule.py
   ConditionalUnet1D                                         -- diffusion/unet.py
   sample, make_guide_mask                                   -- diffusion/sampler.py
@@ -8,9 +8,9 @@ Public API (pure functions and linen modules; see DESIGN.md):
   TrainConfig, train_policy                                 -- diffusion/train.py
   GatedAttentionMIL, train_mil, fit_mil, mil_attention, relabel -- mil/
   GuideClassifier, train_guide_classifiers, make_guidance   -- guidance/
-  METHODS, get_method                                       -- methods.py
+  METHODS, get_method                                       -- evaluate/methods.py
   make_env, list_envs, get_expert                           -- envs/
-  rollout, RolloutResult, Bags                              -- rollout.py, data/bags.py
+  rollout, RolloutResult, Bags                              -- rollout/episode.py, mil/bags.py
 """
 from ppguide_jax.mil.bags import Bags
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyConfig, PolicyParams, fit_normalizer

@@ -7,7 +7,7 @@ of episode i is ``split(split(key, E)[i])[0]`` in both ``rollout`` and ``generat
 (``episode_reset_keys``), and a rollout's executed actions are the unnormalised
 ``chunk[T_o - 1 : T_o - 1 + T_a]`` of each call's stored chunk (``executed_actions``).
 
-Nothing in ``rollout.py`` changes: the replay is a separate pure function (one ``lax.scan``
+Nothing in ``rollout/episode.py`` changes: the replay is a separate pure function (one ``lax.scan``
 over the actions). Its states equal the rollout's up to floating-point differences between
 two compilations of the same physics (tests/test_replay.py: within 1e-6 on a toy env, within
 1e-4 in normalised units over 16 steps of MJX ``square``, on CPU).

@@ -5,7 +5,7 @@ counts match the reference exactly (65,878,279 for obs_dim 23, action_dim 7, T_o
 
 The 1-D convolutions are written as im2col + one ``einsum`` (stack the k shifted slices, contract
 over (k, C_in)): XLA's CPU convolution is ~170x slower than this for the 1024-channel layers
-(DESIGN.md, measured), and on the GPU the einsum is a plain batched matmul. ``conv_impl="xla"``
+(docs/architecture.md, measured), and on the GPU the einsum is a plain batched matmul. ``conv_impl="xla"``
 selects ``lax.conv_general_dilated`` instead (same parameters), for comparison in benchmarks.
 
 Mixed precision (``dtype``, the computation dtype; parameters are always stored in float32):

@@ -35,7 +35,7 @@ class EvalConfig:
       lanes), a validation grid (250 or 500 items) in one call of the same shape (with lane
       refill its padding is never run): one compile per evaluator.
     z_choices: the z of z_grid the guided methods' grid uses (empty: all of them).
-    shift_grid: "shift" methods (methods.py): the RMS change of the predicted clean chunk per
+    shift_grid: "shift" methods (evaluate/methods.py): the RMS change of the predicted clean chunk per
       guided step, with the direction's mix w_sr : w_fr = sr_fr_ratio : 1.
     sr_fr_ratio: see shift_grid.
     rerank_candidates: N of the Rerank methods (each call samples N chunks: N times DP's cost).

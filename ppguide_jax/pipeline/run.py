@@ -32,7 +32,7 @@ from ppguide_jax.sections import FieldNameError, RunConfig
 
 # Reference U-Net, DDPM 100 steps, batch 28, on 2 CPU cores (benchmarks/RESULTS.md, "CPU reference").
 _CPU_CHUNKS_PER_S = 1.9
-_H100_CHUNKS_PER_S = 2982.0  # the same sampler at batch >= 1024 on one H100 (DESIGN.md)
+_H100_CHUNKS_PER_S = 2982.0  # the same sampler at batch >= 1024 on one H100 (docs/architecture.md)
 _GPU_PRESETS = ("full", "hetero")
 
 

@@ -346,15 +346,16 @@ def make_refill_evaluator(env: Env, policy: DiffusionPolicy, *, horizon: int, nu
                           score_builder: Optional[Callable[[Any], Callable]] = None, num_candidates: int = 1,
                           num_groups: int = 1, num_item_args: int = 3, with_net: bool = False,
                           return_result: bool = False) -> Callable:
-  """The sweep evaluator's interface with lane refill (``pipeline.make_evaluator(num_lanes=K)`` is
-  this function with the sweep's guidance arguments).
+  """The sweep evaluator's interface with lane refill (``evaluate.make_evaluator(num_lanes=K)``, which
+  ``pipeline.api.make_evaluator`` builds from the config, is this function with the sweep's
+  guidance arguments).
 
   Args:
     env, policy, horizon, stochastic_steps, score_builder, num_candidates: as ``rollout.make_episode``.
     num_lanes: K, lanes per checkpoint (all groups together); capped at the item count.
     guidance_builder: ``builder(guide_args) -> guidance`` of one item, with ``guide_args =
       (guide_params, *item_args[, net_params])``: by default (guide_params, z_idx, w_sr, w_fr),
-      as ``pipeline.make_guidance_builder`` builds it.
+      as ``evaluate.policy_args`` builds it.
     num_groups: independent lane pools, each running n / num_groups consecutive items on K /
       num_groups lanes (both must divide): one per device when the items are sharded over
       devices, so no lane reads another device's items.
