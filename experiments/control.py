@@ -51,7 +51,7 @@ _SHIFT = flags.DEFINE_list("shift", ["0.03", "0.1", "0.3", "1"], "Value-shift's 
 _EPISODES = flags.DEFINE_integer("episodes", 0, "Test seeds per checkpoint (0: config.eval.test_episodes).")
 _CANDIDATES = flags.DEFINE_integer("candidates", 8, "N of Rerank and Value-rerank (0: no re-ranking rows).")
 _Z = flags.DEFINE_float("z", None, "The MIL classifier's z (default: the largest of config.z_grid).")
-_CHUNK = flags.DEFINE_integer("chunk", 0, "Test seeds per compiled call (0: config.eval.chunk).")
+_BATCH = flags.DEFINE_integer("chunk", 0, "Test seeds per compiled call, a batch of episodes (0: config.eval.chunk).")
 _CALL_SHIFT = flags.DEFINE_bool("call_shift", True, "Measure the chunk shift at every call (one more unguided "
                                 "sampler pass per call, never executed; outcomes unchanged).")
 _SCALE_BY_SIGMA = flags.DEFINE_bool("scale_by_sigma", None, "Scale the gradient correction by sqrt(1 - abar_k) "
@@ -110,15 +110,15 @@ def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidat
   return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None) + (None,) * 6))
 
 
-def _run_chunked(run, keys: np.ndarray, chunk: int) -> dict:
-  """``run(keys (chunk, 2)) -> RolloutResult`` over ``keys`` (E, 2) in calls of ``chunk`` episodes (the
+def _run_in_batches(run, keys: np.ndarray, batch: int) -> dict:
+  """``run(keys (batch, 2)) -> RolloutResult`` over ``keys`` (E, 2) in calls of ``batch`` episodes (the
   last padded with repeats of its final key, one compiled shape), joined along the episode axis."""
   e = keys.shape[0]
-  chunk = max(1, min(int(chunk), e))
-  padded = np.concatenate([keys, np.repeat(keys[-1:], (-e) % chunk, 0)])
+  batch = max(1, min(int(batch), e))
+  padded = np.concatenate([keys, np.repeat(keys[-1:], (-e) % batch, 0)])
   parts = []
-  for i in range(0, padded.shape[0], chunk):
-    r = jax.device_get(run(jnp.asarray(padded[i:i + chunk])))
+  for i in range(0, padded.shape[0], batch):
+    r = jax.device_get(run(jnp.asarray(padded[i:i + batch])))
     part = {"success": r.success, "route": r.metrics.get("route") if isinstance(r.metrics, dict) else None,
             "first_chunk": r.bags.act_chunks[:, :, 0]}
     if r.call_shift is not None:
@@ -130,7 +130,7 @@ def _run_chunked(run, keys: np.ndarray, chunk: int) -> dict:
 
 
 def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
-              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, chunk: int = 0,
+              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, batch: int = 0,
               measure_shift: bool = False) -> dict:
   """Runs every cell on the same episode keys.
 
@@ -140,8 +140,8 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     cells: the cells; keys: (E, 2) raw episode keys.
     done: results of cells finished earlier ({label: result}); those cells are not run again.
     on_cell: called as ``on_cell(cell, result)`` after each newly run cell (e.g. to save it).
-    chunk: episodes per compiled call (0: all E at once); part of the compiled program, so keep it
-      fixed within a comparison (the cells of one run share it). On CPU keep C x chunk below 100
+    batch: episodes per compiled call (0: all E at once); part of the compiled program, so keep it
+      fixed within a comparison (the cells of one run share it). On CPU keep C x batch below 100
       MJX episodes: one call of 2 x 250 square episodes on 2 cores hung inside jaxlib's batched
       Cholesky (both pool threads waiting on each other), as ``data.demos`` notes for kitchen.
     measure_shift: record the chunk shift of every call (``make_cell_runner``).
@@ -151,7 +151,7 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     with ``measure_shift`` also "call_shift" (C, E, L) float32 and "call_valid" (C, E, L) bool.
   """
   runners, out = {}, dict(done or {})
-  chunk = chunk or keys.shape[0]
+  batch = batch or keys.shape[0]
   for cell in cells:
     if cell.label in out:
       log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} (finished earlier)")
@@ -166,7 +166,7 @@ def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: n
     run = functools.partial(runners[ek], params, guides[method.guide])
     rest = (jnp.int32(cell.z_idx), jnp.float32(cell.w_sr), jnp.float32(cell.w_fr), jnp.float32(cell.shift),
             jnp.asarray(method.repulsion == "log_not_p"), guide_mask(policy, method))
-    out[cell.label] = _run_chunked(lambda k: run(k, *rest), keys, chunk)
+    out[cell.label] = _run_in_batches(lambda k: run(k, *rest), keys, batch)
     log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} ({time.time() - start:.1f} s)")
     if on_cell is not None:
       on_cell(cell, out[cell.label])
@@ -177,15 +177,16 @@ def _cell_file(out: str, label: str) -> str:
   return os.path.join(out, "cells", "".join(c if c.isalnum() or c in "-_.=" else "_" for c in label) + ".npz")
 
 
-def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, chunk: int) -> dict:
+def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, batch: int) -> dict:
   """What a cell's outcome depends on besides its own label: the stages it reads, the seeds, z,
   w_sr / w_fr, the sigma scaling and the episodes per compiled call. A re-ranking cell's N is in its
-  label, so a later run may add re-ranking cells to finished ones."""
+  label, so a later run may add re-ranking cells to finished ones. The episodes per call are stored
+  as "chunk", the name earlier run.json files have."""
   stages = {s: (wd.record(s) or {}).get("fingerprint") for s in ("policy", "classifiers", "branches")}
   return {"stages": stages, "eval": {"epochs": list(cfg.eval.epochs), "scale_by_sigma": bool(cfg.eval.scale_by_sigma)},
           "episodes": int(keys.shape[0]),
           "keys_sha": hashlib.sha256(np.ascontiguousarray(keys).tobytes()).hexdigest()[:16],
-          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "chunk": int(chunk)}
+          "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "chunk": int(batch)}
 
 
 def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
@@ -349,8 +350,8 @@ def main(argv):
                      _CANDIDATES.value, z_idx, "value" in guides)
   keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   out = os.path.join(root, "control")
-  chunk = min(_CHUNK.value or int(cfg.eval.chunk), keys.shape[0])
-  identity = run_identity(wd, cfg, keys, z_idx, _SR_RATIO.value, chunk)
+  batch = min(_BATCH.value or int(cfg.eval.chunk), keys.shape[0])
+  identity = run_identity(wd, cfg, keys, z_idx, _SR_RATIO.value, batch)
   done = load_done(out, identity, cells)
   os.makedirs(out, exist_ok=True)
   checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))
@@ -363,7 +364,7 @@ def main(argv):
     write_outputs(out, [c for c in cells if c.label in done_now], done_now, cfg, keys.shape[0], z_grid[z_idx])
 
   results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell,
-                      chunk=chunk, measure_shift=_CALL_SHIFT.value)
+                      batch=batch, measure_shift=_CALL_SHIFT.value)
   print(write_outputs(out, cells, results, cfg, keys.shape[0], z_grid[z_idx]))
 
 
