@@ -286,3 +286,19 @@ def test_settings_not_in_the_config_dict():
   assert c.policy.num_inference_steps is None
   c.policy.num_inference_steps = 10  # a typed placeholder: an int override parses
   assert validate_config(c).policy.num_inference_steps == 10
+
+
+def test_committed_config_json_files_build_the_typed_view_and_derive_back():
+  """Every committed results/**/config.json passes its sections' checks, and the ConfigDict derived
+  from its typed view has the same fields, values and fingerprints."""
+  import glob
+  import json
+  from ppguide_jax import config as config_lib
+  from ppguide_jax.sections import RunConfig, config_dict
+  paths = sorted(glob.glob(os.path.join(ROOT, "results", "**", "config.json"), recursive=True))
+  assert paths
+  for path in paths:
+    with open(path) as f:
+      c = config_lib.config_from_dict(json.load(f))
+    back = config_dict(RunConfig.of(c))
+    assert back.to_dict() == c.to_dict() and fingerprints(back) == fingerprints(c), path
