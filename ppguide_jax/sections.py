@@ -13,6 +13,7 @@ directories were written).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from typing import Any
@@ -241,19 +242,13 @@ def _check_names(where: str, expected: set[str], got: set[str]) -> None:
     raise FieldNameError(f"config{where}: no field {missing[0]!r} (a partial config? build it with config.base_config)")
 
 
-class _named:
+@contextlib.contextmanager
+def _named(section: str):
   """Re-raises a section's SettingError as "config.<section>.<field>: ..." (the field the CLI sets)."""
-
-  def __init__(self, section: str):
-    self.prefix = f"{section}." if section else ""
-
-  def __enter__(self):
-    return self
-
-  def __exit__(self, kind, e, tb):
-    if isinstance(e, settings.SettingError):
-      raise ValueError(f"config.{self.prefix}{e.field}: {e}") from e
-    return False
+  try:
+    yield
+  except settings.SettingError as e:
+    raise ValueError(f"config.{section + '.' if section else ''}{e.field}: {e}") from e
 
 
 def _section(name: str, kind: type, values) -> Any:
