@@ -72,22 +72,18 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     caches = [os.path.join(out, f"{name}.{phase}") for phase in ("val", "test")]
     earlier_s = sum(batches_wall_s(c) for c in caches)
     start = time.time()
-    result = {}
     if method.cell_of:  # the source method's chosen cell (it ran before: run_order), no search
-      best = int(checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"])
-      result.update(best=np.int32(best))
+      result = {"best": checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"]}
     elif method.guided or baselines_on_val:
-      g = len(cells)
-      keys = np.concatenate([val_keys] * g)  # item = cell * n_val + episode
-      items = cells.repeat(n_val)
-      val = run_items(fn, params, guide_params, mask, keys, items.z_index, items.w_sr, items.w_fr,
-                      cfg.eval.chunk, f"{name} val", extra=(items.shift, np.full((g * n_val,), rep_alt, bool)),
-                      batch=batch, cache=caches[0]).reshape(len(epochs), g, n_val)
+      val = run_items(fn, params, guide_params, mask, np.concatenate([val_keys] * len(cells)), *_val_items(cells, n_val),
+                      cfg.eval.chunk, f"{name} val", extra=(cells.repeat(n_val).shift,
+                                                            np.full((len(cells) * n_val,), rep_alt, bool)),
+                      batch=batch, cache=caches[0]).reshape(len(epochs), len(cells), n_val)
       best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
-      result.update(val=val, cell_values=cells.values(), best=np.int32(best))
+      result = {"val": val, "cell_values": cells.values(), "best": np.int32(best)}
     else:
-      best = 0
-    cell = cells.cell(best)
+      result = {}
+    cell = cells.cell(int(result.get("best", 0)))
     test = run_cell(fn, params, guide_params, mask, test_keys, cell.z_index, cell.w_sr, cell.w_fr, cfg.eval.chunk,
                     f"{name} test", shift=cell.shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
     n_items = test.size + (result["val"].size if "val" in result else 0)
@@ -106,6 +102,12 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     summary[name] = float(r["test"].mean())
     timing[name] = float(r["wall_s"])
   return {"test_success": summary, "wall_s_by_method": timing}
+
+
+def _val_items(cells, n_val: int) -> tuple:
+  """The (z index, w_sr, w_fr) columns of a method's validation items: item = cell * n_val + episode."""
+  items = cells.repeat(n_val)
+  return items.z_index, items.w_sr, items.w_fr
 
 
 def run_order(methods, order=()) -> tuple[str, ...]:
