@@ -79,6 +79,14 @@ def test_pipeline_writes_report(uninterrupted):
   assert "exact simulator state" in text and "Replay: median difference" not in text
   assert "MIL bag accuracy: train" in text and "held-out" in text
   assert "The held-out BCE was lowest" in text and "`mil.select` = last" in text
+  # The relabel summary counts the bags no attention could label at each z, and they agree with
+  # the bags' lengths: a bag of n valid calls is too short at z when n <= 1 + z**2.
+  rel = json.loads((root / "a" / "relabel" / "stage.json").read_text())["summary"]
+  bags = np.load(root / "a" / "rollouts" / "bags.npz")
+  n, succ = bags["mask"].sum(1), bags["success"].astype(bool)
+  for z, (s_short, f_short) in rel["too_short_bags_successful_failed"].items():
+    short = n <= 1 + float(z) ** 2
+    assert [s_short, f_short] == [int((short & succ).sum()), int((short & ~succ).sum())], z
 
 
 def test_rerun_skips_everything(uninterrupted):

@@ -94,3 +94,21 @@ def test_bad_shapes_raise():
     relabel(ATTENTION, MASK, SUCCESS, np.ones((2, 2)))
   with pytest.raises(ValueError, match="attention"):
     relabel(ATTENTION[0], MASK[0], SUCCESS, 2.0)
+
+
+def test_too_short_bags_can_never_be_labelled():
+  """A 3-instance bag reaches z = sqrt(2) at most: at z 1.5 (and 2) no attention labels it, at z 1.0
+  its spike does; the count agrees with relabel on the most peaked attention each bag can have."""
+  from ppguide_jax.mil.relabel import too_short_to_label
+  lengths = np.array([3, 3, 4, 6, 11])
+  mask = np.arange(12)[None, :] < lengths[:, None]
+  short = np.asarray(too_short_to_label(mask, jnp.asarray([1.0, 1.5, 2.0])))
+  np.testing.assert_array_equal(short, [[False, False, False, False, False],   # n <= 2
+                                        [True, True, False, False, False],     # n <= 3.25
+                                        [True, True, True, False, False]])     # n <= 5
+  assert np.asarray(too_short_to_label(mask, 1.5)).tolist() == short[1].tolist()
+  # One spike per bag: its z-score is sqrt(n - 1), the most any attention reaches.
+  spike = np.where(np.arange(12)[None, :] == 0, 1.0, 0.01) * mask
+  labels = np.asarray(relabel(jnp.asarray(spike), jnp.asarray(mask), jnp.ones(5, bool), jnp.asarray([1.0, 1.5, 2.0])))
+  labelled = (labels == SR).any(axis=-1)
+  np.testing.assert_array_equal(labelled, ~short)

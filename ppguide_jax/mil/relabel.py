@@ -92,6 +92,25 @@ def relabel(attention: jax.Array, mask: jax.Array, success: jax.Array,
   return labels[0] if z.ndim == 0 else labels
 
 
+def too_short_to_label(mask: jax.Array, z) -> jax.Array:
+  """Bags too short to yield any relevant instance at each threshold, whatever their attention.
+
+  A bag of n valid instances reaches a z-score of at most sqrt(n - 1) (ddof = 0), so at threshold
+  tau (relevant: z-score > tau) a bag with n <= 1 + tau**2 can never be SR or FR.
+
+  Args:
+    mask: (N, L) bool.
+    z: a scalar or a (N_z,) array of thresholds.
+
+  Returns:
+    bool, (N,) for a scalar z or (N_z, N): True where the bag is too short.
+  """
+  n = jnp.sum(jnp.asarray(mask, bool), axis=-1).astype(jnp.float32)
+  z = jnp.asarray(z, jnp.float32)
+  short = n[None] <= 1.0 + jnp.reshape(z, (-1, 1)) ** 2
+  return short[0] if z.ndim == 0 else short
+
+
 def class_counts(labels: jax.Array, mask: jax.Array) -> jax.Array:
   """Number of valid instances per class.
 
