@@ -264,6 +264,13 @@ def _check_branches(run: sections.RunConfig) -> None:
           f"{run.train.checkpoint_epochs})")
 
 
+def _check_truth(run: sections.RunConfig) -> None:
+  """The ground-truth guide exists on the fork alone (its decision is known)."""
+  truth = [m for m in run.eval.methods if METHODS[m].guide == "truth"]
+  if truth and run.task != "fork":
+    _fail("eval.methods", f"{truth[0]!r} needs the fork's ground-truth labels; task {run.task!r} has none")
+
+
 def _check_epochs(run: sections.RunConfig) -> None:
   """Rolled-out and evaluated epochs are saved checkpoints."""
   saved = set(run.train.checkpoint_epochs)
@@ -279,7 +286,7 @@ def _check_demos_file(run: sections.RunConfig) -> None:
     _fail("demos.hdf5_path", f"no such file: {path}")
 
 
-_CHECKS = (_check_z_choices, _check_videos, _check_branches, _check_epochs, _check_demos_file)
+_CHECKS = (_check_z_choices, _check_videos, _check_branches, _check_truth, _check_epochs, _check_demos_file)
 
 
 def validate_config(c: ConfigDict) -> sections.RunConfig:

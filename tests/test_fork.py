@@ -168,3 +168,16 @@ def test_control_table_averages_the_shift_over_executed_calls_only():
   del results["DP"]["call_shift"], results["PPGuide w_fr=1"]["call_shift"]
   plain = control.markdown(control.summarise(cells, results), c_, e, "toy")
   assert "every call" not in plain
+
+
+def test_ground_truth_labels_mark_the_choice_of_each_route():
+  """SR on route A's fork calls, FR on failed route B's fork calls, IR elsewhere (successful route B
+  bags, calls after the fork, bags that never reached it), padding ignored."""
+  from ppguide_jax.mil.relabel import FR, IGNORE, IR, SR
+  route = np.array([fork.ROUTE_A, fork.ROUTE_B, fork.ROUTE_B, 0.0])
+  success = np.array([True, False, True, False])
+  mask = np.array([[1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 0, 0]], bool)
+  fork_call = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [1, 0, 0, 0], [1, 1, 1, 1]], bool)
+  labels = fork.decision_instance_labels(route, fork_call, success, mask)
+  np.testing.assert_array_equal(labels, [[SR, IR, IR, IGNORE], [FR, FR, IR, IR], [IR, IR, IR, IR],
+                                         [IR, IR, IGNORE, IGNORE]])

@@ -24,7 +24,9 @@ from helpers.sweep import ROOT, sweep_argv, sweep_env
 # The paper's five methods and the value guide (the control's mechanism) on the fork's ci preset;
 # the stochastic-sampling pair with 2 inner steps per denoising step instead of 4 (their 4x sampling was
 # more than half of the evaluation's time; no test reads their numbers).
-METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift")
+# PPGuide-truth (the paper's classifier on the fork's ground-truth labels) and its random control at
+# its chosen cell: the mechanism link of the chain without the MIL.
+METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift", "PPGuide-truth", "PPGuide-truth-random")
 FORK = ("--config=configs/fork.py:ci", f"--config.eval.methods={METHODS}", "--config.eval.ss_steps=2")
 SQUARE = ("--config=configs/square.py:ci",)
 
@@ -398,6 +400,26 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
   sigma = subprocess.run(cmd + ["--scale_by_sigma"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   assert sigma.returncode == 1 and "holds cells of another run (differs in eval)" in sigma.stderr, sigma.stderr[-2000:]
   assert len(os.listdir(root / "a" / "control" / "cells")) == len(rows)
+
+
+def test_paper_guidance_with_ground_truth_labels_steers_and_beats_its_random_control(uninterrupted):
+  """The paper's classifier and guidance rule, trained on the fork's ground-truth labels (SR: route
+  A's fork calls, FR: failed route B's) instead of the MIL's: success above DP and above its random
+  control at the same cell (the same per-step RMS), both paired 95% intervals above zero, over the
+  sweep's test seeds (2 checkpoints x 64, each seed one cluster). Deterministic in its seeds."""
+  from ppguide_jax.analysis import stats
+  root, _ = uninterrupted
+  ev = root / "a" / "evaluation"
+  test = {m: np.load(ev / f"{m}.npz")["test"] for m in ("DP", "PPGuide-truth", "PPGuide-truth-random")}
+  vs_dp = stats.clustered_difference(test["DP"], test["PPGuide-truth"])
+  vs_random = stats.clustered_difference(test["PPGuide-truth-random"], test["PPGuide-truth"])
+  assert vs_dp["ci_low"] > 0 and vs_random["ci_low"] > 0, (vs_dp, vs_random)
+  truth = json.loads((root / "a" / "truth" / "stage.json").read_text())["summary"]
+  sr, fr, _ = truth["counts_SR_FR_IR"]
+  assert sr > 0 and fr > 0  # the labels the MIL could not give (no SR at z 1.5 or 2 on 3-call bags)
+  # The control ran at the cell the guide chose, on the test seeds only.
+  assert int(np.load(ev / "PPGuide-truth-random.npz")["best"]) == int(np.load(ev / "PPGuide-truth.npz")["best"])
+  assert "val" not in np.load(ev / "PPGuide-truth-random.npz").files
 
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):

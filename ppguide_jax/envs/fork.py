@@ -185,3 +185,26 @@ def decision_labels(obs_chunks: np.ndarray, mask: np.ndarray, config: ml_collect
   route = np.where(reached, np.where(y_last > 0, ROUTE_A, ROUTE_B), 0.0)
   fork_call = mask & (raw[..., 0] < config.fork_x)
   return route, fork_call
+
+
+def decision_instance_labels(route: np.ndarray, fork_call: np.ndarray, success: np.ndarray,
+                             mask: np.ndarray) -> np.ndarray:
+  """The paper's three classes from the fork's ground truth instead of the MIL's attention.
+
+  Args:
+    route: (N,) +1 (A), -1 (B) or 0, and fork_call: (N, L) bool, from ``decision_labels``.
+    success: (N,) bool bag outcomes.
+    mask: (N, L) bool valid calls.
+
+  Returns:
+    (N, L) int32: SR (0) at the fork calls of route-A bags (the choice that always gets through),
+    FR (1) at the fork calls of failed route-B bags, IR (2) at every other valid call, -1 on padding.
+  """
+  from ppguide_jax.mil.relabel import FR, IGNORE, IR, SR  # pylint: disable=import-outside-toplevel
+  route, success, mask = np.asarray(route), np.asarray(success, bool), np.asarray(mask, bool)
+  fork_call = np.asarray(fork_call, bool) & mask
+  labels = np.full(mask.shape, IR, np.int32)
+  labels[fork_call & (route == ROUTE_A)[:, None]] = SR
+  labels[fork_call & ((route == ROUTE_B) & ~success)[:, None]] = FR
+  labels[~mask] = IGNORE
+  return labels

@@ -88,7 +88,7 @@ def method_cells(cfg, method: Method) -> Cells:
     return _cells([(0, 0.0, 0.0, 0.0, 0.0)])
   z_grid = [float(z) for z in cfg.z_grid]
   choices = tuple(cfg.eval.z_choices) or tuple(z_grid)
-  if method.guide == "value":
+  if method.guide in ("value", "truth"):  # one z-free guide
     zs = [(0, float("nan"))]
   else:
     zs = [(nearest_z_index(z_grid, z), float(z)) for z in choices]

@@ -32,6 +32,10 @@ schedule and the size are the guided method's. A guide helps only if it beats it
 | PPGuide-shift-random | PPGuide-shift |
 | Value-shift-random | Value-shift    |
 
+On the fork only, ``PPGuide-truth`` is PPGuide with its classifier trained on the task's ground-truth
+labels instead of the MIL's (stage ``truth``: SR at route A's fork calls, FR at failed route B's),
+and ``PPGuide-truth-random`` its random control at the cell it chose.
+
 The tables' control, ``PPGuide-random-matched``, is PPGuide's control at the cell PPGuide chose on
 the validation seeds (``cell_of``), run on the test seeds only: the control at the chosen cell's
 strength, with no validation search of its own (which would pick the control's least harmful cell).
@@ -61,7 +65,8 @@ class Method:
     stochastic: ITPS stochastic sampling (M = eval.ss_steps inner steps).
     family: "none", "gradient" (classifier gradient at x_k), "x0" (through the predicted x0) or
       "rerank" (best of eval.rerank_candidates samples, no gradient).
-    guide: "mil" (the z-threshold classifiers) or "value" (the action-value guide).
+    guide: "mil" (the z-threshold classifiers), "value" (the action-value guide) or "truth" (the
+      fork's ground-truth classifier, stage ``truth``).
     repulsion: "log_p" (the paper's -log P(FR)) or "log_not_p" (log(1 - P(FR))).
     strength: "weights" (raw w_sr, w_fr: eval.w_sr_grid x eval.w_fr_grid) or "shift" (the RMS
       change of x0_hat per guided step: eval.shift_grid, direction w_sr : w_fr = eval.sr_fr_ratio : 1).
@@ -109,6 +114,9 @@ METHODS = {
         Method("Value-shift-random", True, "alternating", False, guide="value", repulsion="log_not_p",
                strength="shift", direction="random"),
         Method("PPGuide-random-matched", True, "alternating", False, direction="random", cell_of="PPGuide"),
+        Method("PPGuide-truth", True, "alternating", False, guide="truth"),
+        Method("PPGuide-truth-random", True, "alternating", False, guide="truth", direction="random",
+               cell_of="PPGuide-truth"),
     )
 }
 # The paper's methods, the default evaluation set (existing work directories keep their fingerprints).

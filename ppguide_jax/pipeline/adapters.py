@@ -73,7 +73,8 @@ def episode_keys(cfg: RunConfig, split: int, n: int) -> np.ndarray:
 
 
 def _guide_apply(cfg: RunConfig, guide: str):
-  return (guide_config(cfg) if guide == "mil" else value_guide_config(cfg)).model().apply
+  # The truth guide (the fork's ground-truth labels) is the paper's classifier, as the MIL's.
+  return (value_guide_config(cfg) if guide == "value" else guide_config(cfg)).model().apply
 
 
 def method_policy_args(cfg: RunConfig, policy, stochastic_steps: int, *, family: str = "gradient", guide: str = "mil",

@@ -82,12 +82,17 @@ def load_value_guide(cfg, policy: DiffusionPolicy, branches_dir: str | None):
 
 
 def load_guides(cfg, policy: DiffusionPolicy, classifiers_dir: str, branches_dir: str | None,
-                methods=()) -> dict:
-  """{"mil": the z classifiers[, "value": the action-value guide]}: the value guide only when one of
-  ``methods`` (``evaluate.Method``) uses it."""
+                methods=(), truth_dir: str | None = None) -> dict:
+  """{"mil": the z classifiers[, "value": the action-value guide][, "truth": the fork's ground-truth
+  guide]}: the value and truth guides only when one of ``methods`` (``evaluate.Method``) uses them."""
   guides = {"mil": load_classifiers(cfg, policy, classifiers_dir)}
   if any(m.guide == "value" for m in methods):
     guides["value"] = load_value_guide(cfg, policy, branches_dir)
+  if any(m.guide == "truth" for m in methods):
+    if truth_dir is None:
+      raise ValueError("the PPGuide-truth methods need the truth stage (the fork's ground-truth guide)")
+    one = jax.tree.map(lambda x: x[:1], guide_params_like(cfg, policy))  # a stack of one classifier
+    guides["truth"] = checkpoint.load_tree(os.path.join(truth_dir, "truth.msgpack"), one)
   return guides
 
 

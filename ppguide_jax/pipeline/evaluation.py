@@ -24,7 +24,8 @@ from ppguide_jax.sections import RunConfig
 
 
 def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: str, out: str,
-                     branches_dir: str | None = None, order: tuple[str, ...] = ()) -> dict:
+                     branches_dir: str | None = None, order: tuple[str, ...] = (),
+                     truth_dir: str | None = None) -> dict:
   """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
 
   The methods run in ``eval.methods`` order, those named in ``order`` first. Each method's
@@ -38,7 +39,8 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   """
   epochs = tuple(cfg.eval.epochs)
   params = artifacts.load_policy_series(policy, policy_dir, epochs)
-  guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, [get_method(m) for m in cfg.eval.methods])
+  guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, [get_method(m) for m in cfg.eval.methods],
+                                 truth_dir=truth_dir)
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
   val_keys, test_keys = episode_keys(cfg, VAL_SPLIT, n_val), episode_keys(cfg, TEST_SPLIT, n_test)
   baselines_on_val = bool(cfg.eval.baselines_on_val)

@@ -13,7 +13,7 @@ from typing import Any, Callable
 from ppguide_jax.evaluate.methods import METHODS
 from ppguide_jax.sections import RunConfig
 from ppguide_jax.pipeline import (artifacts, branches, classifiers, demos, evaluation, mil, policy, relabel, report,
-                                  rollouts, videos)
+                                  rollouts, truth, videos)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +97,15 @@ def _branches_stale(ctx: Context, folder: str, rec: dict) -> str | None:
   return "its states were replayed, not the rollouts' recorded ones"
 
 
+def _uses_truth(cfg) -> bool:
+  return any(METHODS[m].guide == "truth" for m in cfg.eval.methods if m in METHODS)
+
+
+def _evaluation_reads(cfg) -> tuple[str, ...]:
+  return (("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ())
+          + (("truth",) if _uses_truth(cfg) else ()))
+
+
 def _evaluation_stale(ctx: Context, folder: str, rec: dict) -> str | None:
   """The Value-* methods' files were made with the action-value guide of branches that ran again."""
   return "the branches (its action-value guide) ran again" if _uses_value(ctx.cfg) and "branches" in ctx.ran else None
@@ -135,10 +144,15 @@ STAGE_TABLE: tuple[Stage, ...] = (
           lambda c, out: branches.stage_branches(c.cfg, c.env, c.policy, c.dirs["rollouts"], c.dirs["policy"],
                                                  c.dirs["mil"], c.dirs["relabel"], c.dirs["classifiers"], out),
           enabled=_branches_enabled, stale=_branches_stale),
-    Stage("evaluation", ("eval",), lambda cfg: ("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ()),
+    # The fork's ground-truth guide, only for the PPGuide-truth methods (an optional stage: the other
+    # stages' fingerprints are unchanged).
+    Stage("truth", ("classifier",), ("policy", "rollouts"),
+          lambda c, out: truth.stage_truth(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["rollouts"], out),
+          enabled=_uses_truth, about=truth.about),
+    Stage("evaluation", ("eval",), _evaluation_reads,
           lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
                                                      c.dirs["classifiers"], out, c.dirs.get("branches"),
-                                                     order=c.eval_order),
+                                                     order=c.eval_order, truth_dir=c.dirs.get("truth")),
           about=evaluation.about, redo_changed_only=True, stale=_evaluation_stale),
     Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
           + (("branches",) if _uses_value(cfg) else ()),
