@@ -272,7 +272,7 @@ def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
   out = sweep(work, root / "cache")
   assert "[evaluation] 1 file(s) changed since the stage finished (PPGuide.npz): redoing only those" in out
   assert "[evaluation] DP: cached" in out and "[evaluation] Value-shift: cached" in out
-  assert "method 5/6 PPGuide:" in out and out.count("[evaluation] method ") == 1
+  assert f"method 5/{len(METHODS)} PPGuide:" in out and out.count("[evaluation] method ") == 1
   a, b = np.load(root / "a" / "evaluation" / "PPGuide.npz"), np.load(path)
   for name in a.files:
     if name != "wall_s":
