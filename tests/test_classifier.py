@@ -181,3 +181,47 @@ def test_value_guide_held_out_curve_and_early_stop():
   _, (_, held_s) = train_value_guide(jax.random.key(0), obs[tr], act[tr], signal[tr], cfg,
                                      val=(obs[va], act[va], signal[va]), learning_rate=3e-3)
   assert held_s.min() < 0.75 * np.log(2)  # the constant prediction 1/2 scores log 2
+
+
+def test_noise_aware_classifier_learns_the_bayes_posterior_of_noised_chunks():
+  """The noise-aware mode against the exact posterior of the noised chunk it is queried on.
+
+  Balanced classes with action element [0, 0] ~ N(mu_c, 1), mu = (+1.5, -1.5, 0) for (SR, FR, IR),
+  every other feature N(0, 1) noise: then x_k[0, 0] | c ~ N(sqrt(abar_k) mu_c, 1) at every k, and
+  P(c | x_k) = softmax_c(-(x - sqrt(abar_k) mu_c)^2 / 2). The classifier must match it at a
+  clean, a middle and the noisiest step: confident where the classes are apart, near 1/3 where
+  the noise has erased them. Training on clean chunks, on the wrong noise level, or without the
+  step input cannot match all three.
+  """
+  from ppguide_jax.guidance.classifier import classifier_mode_config
+  num_steps, m = 50, 6000
+  abar = _cosine_alphas_cumprod(num_steps)
+  mu = np.zeros(3)
+  mu[SR], mu[FR] = 1.5, -1.5
+
+  def draw(key, n):
+    key_y, key_o, key_a = jax.random.split(key, 3)
+    y = np.asarray(jax.random.randint(key_y, (n,), 0, 3))
+    obs = np.asarray(jax.random.normal(key_o, (n, 1, 2)))
+    act = np.array(jax.random.normal(key_a, (n, 2, 1)))
+    act[:, 0, 0] += mu[y]
+    return jnp.asarray(obs), jnp.asarray(act), y
+
+  obs, act, y = draw(jax.random.key(20), m)
+  cfg = classifier_mode_config("noise_aware", hidden_dims=(32, 32), steps=600, batch_size=256)
+  params, _ = train_guide_classifiers(jax.random.key(21), obs, act, jnp.asarray(y)[None], cfg,
+                                      alphas_cumprod=abar, learning_rate=3e-3)
+  params = jax.tree.map(lambda a: a[0], params)
+  apply = jax.jit(cfg.model().apply)
+  obs_t, act_t, _ = draw(jax.random.key(22), 2000)
+  errors = {}
+  for k in (0, 25, num_steps - 1):
+    a_k = float(abar[k])
+    x_k = np.sqrt(a_k) * np.asarray(act_t) + np.sqrt(1 - a_k) * np.asarray(
+        jax.random.normal(jax.random.key(23 + k), act_t.shape))
+    logit = -(x_k[:, 0, 0, None] - np.sqrt(a_k) * mu[None]) ** 2 / 2
+    bayes = np.exp(logit - logit.max(1, keepdims=True))
+    bayes /= bayes.sum(1, keepdims=True)
+    p = np.asarray(jax.nn.softmax(apply(params, obs_t, jnp.asarray(x_k, jnp.float32), jnp.full((2000,), k)), -1))
+    errors[k] = float(np.abs(p - bayes).sum(1).mean())
+  assert max(errors.values()) < 0.12, errors

@@ -71,6 +71,38 @@ def test_attention_is_a_distribution_over_valid_instances(model_and_params):
   assert np.isfinite(np.asarray(logits)).all()
 
 
+def _reference_forward(params, obs_chunks, act_chunks, mask):
+  """Ilse et al.'s gated attention in numpy (float64) from the model's own parameters:
+  a = softmax_valid(w^T (tanh(V h) * sigmoid(U h))), logit = c^T (sum_t a_t h_t)."""
+  p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+  n, l = mask.shape
+  h = np.concatenate([np.asarray(obs_chunks).reshape(n, l, -1), np.asarray(act_chunks).reshape(n, l, -1)], -1)
+  for i in range(len([k for k in p if k.startswith("encoder_")])):
+    h = np.maximum(h @ p[f"encoder_{i}"]["kernel"] + p[f"encoder_{i}"]["bias"], 0.0)
+  gate_v = np.tanh(h @ p["attention_V"]["kernel"] + p["attention_V"]["bias"])
+  gate_u = 1.0 / (1.0 + np.exp(-(h @ p["attention_U"]["kernel"] + p["attention_U"]["bias"])))
+  scores = ((gate_v * gate_u) @ p["attention_w"]["kernel"] + p["attention_w"]["bias"])[..., 0]
+  mask = np.asarray(mask)
+  e = np.where(mask, np.exp(scores - np.where(mask, scores, -np.inf).max(-1, keepdims=True)), 0.0)
+  att = e / e.sum(-1, keepdims=True)
+  pooled = np.einsum("nl,nld->nd", att, h)
+  return (pooled @ p["classifier"]["kernel"] + p["classifier"]["bias"])[..., 0], att
+
+
+def test_gated_attention_matches_a_numpy_reference(model_and_params):
+  apply, params = model_and_params
+  bags = _random_bags(jax.random.key(11), 4, 6, [6, 4, 1, 3])
+  # Larger-than-init gate weights, so that a swapped or dropped gate changes the scores clearly.
+  params = jax.tree_util.tree_map_with_path(
+      lambda path, a: a * 3.0 if "attention" in jax.tree_util.keystr(path) else a, params)
+  logits, att = apply(params, bags.obs_chunks, bags.act_chunks, bags.mask)
+  ref_logits, ref_att = _reference_forward(params, bags.obs_chunks, bags.act_chunks, bags.mask)
+  np.testing.assert_allclose(att, ref_att, rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(logits, ref_logits, rtol=1e-5, atol=1e-6)
+  # The attention is not near-uniform (else a wrong gate could still match): the scores spread.
+  assert np.abs(ref_att[0] - 1 / 6).max() > 0.02, ref_att[0]
+
+
 def test_masked_softmax_gradient_is_finite_for_empty_rows():
   scores = jnp.array([[1.0, 2.0, 3.0], [0.5, -1.0, 0.0]])
   mask = jnp.array([[True, False, True], [False, False, False]])

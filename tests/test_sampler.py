@@ -25,19 +25,24 @@ def draw(key, batch=4000, **kw):
   return sampler_lib.sample(exact_eps, SCHED.alphas_cumprod, cond, key, SCHED, action_shape=(2, 1), **kw)
 
 
-def chain_moments(num_train, num_inference=None, eta=0.0, method="ddpm"):
+def chain_moments(num_train, num_inference=None, eta=0.0, method="ddpm", stochastic_steps=1):
   """Exact mean and variance of the sampler's output for Gaussian data (float64, by hand).
 
   With the exact eps every update is affine in x_t plus independent noise, so the moments
-  propagate in closed form: eps = c (x - sqrt(a) mu), x0_hat = alpha x + beta.
+  propagate in closed form: eps = c (x - sqrt(a) mu), x0_hat = alpha x + beta. Each of the
+  M - 1 re-noising inner steps of stochastic sampling (every visited step but the last) maps
+  x_t to sqrt(a) x0_hat + sqrt(1 - a) n with fresh n.
   """
   from ppguide_jax.diffusion.schedule import inference_timesteps
   abar = np.asarray(make_schedule("squaredcos_cap_v2", num_train).alphas_cumprod, np.float64)
   m, v = 0.0, 1.0
-  for t, tp in zip(*inference_timesteps(num_train, num_inference)):
+  timesteps, prev_timesteps = inference_timesteps(num_train, num_inference)
+  for i, (t, tp) in enumerate(zip(timesteps, prev_timesteps)):
     a, ap = abar[t], (abar[tp] if tp >= 0 else 1.0)
     c = np.sqrt(1 - a) / (a * SIGMA ** 2 + 1 - a)
     alpha, beta = (1 - np.sqrt(1 - a) * c) / np.sqrt(a), np.sqrt(1 - a) * c * MU
+    for _ in range(stochastic_steps - 1 if i < len(timesteps) - 1 else 0):
+      m, v = np.sqrt(a) * (alpha * m + beta), a * alpha ** 2 * v + (1 - a)
     x0_m, x0_g = alpha * m + beta, alpha   # mean of x0_hat and its gain on x_t
     if method == "ddpm":
       at, bt = a / ap, 1 - a / ap
@@ -67,11 +72,20 @@ def test_sampler_matches_exact_chain_moments(n, kw):
     assert abs(m - MU) < 0.002 and abs(s / SIGMA - 1) < 0.03
 
 
-def test_stochastic_sampling_keeps_the_mean():
-  # ITPS re-noising contracts the spread toward the x0 estimate (measured std 0.072 vs 0.087
-  # for plain DDPM-100); the mean must stay that of the data.
-  x = np.asarray(draw(jax.random.key(0), stochastic_steps=4))
-  assert abs(x.mean() - MU) < 0.005 and 0.5 * SIGMA < x.std() < SIGMA
+@pytest.mark.parametrize("kw", [dict(method="ddpm", stochastic_steps=4),
+                                dict(method="ddim", num_inference_steps=10, stochastic_steps=3)])
+def test_stochastic_sampling_matches_exact_chain_moments(kw):
+  # ITPS re-noising contracts the spread toward the x0 estimate: the exact std of DDPM-100 with
+  # M = 4 is 0.0714 against 0.0872 without re-noising (DDIM-10, M = 3: 0.0591 against 0.0640), so
+  # the 3% tolerance (8000 draws: ~0.8% standard error on the std) tells the two apart; the mean
+  # stays that of the data.
+  x = np.asarray(draw(jax.random.key(0), **kw))
+  m, s = chain_moments(100, kw.get("num_inference_steps"), method=kw["method"],
+                       stochastic_steps=kw["stochastic_steps"])
+  m1, s1 = chain_moments(100, kw.get("num_inference_steps"), method=kw["method"])
+  assert abs(s / s1 - 1) > 0.06, (s, s1)  # the check below can tell re-noising from none
+  assert abs(x.mean() - m) < 0.005 and abs(m - MU) < 0.005, (x.mean(), m)
+  assert abs(x.std() / s - 1) < 0.03, (x.std(), s)
 
 
 def test_sampler_deterministic_and_key_dependent():

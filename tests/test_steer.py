@@ -210,3 +210,26 @@ def test_trained_classifier_steers_the_library_sampler():
   assert results["guided"][SR] > results["none"][SR] + 0.1, results
   assert results["guided"][FR] < results["none"][FR] - 0.1, results
 
+
+
+@pytest.mark.parametrize("kw", [dict(method="ddim", num_inference_steps=10), dict(stochastic_steps=3)],
+                         ids=["ddim", "stochastic"])
+def test_guidance_sign_under_ddim_and_stochastic_sampling(kw):
+  """The sign test above through the library sampler with DDIM (the strided steps) and with ITPS
+  stochastic sampling (guidance in every inner step too): the same direction of steering."""
+  schedule = schedule_lib.make_schedule("squaredcos_cap_v2", 30)
+  np.testing.assert_allclose(schedule.alphas_cumprod, ALPHAS_CUMPROD, rtol=1e-6)
+  key_cond, key = jax.random.split(jax.random.key(1))
+  cond = jax.random.normal(key_cond, (512, T_O * OBS_DIM))
+
+  def eps_fn(_, x, t, cond):
+    return toy_eps_schedule(schedule.alphas_cumprod, x, t)
+
+  run = jax.jit(lambda w_sr, w_fr: sampler.sample(
+      eps_fn, None, cond, key, schedule, action_shape=(T_P, ACT_DIM), clip_sample=False,
+      guidance=make_guidance(toy_classifier, TOY_PARAMS, w_sr, w_fr, obs_shape=OBS_SHAPE), **kw))
+  probs = {name: np.asarray(_class_probs(toy_classifier, TOY_PARAMS, cond, run(jnp.float32(a), jnp.float32(b)))).mean(0)
+           for name, (a, b) in {"none": (0.0, 0.0), "sr": (0.3, 0.0), "fr": (0.0, 0.3)}.items()}
+  base = probs["none"]
+  assert probs["sr"][SR] > base[SR] + 0.1, probs
+  assert probs["fr"][FR] < base[FR] - 0.1, probs

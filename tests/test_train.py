@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from ppguide_jax import checkpoint
-from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.diffusion.train import TrainConfig, ema_decay, policy_params_like
+from ppguide_jax.diffusion.policy import DiffusionPolicy, PolicyConfig
+from ppguide_jax.diffusion.train import (TrainConfig, ema_decay, init_train_state, make_train_epoch,
+                                         policy_params_like)
 
 from helpers.sweep import ROOT, full_compile_env
 from helpers.train_toy import CENTER, POLICY, SLOPE
@@ -25,6 +26,35 @@ def test_ema_decay_matches_reference_schedule():
   d = np.asarray(jax.vmap(lambda s: ema_decay(s, cfg))(jnp.array([0, 1, 2, 11, 10 ** 7])))
   # DP's EMAModel: step n -> max(0, n - 1); 0 -> decay 0; else 1 - (1 + n')^-0.75 capped at 0.9999.
   np.testing.assert_allclose(d, [0.0, 0.0, 1 - 2 ** -0.75, 1 - 11 ** -0.75, 0.9999], rtol=1e-6)
+
+
+def test_training_loop_ema_matches_a_hand_rolled_average():
+  """The EMA the training loop carries (what is saved) against one computed here from the raw
+  parameters of each optimiser step: one step an epoch (the batch holds the whole data set), so
+  every step's raw parameters are seen. Decay as Diffusion Policy's EMAModel.get_decay: step n ->
+  max(0, n - 1); 0 -> 0; else 1 - (1 + n')^-power, capped."""
+  policy = DiffusionPolicy(PolicyConfig(obs_dim=1, act_dim=2, obs_horizon=1, pred_horizon=4, action_horizon=2,
+                                        down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_steps=10))
+  cfg = TrainConfig(num_epochs=6, checkpoint_epochs=(6,), batch_size=16, learning_rate=3e-3, warmup_steps=1)
+  rng = np.random.default_rng(0)
+  cond = jnp.asarray(rng.normal(size=(16, 1)), jnp.float32)
+  actions = jnp.asarray(rng.normal(size=(16, 4, 2)), jnp.float32)
+  epoch, optimizer, steps_per_epoch = make_train_epoch(policy, cfg, 16)
+  assert steps_per_epoch == 1
+  state = init_train_state(policy, optimizer, jax.random.key(0))
+  ema = jax.tree.map(lambda p: np.asarray(p, np.float64), state.params)
+  for step in range(cfg.num_epochs):
+    state, _ = epoch(state, cond, actions)
+    n = max(0, step - 1)
+    decay = 0.0 if n <= 0 else min(max(1 - (1 + n / cfg.ema_inv_gamma) ** -cfg.ema_power, cfg.ema_min), cfg.ema_max)
+    ema = jax.tree.map(lambda e, p: decay * e + (1 - decay) * np.asarray(p, np.float64), ema, state.params)
+  assert int(state.step) == cfg.num_epochs
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), state.ema_params, ema)
+  # The check has teeth: after 6 steps the average is far from the raw parameters (the weights of
+  # the last raw step are 1 - 0.70 = 0.30 of it).
+  gap = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+            for a, b in zip(jax.tree.leaves(state.ema_params), jax.tree.leaves(state.params)))
+  assert gap > 1e-3, gap
 
 
 def test_bad_train_config():
