@@ -18,6 +18,8 @@ import time
 import numpy as np
 import pytest
 
+from ppguide_jax.evaluate import get_method
+
 from helpers.sweep import ROOT, sweep_argv, sweep_env
 
 
@@ -79,6 +81,59 @@ def test_pipeline_writes_report(uninterrupted):
   assert "exact simulator state" in text and "Replay: median difference" not in text
   assert "MIL bag accuracy: train" in text and "held-out" in text
   assert "The held-out BCE was lowest" in text and "`mil.select` = last" in text
+
+
+def test_report_numbers_are_the_evaluation_arrays(uninterrupted):
+  """results.csv recomputed here from the evaluation's arrays and the definitions: per checkpoint
+  each method's success and 95% Wilson interval, against DP on the same test seeds the paired
+  difference and the exact McNemar p; each guided method's cell is the argmax of its validation
+  success (the first on ties) and its reported validation success that maximum."""
+  import csv
+  import scipy.stats
+  from ppguide_jax.pipeline import workdir as workdir_lib
+  root, _ = uninterrupted
+  epochs = [int(e) for e in workdir_lib.open_workdir(str(root / "a"))[0].eval.epochs]
+  arrays = {m: dict(np.load(root / "a" / "evaluation" / f"{m}.npz")) for m in METHODS}
+  with open(root / "a" / "report" / "results.csv") as f:
+    rows = list(csv.DictReader(f))
+  z = 1.959964
+  approx = lambda v: pytest.approx(v, rel=1e-6, abs=1e-9)
+  for row in rows:
+    r = arrays[row["method"]]
+    if row["epoch"] == "all":
+      assert float(row["success"]) == approx(r["test"].mean()) and int(row["episodes"]) == r["test"].size
+      continue
+    ci = epochs.index(int(row["epoch"]))
+    test, base = r["test"][ci].astype(bool), arrays["DP"]["test"][ci].astype(bool)
+    n, k = test.size, int(test.sum())
+    center, half = (k + z * z / 2) / (n + z * z), z * np.sqrt(k * (n - k) / n + z * z / 4) / (n + z * z)
+    assert int(row["episodes"]) == n
+    assert (float(row["success"]), float(row["ci_low"]), float(row["ci_high"])) == (
+        approx(k / n), approx(center - half), approx(center + half)), row
+    if row["method"] == "DP":
+      assert float(row["diff_vs_dp"]) == 0.0
+    else:
+      n01, n10 = int(np.sum(~base & test)), int(np.sum(base & ~test))
+      p = scipy.stats.binomtest(n01, n01 + n10, 0.5).pvalue if n01 + n10 else 1.0
+      assert float(row["diff_vs_dp"]) == approx((n01 - n10) / n) == approx(test.mean() - base.mean()), row
+      assert float(row["p_vs_dp"]) == approx(p), row
+    if "val" in r and r["val"].ndim == 3:
+      per_cell = r["val"].mean(axis=(0, 2))
+      best = int(np.flatnonzero(per_cell == per_cell.max())[0])
+      assert int(r["best"]) == best, (row["method"], per_cell)
+      assert float(row["val_success"]) == approx(per_cell.max())
+      method = get_method(row["method"])
+      if method.guided:  # DP and DP-SS on validation: one cell of zeros, no z or weights reported
+        zc, w_sr, w_fr, shift = (float(v) for v in r["cell_values"][best])
+        if method.guide != "value":
+          assert float(row["z"]) == pytest.approx(zc, rel=1e-5), row
+        if method.strength == "shift":
+          assert float(row["shift"]) == pytest.approx(shift, rel=1e-5), row
+        elif method.family != "rerank":
+          assert (float(row["w_sr"]), float(row["w_fr"])) == (pytest.approx(w_sr, rel=1e-5), pytest.approx(w_fr, rel=1e-5))
+  assert {r["method"] for r in rows} == set(METHODS)
+  # Every method ran the same number of test episodes at every checkpoint (the pairing with DP).
+  assert {r["test"].shape for r in arrays.values()} == {(len(epochs), arrays["DP"]["test"].shape[1])}
 
 
 def test_rerun_skips_everything(uninterrupted):
