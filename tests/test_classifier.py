@@ -224,4 +224,6 @@ def test_noise_aware_classifier_learns_the_bayes_posterior_of_noised_chunks():
     bayes /= bayes.sum(1, keepdims=True)
     p = np.asarray(jax.nn.softmax(apply(params, obs_t, jnp.asarray(x_k, jnp.float32), jnp.full((2000,), k)), -1))
     errors[k] = float(np.abs(p - bayes).sum(1).mean())
-  assert max(errors.values()) < 0.12, errors
+  # Mean L1 distance to the posterior, measured: 0.052, 0.056, 0.116 at k = 0, 25, 49; trained on
+  # clean chunks 0.057, 0.175, 0.627; without the step input 0.19, 0.27, 0.41.
+  assert np.mean(list(errors.values())) < 0.12 and max(errors.values()) < 0.2, errors

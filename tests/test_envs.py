@@ -12,8 +12,10 @@ Three cases per task:
            every task without an expert case (the variants and square_bimodal);
   expert   the shapes, then a few noise-free expert episodes, each of which must succeed: in the
            default run for every base task;
-  rollout  32 noise-free episodes in one vmapped call (the demos' generator), >= 90% success, every
-           task (`pytest -m slow`).
+  rollout  32 noise-free episodes in one vmapped call (the demos' generator), >= 90% success, and
+           no success at reset nor in 4 do-nothing episodes (zero actions), every task
+           (`pytest -m slow`).
+In every case with episodes, success is 0 after the first control step.
 """
 import jax
 import jax.numpy as jnp
@@ -85,11 +87,28 @@ def test_env(name, mode):
   assert np.isfinite(np.asarray(demos.obs)).all(), f"{name}: non-finite observations"
   assert np.all(np.abs(np.asarray(demos.actions)) <= 1.0)
   success = np.asarray(demos.success)
+  # Success is earned: not yet there after the first control step (a success test that holds at the
+  # reset state would end every episode at length 1).
+  assert np.all(np.asarray(demos.length) > 1), f"{name}: success after the first step ({demos.length})"
   if mode == "expert":
     assert success.all(), f"{name}: the noise-free expert failed episodes {np.flatnonzero(~success)} of {n}"
   else:
     rate = float(np.mean(success))
     assert rate >= 0.9, f"{name}: expert success {rate:.2f} < 0.9 over {n} episodes"
+    idle = np.asarray(jax.jit(jax.vmap(lambda k: _idle_success(env, k, horizon)))(jax.random.split(key, 4)))
+    assert not idle.any(), f"{name}: success at reset or in a do-nothing episode (steps {np.argwhere(idle)})"
+
+
+def _idle_success(env, key, horizon):
+  """(horizon + 1,) success at the reset state and after each of ``horizon`` zero actions."""
+  state = env.reset(key)
+
+  def body(state, _):
+    state = env.step(state, jnp.zeros((env.action_size,), jnp.float32))
+    return state, state.metrics["success"]
+
+  _, success = jax.lax.scan(body, state, None, length=horizon)
+  return jnp.concatenate([state.metrics["success"][None], success]) > 0
 
 
 def test_registry_errors_name_the_problem():
