@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppguide_jax.mil.relabel import FR, IGNORE, IR, SR, attention_zscore, class_counts, relabel
+from ppguide_jax.mil.relabel import FR, IGNORE, IR, SR, attention_zscore, class_counts, nearest_z_index, relabel
 
 P = 0.0  # padding value: irrelevant by construction
 
@@ -94,3 +94,38 @@ def test_bad_shapes_raise():
     relabel(ATTENTION, MASK, SUCCESS, np.ones((2, 2)))
   with pytest.raises(ValueError, match="attention"):
     relabel(ATTENTION[0], MASK[0], SUCCESS, 2.0)
+
+
+def test_label_values_are_the_classifiers_contract():
+  # The guide classifier trains on labels >= 0 and skips -1: padding must be -1, the classes 0..2.
+  assert (SR, FR, IR, IGNORE) == (0, 1, 2, -1)
+
+
+def test_threshold_is_strict_at_an_exact_z_score():
+  # Two valid instances [0, 1]: mean 0.5, std 0.5 (ddof 0), z = -1 and +1 exactly in float32.
+  att, mask = np.array([[0.0, 1.0, P]], np.float32), np.array([[True, True, False]])
+  np.testing.assert_array_equal(attention_zscore(att, mask), [[-1.0, 1.0, 0.0]])
+  np.testing.assert_array_equal(relabel(att, mask, np.array([True]), 1.0), [[IR, IR, IGNORE]])
+  np.testing.assert_array_equal(relabel(att, mask, np.array([True]), 0.999), [[IR, SR, IGNORE]])
+
+
+def test_class_counts_shape_errors():
+  labels = relabel(ATTENTION, MASK, SUCCESS, TAUS)
+  with pytest.raises(ValueError, match="labels has shape"):
+    class_counts(labels[0, 0], MASK)  # one bag's labels: not (..., N, L)
+  with pytest.raises(ValueError, match=r"labels has shape \(3, 6, 5\), expected \(\.\.\., \(6, 6\)\)"):
+    class_counts(labels[:, :, :5], MASK)
+
+
+def test_flat_cut_off_is_relative_to_the_mean():
+  # All-zero valid attention (mean 0, std 0): z = 0, not 0 / 0.
+  np.testing.assert_array_equal(attention_zscore(np.zeros((1, 3), np.float32), np.ones((1, 3), bool)), [[0, 0, 0]])
+  # A real spread of 2e-5 of the mean is kept (the cut-off is 1e-5 of the mean): z = -1 and +1.
+  att = np.array([[0.5 - 1e-5, 0.5 + 1e-5]], np.float32)
+  np.testing.assert_allclose(attention_zscore(att, np.ones((1, 2), bool)), [[-1.0, 1.0]], atol=0.02)
+
+
+def test_nearest_z_index_takes_the_first_of_ties():
+  assert nearest_z_index((1.5, 2.0, 2.5), 2.1) == 1
+  assert nearest_z_index((1.5, 2.0, 2.5), 9.0) == 2
+  assert nearest_z_index((1.0, 2.0), 1.5) == 0
