@@ -78,3 +78,53 @@ def test_ddim_clipped_case_keeps_model_eps_by_default(lin3):
   # With eps re-derived from the clipped x0: eps' = (3 - sqrt(0.504)) / sqrt(0.496) = 3.2517.
   np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([0.0]), use_clipped_model_output=True),
                              [1.9769552744], rtol=1e-6)
+
+
+def test_add_noise_scalar_and_per_sample_steps(lin3):
+  x0, noise = jnp.array([[0.5, -0.2], [0.1, 0.9]]), jnp.array([[0.2, 1.0], [-1.0, 0.3]])
+  # abar = 0.9, 0.72, 0.504; t < 0 is the clean end (abar = 1).
+  want = lambda a, x, n: np.sqrt(a) * np.asarray(x) + np.sqrt(1 - a) * np.asarray(n)
+  np.testing.assert_allclose(S.add_noise(lin3, x0, noise, 2), want(0.504, x0, noise), rtol=1e-6)
+  per_sample = S.add_noise(lin3, x0[:, None], noise[:, None], jnp.array([0, -1]))  # (B, T_p = 1, A)
+  assert per_sample.shape == (2, 1, 2)
+  np.testing.assert_allclose(per_sample[:, 0], np.stack([want(0.9, x0[0], noise[0]), np.asarray(x0[1])]), rtol=1e-6)
+
+
+def test_ddpm_step_clips_x0_by_default(lin3):
+  # x0 = 3 / sqrt(0.504) = 4.23 clips to 1; t = 2 -> 1: abar 0.504 -> 0.72, alpha 0.7, beta 0.3.
+  mean = np.sqrt(0.72) * 0.3 / 0.496 * 1.0 + np.sqrt(0.7) * 0.28 / 0.496 * 3.0
+  np.testing.assert_allclose(S.ddpm_step(lin3, jnp.array([3.0]), jnp.array([0.0]), 2, 1, jnp.array([0.0])),
+                             [mean], rtol=1e-6)
+
+
+def test_ddpm_final_step_adds_no_noise_however_large(lin3):
+  quiet = S.ddpm_step(lin3, jnp.array([0.3]), jnp.array([0.2]), 0, -1, jnp.array([0.0]))
+  np.testing.assert_array_equal(S.ddpm_step(lin3, jnp.array([0.3]), jnp.array([0.2]), 0, -1, jnp.array([1e9])), quiet)
+
+
+def test_ddim_clipped_model_output_is_the_models_eps_when_nothing_clips(lin3):
+  # x0 = (0.3 - sqrt(0.496) 0.2) / sqrt(0.504) = 0.224 is inside [-1, 1]: eps re-derived from it is eps.
+  x, eps = jnp.array([0.3]), jnp.array([0.2])
+  np.testing.assert_allclose(S.ddim_step(lin3, x, eps, 2, 0, jnp.array([1.0]), eta=0.5, use_clipped_model_output=True),
+                             S.ddim_step(lin3, x, eps, 2, 0, jnp.array([1.0]), eta=0.5), rtol=1e-6)
+
+
+def test_one_step_schedule_is_valid():
+  s = S.make_schedule("linear", 1, beta_start=0.1, beta_end=0.3)
+  np.testing.assert_allclose(s.betas, [0.1], rtol=1e-6)
+  assert s.num_steps == 1
+
+
+def test_linear_schedule_bounds():
+  np.testing.assert_allclose(S.make_schedule("linear", 3, beta_start=0.1, beta_end=0.1).betas, [0.1] * 3, rtol=1e-6)
+  for start, end in ((0.0, 0.2), (0.1, 1.0), (0.3, 0.2)):
+    with pytest.raises(ValueError, match="linear schedule needs"):
+      S.make_schedule("linear", 3, beta_start=start, beta_end=end)
+
+
+def test_one_inference_step():
+  t, tp = S.inference_timesteps(10, 1)
+  np.testing.assert_array_equal(t, [0])
+  np.testing.assert_array_equal(tp, [-10])
+  with pytest.raises(ValueError, match="num_inference_steps"):
+    S.inference_timesteps(10, 0)

@@ -8,7 +8,7 @@ import pytest
 from ppguide_jax.diffusion import sampler
 from ppguide_jax.diffusion import schedule as schedule_lib
 from ppguide_jax.guidance.classifier import GuideClassifier, GuideTrainConfig, train_guide_classifiers
-from ppguide_jax.guidance.steer import make_guidance
+from ppguide_jax.guidance.steer import _log1mexp, guidance_objective, make_guidance, make_x0_guidance
 from ppguide_jax.mil.relabel import FR, SR
 
 from helpers.schedules import cosine_alphas_cumprod
@@ -233,3 +233,74 @@ def test_guidance_sign_under_ddim_and_stochastic_sampling(kw):
   base = probs["none"]
   assert probs["sr"][SR] > base[SR] + 0.1, probs
   assert probs["fr"][FR] < base[FR] - 0.1, probs
+
+
+# ---- The objective's alternative terms, the shift form and x0 guidance, against numpy --------
+
+def test_objective_terms_match_numpy():
+  logits = np.array([[2.0, -1.0, 0.5], [-3.0, 4.0, 0.0], [0.1, 0.2, 9.0]], np.float32)
+  p = np.exp(logits.astype(np.float64) - logits.max(1, keepdims=True))  # float64: log(1 - p) near p = 1
+  p /= p.sum(1, keepdims=True)
+  w_sr, w_fr = 0.7, 0.3
+  terms = {("log_p", "log_p"): w_sr * np.log(p[:, SR]) - w_fr * np.log(p[:, FR]),
+           ("neg_log_not_p", "log_p"): -w_sr * np.log(1 - p[:, SR]) - w_fr * np.log(p[:, FR]),
+           ("log_p", "log_not_p"): w_sr * np.log(p[:, SR]) + w_fr * np.log(1 - p[:, FR]),
+           ("neg_log_not_p", "log_not_p"): -w_sr * np.log(1 - p[:, SR]) + w_fr * np.log(1 - p[:, FR])}
+  for (att, rep), want in terms.items():
+    got = guidance_objective(jnp.asarray(logits), w_sr, w_fr, attraction=att, repulsion=rep)
+    np.testing.assert_allclose(got, want, rtol=1e-4, err_msg=f"{att}, {rep}")
+    # The traced bool form selects the same terms.
+    got = guidance_objective(jnp.asarray(logits), w_sr, w_fr, attraction=jnp.asarray(att != "log_p"),
+                             repulsion=jnp.asarray(rep != "log_p"))
+    np.testing.assert_allclose(got, want, rtol=1e-4, err_msg=f"traced {att}, {rep}")
+  with pytest.raises(ValueError, match="attraction"):
+    guidance_objective(jnp.asarray(logits), w_sr, w_fr, attraction="log")
+  with pytest.raises(ValueError, match="repulsion must be a string or a bool scalar"):
+    guidance_objective(jnp.asarray(logits), w_sr, w_fr, repulsion=jnp.ones(2, bool))
+
+
+def test_log1mexp_matches_numpy_on_both_branches():
+  logp = np.array([-1e-6, -1e-3, -0.3, -0.69, -0.7, -2.0, -30.0], np.float32)
+  np.testing.assert_allclose(_log1mexp(jnp.asarray(logp)), np.log(-np.expm1(logp.astype(np.float64))), rtol=2e-4)
+
+
+def test_shift_form_moves_the_predicted_clean_chunk_by_the_shift(random_classifier):
+  apply, params, cond, x = random_classifier
+  k, shift = 12, 0.05
+  abar = float(ALPHAS_CUMPROD[k])
+  raw = make_guidance(apply, params, 0.3, 0.7, obs_shape=OBS_SHAPE)(cond, x, jnp.int32(k))
+  g = make_guidance(apply, params, 0.3, 0.7, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE,
+                    shift=jnp.float32(shift))
+  delta = np.asarray(g(cond, x, jnp.int32(k)))
+  # x0_hat moves by -sqrt(1 - abar) / sqrt(abar) delta_eps: exactly `shift` RMS per sample, along
+  # the raw correction's direction.
+  moved = np.sqrt(1 - abar) / np.sqrt(abar) * delta
+  np.testing.assert_allclose(np.sqrt((moved ** 2).mean(axis=(1, 2))), shift, rtol=1e-5)
+  cos = (delta * np.asarray(raw)).sum((1, 2)) / np.linalg.norm(delta, axis=(1, 2)) / np.linalg.norm(raw, axis=(1, 2))
+  np.testing.assert_allclose(cos, 1.0, rtol=1e-5)
+  # shift <= 0 is the raw form, so one compile serves both.
+  zero = make_guidance(apply, params, 0.3, 0.7, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE,
+                       shift=jnp.float32(0.0))
+  np.testing.assert_allclose(zero(cond, x, jnp.int32(k)), raw, rtol=1e-6)
+
+
+def test_x0_guidance_matches_finite_differences_through_the_denoiser(random_classifier):
+  apply, params, cond, x = random_classifier
+  w_sr, w_fr, k = 0.3, 0.7, 12
+  abar = ALPHAS_CUMPROD[k]
+  obs = cond.reshape(3, *OBS_SHAPE)
+
+  def eps_fn(x, t, cond):  # a denoiser that depends on x (so the chain rule is exercised)
+    return 0.5 * x + 0.1 * jnp.sum(cond) + 0.01 * t[:, None, None]
+
+  @jax.jit
+  def objective(x):
+    x0 = (x - jnp.sqrt(1 - abar) * eps_fn(x, jnp.full((3,), k), cond)) / jnp.sqrt(abar)
+    logp = jax.nn.log_softmax(apply(params, obs, x0, jnp.zeros(3, jnp.int32)), axis=-1)
+    return jnp.sum(w_sr * logp[:, SR] - w_fr * logp[:, FR])
+
+  h = 1e-2
+  eye = np.eye(x.size, dtype=np.float32).reshape((x.size,) + x.shape)
+  fd = np.array([(objective(x + h * e) - objective(x - h * e)) / (2 * h) for e in eye]).reshape(x.shape)
+  g = make_x0_guidance(apply, params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE)
+  np.testing.assert_allclose(g(cond, x, jnp.int32(k)), -float(jnp.sqrt(1 - abar)) * fd, rtol=2e-2, atol=2e-4)
