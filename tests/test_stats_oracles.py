@@ -138,3 +138,36 @@ def test_clustered_wilson_known_answers_and_coverage():
     lo, hi = clustered_wilson(y.mean(0))
     hits += lo <= p_true <= hi
   assert 0.93 <= hits / draws <= 0.97, hits / draws
+
+
+def test_input_checks_smallest_valid_inputs_and_equal_seeds():
+  # Two paired episodes and two seeds are enough; one is not.
+  r = stats.paired_difference(np.array([False, True]), np.array([True, True]))
+  assert r["n"] == 2 and r["diff"] == 0.5 and r["n_better"] == 1 and r["n_worse"] == 0
+  with pytest.raises(ValueError, match="at least 2"):
+    stats.paired_difference(np.array([True]), np.array([False]))
+  assert stats.clustered_wilson(np.array([0.0, 1.0]))[0] >= 0.0
+  assert stats.clustered_difference(np.array([[0, 1]], bool), np.array([[1, 1]], bool))["n"] == 2
+  with pytest.raises(ValueError, match="at least 2 paired seeds"):
+    stats.clustered_difference(np.array([[True]]), np.array([[False]]))
+  with pytest.raises(ValueError, match="E >= 2"):
+    stats.clustered_wilson(np.array([0.5]))
+  with pytest.raises(ValueError, match="pooled outcomes must be two"):
+    stats.clustered_difference(np.zeros((1, 3), bool), np.zeros((1, 4), bool))
+  with pytest.raises(ValueError, match="paired outcomes must be two"):
+    stats.paired_difference(np.zeros(3, bool), np.zeros(4, bool))
+  # Every seed with the same mean strictly inside (0, 1): no spread, so n_eff = E.
+  np.testing.assert_allclose(stats.clustered_wilson(np.full(10, 0.5)), wilson_interval(5, 10), atol=1e-12)
+
+
+def test_expected_mde_by_hand_and_against_episodes_for_mde():
+  z = scipy.stats.norm.ppf(0.975) + scipy.stats.norm.ppf(0.8)
+  assert stats.expected_mde(300) == pytest.approx(z * np.sqrt(1 / 3) / np.sqrt(300), rel=1e-5)
+  assert stats.expected_mde(50, discordance=0.2) == pytest.approx(z * np.sqrt(0.2) / np.sqrt(50), rel=1e-5)
+  n = stats.episodes_for_mde(0.05, discordance=0.25)
+  assert n == int(np.ceil((z * 0.5 / 0.05) ** 2))
+  assert stats.expected_mde(n, 0.25) <= 0.05 < stats.expected_mde(n - 1, 0.25)
+  for target, discordance in ((0.0, 0.3), (1.0, 0.3), (0.05, 0.0), (0.05, 1.5)):
+    with pytest.raises(ValueError, match="need 0 < target < 1"):
+      stats.episodes_for_mde(target, discordance)
+  assert stats.episodes_for_mde(0.05, discordance=1.0) > 0
