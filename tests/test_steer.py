@@ -304,3 +304,17 @@ def test_x0_guidance_matches_finite_differences_through_the_denoiser(random_clas
   fd = np.array([(objective(x + h * e) - objective(x - h * e)) / (2 * h) for e in eye]).reshape(x.shape)
   g = make_x0_guidance(apply, params, w_sr, w_fr, eps_fn=eps_fn, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE)
   np.testing.assert_allclose(g(cond, x, jnp.int32(k)), -float(jnp.sqrt(1 - abar)) * fd, rtol=2e-2, atol=2e-4)
+
+
+def test_log1mexp_gradient_is_finite_and_exact_on_both_branches():
+  # Each branch sees a safe placeholder where it is not selected: no NaN leaks into the gradient.
+  logp = jnp.array([-1e-3, -0.3, -2.0, -30.0])
+  grad = np.asarray(jax.grad(lambda l: jnp.sum(_log1mexp(l)))(logp))
+  e = np.exp(np.asarray(logp, np.float64))
+  np.testing.assert_allclose(grad, -e / (1 - e), rtol=1e-3)
+
+
+def test_non_scalar_shift_raises(random_classifier):
+  apply, params, _, _ = random_classifier
+  with pytest.raises(ValueError, match="shift must be a scalar"):
+    make_guidance(apply, params, 0.1, 0.1, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE, shift=jnp.ones(2))
