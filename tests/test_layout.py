@@ -160,3 +160,77 @@ def test_experiments_and_benchmarks_use_the_pipelines_public_module():
   assert not internal, "\n".join(internal)
   assert _pipeline_imports(ast.parse("from ppguide_jax.pipeline import adapters, run")) == {"ppguide_jax.pipeline.adapters"}
   assert not _pipeline_imports(ast.parse("from ppguide_jax.pipeline import api\nimport ppguide_jax.pipeline.errors"))
+
+
+REPO = os.path.dirname(ROOT)  # the repository (ROOT is the package)
+_DOCS = ("README.md", "benchmarks/README.md", "docs/*.md")
+_PATH_PREFIXES = ("ppguide_jax/", "benchmarks/", "experiments/", "configs/", "tests/", "docs/", "results/", "tools/")
+_MODULES = ("evaluate", "pipeline", "rollout", "mil", "guidance", "diffusion", "envs", "analysis", "data", "config",
+            "sections", "settings", "table", "report", "checkpoint")
+
+
+def _doc_pages():
+  """The pages whose names are checked (at least the README and the docs folder)."""
+  import glob
+  pages = [p for pattern in _DOCS for p in sorted(glob.glob(os.path.join(REPO, pattern)))]
+  assert len(pages) >= 5, pages
+  return pages
+
+
+def test_docs_name_files_that_exist():
+  """Every repository path a page names in backticks or links to exists (placeholders skipped)."""
+  import re
+  missing = []
+  for page in _doc_pages():
+    for m in re.finditer(r"`([^`\s]+)`|\]\(([^)\s#]+)", open(page).read()):
+      ref = (m.group(1) or m.group(2)).rstrip(".,;:").split(":")[0]
+      if m.group(2) and not ref.startswith(("http", "mailto")) and not ref.startswith(_PATH_PREFIXES):
+        ref = os.path.relpath(os.path.normpath(os.path.join(os.path.dirname(page), ref)), REPO)
+      elif not ref.startswith(_PATH_PREFIXES):
+        continue
+      if any(c in ref for c in "<>*$={}") or ref.startswith(".."):
+        continue
+      if not os.path.exists(os.path.join(REPO, ref)):
+        missing.append(f"{os.path.relpath(page, REPO)}: {ref}")
+  assert not missing, "\n".join(missing)
+
+
+def test_docs_name_functions_that_exist():
+  """Every `module.name` of the library a page names resolves (config fields and file names aside)."""
+  import importlib
+  import re
+  from ppguide_jax.config import base_config
+  fields = base_config("square", "full")
+
+  def is_field(name):
+    node = fields
+    for part in name.removeprefix("config.").split("."):
+      if not hasattr(node, "keys") or part not in node:
+        return False
+      node = node[part]
+    return True
+
+  def resolves(name):
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):
+      try:
+        obj = importlib.import_module(".".join(parts[:i]))
+      except ImportError:
+        continue
+      for p in parts[i:]:
+        if not hasattr(obj, p):
+          return False
+        obj = getattr(obj, p)
+      return True
+    return False
+
+  pattern = re.compile(r"`((?:ppguide_jax\.)?(?:" + "|".join(_MODULES) + r")(?:\.[A-Za-z_][A-Za-z0-9_]*)+)(?:\(|`)")
+  missing = []
+  for page in _doc_pages():
+    for m in pattern.finditer(open(page).read()):
+      name = m.group(1)
+      if name.rsplit(".", 1)[-1] in ("md", "json", "png", "txt", "npz", "csv", "py") or is_field(name):
+        continue
+      if not resolves(name if name.startswith("ppguide_jax.") else "ppguide_jax." + name):
+        missing.append(f"{os.path.relpath(page, REPO)}: {name}")
+  assert not missing, "\n".join(missing)
