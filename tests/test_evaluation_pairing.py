@@ -113,7 +113,7 @@ def test_every_method_runs_its_test_episodes_on_dps_test_keys(stage_with_stand_i
   for name in METHODS:
     method = get_method(name)
     keys = np.concatenate([k for k, _ in by_method[name]])
-    g = method_cells(cfg, method).shape[0] if (method.guided or cfg.eval.baselines_on_val) else 0
+    g = len(method_cells(cfg, method)) if (method.guided or cfg.eval.baselines_on_val) else 0
     # Every chunk is padded with copies of its first item: drop the padding by count.
     val_part, test_part = keys[:_padded(cfg, g * n_val)], keys[_padded(cfg, g * n_val):]
     if g:
@@ -143,17 +143,19 @@ def test_the_reported_cell_is_the_validation_argmax(stage_with_stand_in):
     if "val" not in r:
       assert not method.guided
       continue
-    g = cells.shape[0]
+    g = len(cells)
     # The stand-in's validation success of every cell, computed here: its argmax (first on ties).
-    expect = np.stack([_success(val_keys, np.full(n_val, c[0]), np.full(n_val, c[2]), np.full(n_val, c[3]),
-                                np.full(n_val, c[4]), EPOCHS) for c in cells], axis=1)
+    f32 = lambda n, v: np.full(n, v, np.float32)  # the stage's per-item dtype
+    expect = np.stack([_success(val_keys, np.full(n_val, c.z_index, np.int32), f32(n_val, c.w_sr), f32(n_val, c.w_fr),
+                                f32(n_val, c.shift), EPOCHS) for c in map(cells.cell, range(g))], axis=1)
     np.testing.assert_array_equal(r["val"], expect, err_msg=name)
     best = int(np.flatnonzero(expect.mean(axis=(0, 2)) == expect.mean(axis=(0, 2)).max())[0])
     assert int(r["best"]) == best, (name, r["best"], expect.mean(axis=(0, 2)))
-    np.testing.assert_array_equal(r["cell_values"], cells[:, 1:])
-    zi, z, w_sr, w_fr, shift = cells[best]
-    np.testing.assert_array_equal(r["test"], _success(test_keys, np.full(n_test, zi), np.full(n_test, w_sr),
-                                                      np.full(n_test, w_fr), np.full(n_test, shift), EPOCHS))
+    np.testing.assert_array_equal(r["cell_values"], cells.values())
+    chosen = cells.cell(best)
+    zi, z, w_sr, w_fr, shift = chosen.z_index, chosen.z, chosen.w_sr, chosen.w_fr, chosen.shift
+    np.testing.assert_array_equal(r["test"], _success(test_keys, np.full(n_test, zi, np.int32), f32(n_test, w_sr),
+                                                      f32(n_test, w_fr), f32(n_test, shift), EPOCHS))
     if method.guided:  # the reported cell is the chosen one (the value guide has no z: NaN)
       assert float(r["z"]) == pytest.approx(float(z), nan_ok=True), name
       if method.strength == "shift":

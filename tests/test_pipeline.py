@@ -135,7 +135,7 @@ def test_report_numbers_are_the_evaluation_arrays(uninterrupted):
       method = get_method(row["method"])
       if method.guided:  # DP and DP-SS on validation: one cell of zeros, no z or weights reported
         zc, w_sr, w_fr, shift = (float(v) for v in r["cell_values"][best])
-        if method.guide != "value":
+        if method.guide not in ("value", "truth"):  # one z-free guide: z NaN
           assert float(row["z"]) == pytest.approx(zc, rel=1e-5), row
         if method.strength == "shift":
           assert float(row["shift"]) == pytest.approx(shift, rel=1e-5), row

@@ -43,11 +43,9 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
                                  truth_dir=truth_dir)
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
   val_keys, test_keys = episode_keys(cfg, VAL_SPLIT, n_val), episode_keys(cfg, TEST_SPLIT, n_test)
-  baselines_on_val = bool(cfg.eval.baselines_on_val)
   ndev = len(jax.local_devices())
   batch, lanes = call_shape(cfg, n_test, ndev)
-  evaluators = {}
-  summary, timing = {}, {}
+  evaluators, summary, timing = {}, {}, {}
   names = run_order(cfg.eval.methods, order)
   for name in names:
     path = os.path.join(out, f"{name}.npz")
@@ -76,7 +74,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     start = time.time()
     if method.cell_of:  # the source method's chosen cell (it ran before: run_order), no search
       result = {"best": checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"]}
-    elif method.guided or baselines_on_val:
+    elif method.guided or bool(cfg.eval.baselines_on_val):
       val = run_items(fn, params, guide_params, mask, np.concatenate([val_keys] * len(cells)), *_val_items(cells, n_val),
                       cfg.eval.chunk, f"{name} val", extra=(cells.repeat(n_val).shift,
                                                             np.full((len(cells) * n_val,), rep_alt, bool)),

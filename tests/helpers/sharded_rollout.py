@@ -40,7 +40,7 @@ def chunk_sums(env, cfg, n, horizon, chunk):
   keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(3), n)))
   return policy, stacked, api.run_items(
       fn, stacked, None, jnp.zeros((cfg.num_train_steps,), bool), keys, np.arange(n, dtype=np.int32),
-      np.full((n,), 0.5, np.float32), np.zeros((n,), np.float32), chunk=chunk, desc="items")
+      np.full((n,), 0.5, np.float32), np.zeros((n,), np.float32), max_items=chunk, desc="items")
 
 
 def main(out, mode):
