@@ -32,7 +32,7 @@ def main(argv):
   del argv
   runs = table.plan(_CONFIG.value, _WORKDIR.value)  # every task config checked before any work
   if _PRINT.value:
-    (run,) = table.select(runs, [_PRINT.value])[:1] or [None]
+    run = table.select(runs, [_PRINT.value])[0]  # Table I's when the task is in both
     print("\n".join(table.sweep_command(run, _UNTIL.value)[1:]))
     return
   chosen = table.select(runs, _ONLY.value)

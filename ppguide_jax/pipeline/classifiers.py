@@ -19,23 +19,31 @@ from ppguide_jax.sections import RunConfig
 def stage_classifiers(cfg: RunConfig, policy: DiffusionPolicy, rollouts_dir: str, relabel_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   labels = checkpoint.load_arrays(os.path.join(relabel_dir, "labels.npz"))["labels"]
+  params, losses, recall = fit_guides(cfg, policy, bags, labels, stage_key(cfg, "classifiers"))
+  checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
+  checkpoint.save_arrays(os.path.join(out, "losses.npz"), {"loss": losses})
+  return {"final_loss": float(np.asarray(losses)[:, -1].mean()),
+          "train_recall_SR_FR_IR": {str(zz): recall[i] for i, zz in enumerate(cfg.z_grid)}}
+
+
+def fit_guides(cfg: RunConfig, policy: DiffusionPolicy, bags, labels, key) -> tuple:
+  """The config's guide classifiers, one per label set, trained in one vmap on the bags' instances.
+
+  labels: (K, N, L) SR / FR / IR per instance (-1 padding). Returns (params with a leading K
+  axis, losses (K, steps), recall: K lists of the per-class recall SR, FR, IR on the clean
+  training instances, NaN for an absent class).
+  """
   obs, act, _ = flatten_instances(bags)
-  labels = labels.reshape(labels.shape[0], -1)
+  labels = np.asarray(labels).reshape(labels.shape[0], -1)
   gc = guide_config(cfg)
-  key = stage_key(cfg, "classifiers")
   params, losses = train_guide_classifiers(key, obs, act, labels, gc,
                                            alphas_cumprod=policy.schedule.alphas_cumprod,
                                            learning_rate=cfg.classifier.learning_rate)
-  checkpoint.save_tree(os.path.join(out, "params.msgpack"), params)
-  # Recall per class on the (clean) training instances, per z.
   logits = jax.vmap(lambda p: gc.model().apply(p, jnp.asarray(obs), jnp.asarray(act), None))(params)
   pred = np.asarray(jnp.argmax(logits, -1))
-  recall = {}
-  for i, zz in enumerate(cfg.z_grid):
-    recall[str(zz)] = [float(np.mean(pred[i][labels[i] == c] == c)) if np.any(labels[i] == c) else float("nan")
-                       for c in range(3)]
-  checkpoint.save_arrays(os.path.join(out, "losses.npz"), {"loss": losses})
-  return {"final_loss": float(np.asarray(losses)[:, -1].mean()), "train_recall_SR_FR_IR": recall}
+  recall = [[float(np.mean(pred[i][labels[i] == c] == c)) if np.any(labels[i] == c) else float("nan")
+             for c in range(3)] for i in range(labels.shape[0])]
+  return params, losses, recall
 
 
 def about(cfg: RunConfig, env) -> str:

@@ -75,10 +75,8 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     if method.cell_of:  # the source method's chosen cell (it ran before: run_order), no search
       result = {"best": checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"]}
     elif method.guided or bool(cfg.eval.baselines_on_val):
-      val = run_items(fn, params, guide_params, mask, np.concatenate([val_keys] * len(cells)), *_val_items(cells, n_val),
-                      cfg.eval.chunk, f"{name} val", extra=(cells.repeat(n_val).shift,
-                                                            np.full((len(cells) * n_val,), rep_alt, bool)),
-                      batch=batch, cache=caches[0]).reshape(len(epochs), len(cells), n_val)
+      val = _run_validation(cfg, (fn, params, guide_params, mask), val_keys, cells, rep_alt, f"{name} val", batch,
+                            caches[0])
       best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
       result = {"val": val, "cell_values": cells.values(), "best": np.int32(best)}
     else:
@@ -104,10 +102,15 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   return {"test_success": summary, "wall_s_by_method": timing}
 
 
-def _val_items(cells, n_val: int) -> tuple:
-  """The (z index, w_sr, w_fr) columns of a method's validation items: item = cell * n_val + episode."""
+def _run_validation(cfg, call: tuple, val_keys: np.ndarray, cells, rep_alt: bool, desc: str, batch: int,
+                    cache: str) -> np.ndarray:
+  """(C, G, E_val) success of every grid cell on the validation seeds (item = cell * E_val + episode);
+  ``call``: the evaluator and its (params, guide params, step mask)."""
+  n_val, g = len(val_keys), len(cells)
   items = cells.repeat(n_val)
-  return items.z_index, items.w_sr, items.w_fr
+  return run_items(*call, np.concatenate([val_keys] * g), items.z_index, items.w_sr, items.w_fr, cfg.eval.chunk, desc,
+                   extra=(items.shift, np.full((g * n_val,), rep_alt, bool)), batch=batch,
+                   cache=cache).reshape(-1, g, n_val)
 
 
 def run_order(methods, order=()) -> tuple[str, ...]:

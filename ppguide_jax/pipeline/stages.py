@@ -84,8 +84,13 @@ def _videos_enabled(cfg) -> bool:
   return bool(cfg.videos.enabled)
 
 
+def _uses_guide(cfg, guide: str) -> bool:
+  """Whether one of the evaluated methods guides with ``guide`` ("value", "truth")."""
+  return any(METHODS[m].guide == guide for m in cfg.eval.methods if m in METHODS)
+
+
 def _uses_value(cfg) -> bool:
-  return any(METHODS[m].guide == "value" for m in cfg.eval.methods if m in METHODS)
+  return _uses_guide(cfg, "value")
 
 
 def _branches_stale(ctx: Context, folder: str, rec: dict) -> str | None:
@@ -98,7 +103,7 @@ def _branches_stale(ctx: Context, folder: str, rec: dict) -> str | None:
 
 
 def _uses_truth(cfg) -> bool:
-  return any(METHODS[m].guide == "truth" for m in cfg.eval.methods if m in METHODS)
+  return _uses_guide(cfg, "truth")
 
 
 def _evaluation_reads(cfg) -> tuple[str, ...]:

@@ -16,10 +16,9 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.envs import fork
-from ppguide_jax.guidance.classifier import train_guide_classifiers
-from ppguide_jax.mil.bags import flatten_instances
 from ppguide_jax.mil.relabel import class_counts
-from ppguide_jax.pipeline.adapters import guide_config, stage_key
+from ppguide_jax.pipeline.adapters import stage_key
+from ppguide_jax.pipeline.classifiers import fit_guides
 from ppguide_jax.pipeline.artifacts import load_bags, load_policy_series
 from ppguide_jax.sections import RunConfig
 
@@ -28,7 +27,7 @@ def instance_labels(cfg: RunConfig, env, policy, policy_dir: str, bags) -> np.nd
   """(N, L) ground-truth SR / FR / IR labels of the rollouts' bags (the fork's decision calls)."""
   norm = load_policy_series(policy, policy_dir, tuple(cfg.rollouts.epochs)[:1]).normalizer
   scale, offset = np.asarray(norm.obs_scale)[0], np.asarray(norm.obs_offset)[0]
-  low, high = (-1.0 - offset) / scale, (1.0 - offset) / scale  # the raw range [-1, 1] maps back to
+  low, high = (-1.0 - offset) / scale, (1.0 - offset) / scale  # the raw values that normalise to -1 and 1
   route, fork_call = fork.decision_labels(np.asarray(bags.obs_chunks), np.asarray(bags.mask), env.config, low, high)
   return fork.decision_instance_labels(route, fork_call, np.asarray(bags.success), np.asarray(bags.mask))
 
@@ -36,20 +35,13 @@ def instance_labels(cfg: RunConfig, env, policy, policy_dir: str, bags) -> np.nd
 def stage_truth(cfg: RunConfig, env, policy, policy_dir: str, rollouts_dir: str, out: str) -> dict:
   bags = load_bags(rollouts_dir, cfg.mil.skip_calls)
   labels = instance_labels(cfg, env, policy, policy_dir, bags)
-  obs, act, _ = flatten_instances(bags)
-  gc = guide_config(cfg)
   # Its own stream, folded from the classifiers' (which train the MIL-labelled guides unchanged).
   key = jax.random.fold_in(stage_key(cfg, "classifiers"), 1)
-  params, losses = train_guide_classifiers(key, obs, act, jnp.asarray(labels.reshape(1, -1)), gc,
-                                           alphas_cumprod=policy.schedule.alphas_cumprod,
-                                           learning_rate=cfg.classifier.learning_rate)
+  params, losses, recall = fit_guides(cfg, policy, bags, labels[None], key)
   checkpoint.save_tree(os.path.join(out, "truth.msgpack"), params)  # leading axis 1: the evaluator's guide stack
   checkpoint.save_arrays(os.path.join(out, "labels.npz"), {"labels": labels, "loss": np.asarray(losses)})
-  pred = np.asarray(jnp.argmax(gc.model().apply(jax.tree.map(lambda x: x[0], params), obs, act, None), -1))
-  flat = labels.reshape(-1)
-  recall = [float(np.mean(pred[flat == c] == c)) if np.any(flat == c) else float("nan") for c in range(3)]
   return {"counts_SR_FR_IR": np.asarray(class_counts(jnp.asarray(labels), jnp.asarray(bags.mask))).tolist(),
-          "train_recall_SR_FR_IR": recall, "final_loss": float(np.asarray(losses)[0, -1])}
+          "train_recall_SR_FR_IR": recall[0], "final_loss": float(np.asarray(losses)[0, -1])}
 
 
 def about(cfg: RunConfig, env) -> str:
