@@ -259,6 +259,9 @@ def _check_branches(run: sections.RunConfig) -> None:
   uses_value = any(METHODS[m].guide == "value" for m in run.eval.methods)
   if uses_value and not run.branches.enabled:
     _fail("branches.enabled", "the Value-* methods need the branches stage (its action-value guide)")
+  uses_branch = [m for m in run.eval.methods if METHODS[m].guide == "branch"]
+  if uses_branch and not run.branches.enabled:
+    _fail("branches.enabled", f"{uses_branch[0]!r} needs the branches stage (its outcomes are the labels)")
   if run.branches.enabled and run.branches.epoch not in run.train.checkpoint_epochs:
     _fail("branches.epoch", f"{run.branches.epoch} is not a saved policy checkpoint (train.checkpoint_epochs "
           f"{run.train.checkpoint_epochs})")

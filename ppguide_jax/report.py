@@ -365,6 +365,16 @@ def _identical_lines(results: dict) -> list[str]:
   return [""] + lines if lines else []
 
 
+def _matched_shift_lines(results: dict) -> list[str]:
+  """A sentence per control at the guide's measured shift (a ``random_call`` method): its strength
+  factor and the two measured first-call shifts."""
+  lines = [f"{m}: one random direction per policy call at {float(r['shift_scale']):.3g} x its source's strength, "
+           f"measured first-call shift {float(r['shift_control']):.4f} against the guide's "
+           f"{float(r['shift_guide']):.4f} (RMS, normalised actions, validation seeds)."
+           for m, r in results.items() if "shift_scale" in r]
+  return [""] + lines if lines else []
+
+
 def _evaluation_time_lines(results: dict) -> list[str]:
   """The evaluation's episodes and time, each method's own (none for a partial evaluation, which
   has no stage summary yet)."""
@@ -436,6 +446,7 @@ def write_report(cfg, root: str, dirs: dict, timings: dict, out: str) -> dict:
   lines += _missing_lines(cfg, results)
   lines += _table_lines(rows)
   lines += _identical_lines(results)
+  lines += _matched_shift_lines(results)
   lines += _evaluation_time_lines(results)
   lines += _stage_lines(dirs, timings, stage_summaries)
   lines += _mil_lines(cfg, mil_outputs, stage_summaries.get("mil", {}))

@@ -101,6 +101,9 @@ class BranchesSection:
     chunk: states per compiled call (each state runs num_candidates x num_continuations lanes).
     value_steps: Adam steps of the action-value guide; value_hidden_dims: its widths.
     value_select: Adam steps chosen on the out-of-fold loss ("last": all value_steps).
+    label_margin: the branch labels of the PPGuide-branch methods (stage ``branch_labels``): a
+      candidate is SR when its continuation success exceeds its state's mean by more than this,
+      FR when it falls short by more, IR otherwise. Read by that stage only.
   """
   enabled: bool = True
   epoch: int = 450
@@ -113,6 +116,7 @@ class BranchesSection:
   value_steps: int = 2000
   value_hidden_dims: Ints = (256, 256)
   value_select: str = settings.added("held_out", as_before="last")
+  label_margin: float = settings.added(0.25, as_before=0.25)
 
   def __post_init__(self):
     if not self.enabled:
@@ -121,6 +125,7 @@ class BranchesSection:
     settings.check_at_least_one(self, "num_states", "num_candidates", "num_continuations", "chunk", "value_steps")
     check(all(int(q) == q and q >= 0 for q in self.calls), field="calls",
           msg=f"call indices must be integers >= 0, got {tuple(self.calls)}")
+    check(0.0 <= self.label_margin < 1.0, field="label_margin", msg=f"must be in [0, 1), got {self.label_margin}")
     check(self.value_select in ("held_out", "last"), field="value_select",
           msg=f"must be 'held_out' or 'last', got {self.value_select!r}")
     check(bool(self.positions) and all(0.0 <= q < 1.0 for q in self.positions), field="positions",

@@ -13,7 +13,9 @@ from ppguide_jax import envs
 from ppguide_jax.analysis import stats
 from ppguide_jax.data.demos import generate_demos
 from ppguide_jax.envs import fork
-from ppguide_jax.guidance.controls import make_random_direction, rms
+from ppguide_jax.evaluate.grid import Cell
+from ppguide_jax.evaluate.shift import match_scale, pooled_shift
+from ppguide_jax.guidance.controls import make_call_random_direction, make_random_direction, rms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -108,6 +110,83 @@ def test_random_direction_has_the_guides_rms_and_not_its_direction():
   assert np.all(np.asarray(zero) == 0)
 
 
+def _cosines(a, b):
+  a, b = np.asarray(a).reshape(a.shape[0], -1), np.asarray(b).reshape(b.shape[0], -1)
+  return (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+
+
+def test_call_random_direction_holds_its_direction_over_a_calls_steps():
+  b, t, a = 256, 16, 2
+  key = jax.random.key(0)
+  cond = jax.random.normal(jax.random.key(2), (b, 4))
+  x3, x7 = (jax.random.normal(jax.random.key(i), (b, t, a)) for i in (1, 5))
+  control = make_call_random_direction(_toy_guidance, key)
+  out3, out7 = control(cond, x3, 3), control(cond, x7, 7)
+  # Each step has the guide's per-sample RMS of that step.
+  np.testing.assert_allclose(rms(out3), rms(_toy_guidance(cond, x3, 3)), rtol=1e-5)
+  np.testing.assert_allclose(rms(out7), rms(_toy_guidance(cond, x7, 7)), rtol=1e-5)
+  # The same condition (one call) at another step and another x_k: the same direction exactly.
+  np.testing.assert_allclose(_cosines(out3, out7), 1.0, atol=1e-5)
+  # Another call (another condition): an independent direction; the per-step control instead
+  # changes direction between the two steps of one call.
+  other = control(jax.random.normal(jax.random.key(9), (b, 4)), x3, 3)
+  assert abs(_cosines(out3, other).mean()) < 4 / np.sqrt(b * t * a)
+  fresh = make_random_direction(_toy_guidance, key)
+  assert abs(_cosines(fresh(cond, x3, 3), fresh(cond, x7, 7)).mean()) < 4 / np.sqrt(b * t * a)
+  # Not the guide's direction.
+  assert abs(_cosines(out3, _toy_guidance(cond, x3, 3)).mean()) < 4 / np.sqrt(b * t * a)
+
+
+def test_held_direction_moves_a_chunk_further_than_fresh_ones_at_the_same_step_size():
+  """Summed over S steps of equal size, a held direction adds up to S times the step, fresh ones
+  to about sqrt(S) times: the reason a per-step control can move the chunk less than its guide."""
+  b, t, a, steps = 512, 16, 2, 16
+  cond = jax.random.normal(jax.random.key(2), (b, 4))
+  unit = lambda c_, x_, k_: jnp.ones_like(x_)
+  total = {}
+  for name, make in (("held", make_call_random_direction), ("fresh", make_random_direction)):
+    control = make(unit, jax.random.key(0))
+    x0 = jax.random.normal(jax.random.key(3), (b, t, a))  # distinct samples (the fresh keys hash x_k)
+    x = x0
+    for k in range(steps):
+      x = x + control(cond, x, k)
+    total[name] = float(np.sqrt(np.mean(np.square(np.asarray(x - x0)))))
+  assert total["held"] == pytest.approx(steps, rel=1e-4)
+  assert total["fresh"] == pytest.approx(np.sqrt(steps), rel=0.1)
+
+
+def test_match_scale_finds_the_strength_of_a_known_shift():
+  # Proportional: one rescale is exact.
+  scale, got, rounds = match_scale(lambda c: 0.05 * c, 0.2)
+  assert scale == pytest.approx(4.0) and got == pytest.approx(0.2) and rounds == 1
+  # Sub-linear (a saturating shift): converges to the known root c = (0.2 / 0.05) ** (1 / 0.6).
+  scale, got, _ = match_scale(lambda c: 0.05 * c ** 0.6, 0.2, rtol=1e-4, max_rounds=50)
+  assert scale == pytest.approx(4.0 ** (1 / 0.6), rel=1e-3) and got == pytest.approx(0.2, rel=1e-4)
+  # Already matched: no rescale.
+  assert match_scale(lambda c: 0.2 * c, 0.2) == (1.0, 0.2, 0)
+  # A shift that cannot reach the target stops after max_rounds, off the target (the caller checks).
+  scale, got, rounds = match_scale(lambda c: min(0.1, 0.05 * c), 0.2, max_rounds=5)
+  assert rounds == 5 and got == pytest.approx(0.1)
+  with pytest.raises(ValueError, match="must be > 0"):
+    match_scale(lambda c: c, 0.0)
+  with pytest.raises(ValueError, match="nothing to rescale"):
+    match_scale(lambda c: 0.0, 0.2)
+
+
+def test_a_held_control_needs_its_source():
+  from ppguide_jax.evaluate.methods import Method
+  with pytest.raises(ValueError, match="needs cell_of"):
+    Method("X-random-call", True, "alternating", False, direction="random_call")
+
+
+def test_pooled_shift_and_scaled_cells():
+  assert pooled_shift(np.array([[3.0, 4.0]])) == pytest.approx(np.sqrt(12.5))
+  weights = Cell(z_index=1, z=1.5, w_sr=0.03, w_fr=1.0, shift=0.0).scaled(2.0)
+  assert (weights.w_sr, weights.w_fr, weights.shift, weights.z_index) == (0.06, 2.0, 0.0, 1)
+  shift = Cell(z_index=0, z=float("nan"), w_sr=0.1, w_fr=1.0, shift=0.3).scaled(0.5)
+  assert (shift.w_sr, shift.w_fr, shift.shift) == (0.1, 1.0, 0.15)
+
+
 def test_clustered_difference_on_synthetic_outcomes():
   rng = np.random.default_rng(0)
   c_, e = 2, 400
@@ -181,3 +260,35 @@ def test_ground_truth_labels_mark_the_choice_of_each_route():
   labels = fork.decision_instance_labels(route, fork_call, success, mask)
   np.testing.assert_array_equal(labels, [[SR, IR, IR, IGNORE], [FR, FR, IR, IR], [IR, IR, IR, IR],
                                          [IR, IR, IGNORE, IGNORE]])
+
+
+def test_first_call_shift_is_zero_unguided_and_the_chunk_difference_guided():
+  """``evaluate.shift.make_first_call_shift`` on the fork with a random tiny policy: zero where no
+  step is guided; with a constant correction on every step, the RMS difference of the first call's
+  chunk from the unguided one, computed here independently from the same reset and key."""
+  from helpers.random_policy import random_policy, tiny_config
+
+  from ppguide_jax.evaluate.shift import make_first_call_shift
+  from ppguide_jax.rollout.episode import initial_carry, num_calls
+
+  env = envs.make_env("fork")
+  policy, (params,) = random_policy(tiny_config(env.observation_size, env.action_size))
+  stack = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
+  push = lambda cond, x_k, k: 0.3 * jnp.ones_like(x_k)
+  args = {"stochastic_steps": 1, "guidance_builder": lambda item: push}
+  fn = make_first_call_shift(env, policy, args)
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(4), 6)))
+  s = policy.config.num_sampling_steps
+  scalars = (jnp.int32(0), jnp.float32(0.0), jnp.float32(1.0), jnp.float32(0.0), jnp.bool_(False))
+  off = fn(stack, None, jnp.asarray(keys), *scalars, jnp.zeros((s,), bool))
+  np.testing.assert_array_equal(off, 0.0)
+  on = np.asarray(fn(stack, None, jnp.asarray(keys), *scalars, jnp.ones((s,), bool)))
+  assert on.shape == (1, 6) and np.all(on > 0)
+  c = policy.config
+  key_reset, key_policy = jax.random.split(jax.random.wrap_key_data(keys[2]))
+  carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=env.episode_length)
+  cond = policy.cond_from_obs(params, carry.history[None])
+  key_call = jax.random.split(key_policy, num_calls(env.episode_length, c.action_horizon))[0]
+  guided = policy.sample_chunk(params, cond, key_call, guidance=push, guide_mask=jnp.ones((s,), bool))
+  plain = policy.sample_chunk(params, cond, key_call)
+  assert on[0, 2] == pytest.approx(float(jnp.sqrt(jnp.mean(jnp.square(guided - plain)))), rel=1e-5)

@@ -27,8 +27,9 @@ from helpers.sweep import ROOT, sweep_argv, sweep_env
 # the stochastic-sampling pair with 2 inner steps per denoising step instead of 4 (their 4x sampling was
 # more than half of the evaluation's time; no test reads their numbers).
 # PPGuide-truth (the paper's classifier on the fork's ground-truth labels) and its random control at
-# its chosen cell: the mechanism link of the chain without the MIL.
-METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift", "PPGuide-truth", "PPGuide-truth-random")
+# its chosen cell and the guide's measured shift: the mechanism link of the chain without the MIL.
+METHODS = ("DP", "DP-SS", "PPGuide-SS", "PPGuide-CG", "PPGuide", "Value-shift", "PPGuide-truth",
+           "PPGuide-truth-random-call")
 FORK = ("--config=configs/fork.py:ci", f"--config.eval.methods={METHODS}", "--config.eval.ss_steps=2")
 SQUARE = ("--config=configs/square.py:ci",)
 
@@ -460,22 +461,31 @@ def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uni
 def test_paper_guidance_with_ground_truth_labels_steers_and_beats_its_random_control(uninterrupted):
   """The paper's classifier and guidance rule, trained on the fork's ground-truth labels (SR: route
   A's fork calls, FR: failed route B's) instead of the MIL's: success above DP and above its random
-  control at the same cell (the same per-step RMS), both paired 95% intervals above zero, over the
-  sweep's test seeds (2 checkpoints x 64, each seed one cluster). Deterministic in its seeds."""
+  control at the guide's measured shift (one random direction held over each call, its strength
+  scaled at the guide's chosen cell until its measured first-call chunk shift is the guide's),
+  both paired 95% intervals above zero over the sweep's test seeds (each seed one cluster over the
+  2 checkpoints), the control's shift within 10% of the guide's. Deterministic in its seeds."""
   from ppguide_jax.analysis import stats
-  root, _ = uninterrupted
+  root, out = uninterrupted
   ev = root / "a" / "evaluation"
-  test = {m: np.load(ev / f"{m}.npz")["test"] for m in ("DP", "PPGuide-truth", "PPGuide-truth-random")}
-  vs_dp = stats.clustered_difference(test["DP"], test["PPGuide-truth"])
-  vs_random = stats.clustered_difference(test["PPGuide-truth-random"], test["PPGuide-truth"])
+  r = dict(np.load(ev / "PPGuide-truth-random-call.npz"))
+  g = dict(np.load(ev / "PPGuide-truth.npz"))
+  vs_dp = stats.clustered_difference(np.load(ev / "DP.npz")["test"], g["test"])
+  vs_random = stats.clustered_difference(r["test"], g["test"])
   assert vs_dp["ci_low"] > 0 and vs_random["ci_low"] > 0, (vs_dp, vs_random)
+  guide, control = float(r["shift_guide"]), float(r["shift_control"])
+  assert guide > 0 and abs(control / guide - 1) <= 0.10, (guide, control)
+  # The control ran at the cell the guide chose, with both weights times the stored scale, on the
+  # test seeds only.
+  assert "val" not in r and int(r["best"]) == int(g["best"])
+  assert float(r["w_fr"]) == pytest.approx(float(g["w_fr"]) * float(r["shift_scale"]), rel=1e-5)
+  assert float(r["w_sr"]) == pytest.approx(float(g["w_sr"]) * float(r["shift_scale"]), rel=1e-5)
+  assert "PPGuide-truth-random-call: strength x" in out
+  report = (root / "a" / "report" / "report.md").read_text()
+  assert "PPGuide-truth-random-call: one random direction per policy call" in report
   truth = json.loads((root / "a" / "truth" / "stage.json").read_text())["summary"]
   sr, fr, _ = truth["counts_SR_FR_IR"]
   assert sr > 0 and fr > 0  # the labels the MIL could not give (no SR at z 1.5 or 2 on 3-call bags)
-  # The control ran at the cell the guide chose, on the test seeds only.
-  assert int(np.load(ev / "PPGuide-truth-random.npz")["best"]) == int(np.load(ev / "PPGuide-truth.npz")["best"])
-  assert "val" not in np.load(ev / "PPGuide-truth-random.npz").files
-
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   root, _ = uninterrupted

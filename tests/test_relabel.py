@@ -147,3 +147,41 @@ def test_nearest_z_index_takes_the_first_of_ties():
   assert nearest_z_index((1.5, 2.0, 2.5), 2.1) == 1
   assert nearest_z_index((1.5, 2.0, 2.5), 9.0) == 2
   assert nearest_z_index((1.0, 2.0), 1.5) == 0
+
+
+def test_reachable_rule_labels_short_bags_and_leaves_long_ones_as_the_paper():
+  # A 3-call bag with one call standing out reaches z = sqrt(2) = 1.414 at most: never above the
+  # paper's 1.5, above the reachable threshold min(1.5, 0.9 * 1.414) = 1.27.
+  att = jnp.array([[0.8, 0.1, 0.1, 0.0], [0.8, 0.1, 0.1, 0.0], [1 / 3, 1 / 3, 1 / 3, 0.0], [0.6, 0.4, 0.0, 0.0]])
+  mask = jnp.array([[1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 0, 0]], bool)
+  success = jnp.array([True, False, True, True])
+  paper = np.asarray(relabel(att, mask, success, 1.5))
+  reach = np.asarray(relabel(att, mask, success, 1.5, rule="reachable", fraction=0.9))
+  assert not np.isin(paper, (SR, FR)).any()
+  np.testing.assert_array_equal(reach[0], [SR, IR, IR, IGNORE])
+  np.testing.assert_array_equal(reach[1], [FR, IR, IR, IGNORE])
+  np.testing.assert_array_equal(reach[2], [IR, IR, IR, IGNORE])  # flat attention: no label under any rule
+  np.testing.assert_array_equal(reach[3], [SR, IR, IGNORE, IGNORE])  # z = +1 > 0.9 * 1
+  # A 20-call bag: the threshold is the paper's wherever 1 + (z / 0.9) ** 2 <= 20 (z <= 3.92).
+  att_long = jax.random.dirichlet(jax.random.key(0), jnp.ones(20) * 0.3, (64,))
+  mask_long = jnp.ones((64, 20), bool)
+  succ_long = jnp.arange(64) % 2 == 0
+  z = jnp.array([1.0, 1.5, 2.0, 3.0])
+  np.testing.assert_array_equal(relabel(att_long, mask_long, succ_long, z, rule="reachable"),
+                                relabel(att_long, mask_long, succ_long, z))
+
+
+def test_too_short_bags_under_each_rule():
+  from ppguide_jax.mil.relabel import too_short_to_label
+  mask = jnp.array([[1, 0, 0, 0, 0], [1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+  z = jnp.array([1.0, 1.5, 2.0])
+  # Paper: n <= 1 + z**2 (n = 3 at z 1.5 and 2; n = 5 at z 2: sqrt(4) = 2 is not above 2).
+  np.testing.assert_array_equal(too_short_to_label(mask, z),
+                                [[True, False, False], [True, True, False], [True, True, True]])
+  # Reachable: only the single-call bag.
+  np.testing.assert_array_equal(too_short_to_label(mask, z, rule="reachable"),
+                                [[True, False, False]] * 3)
+  with pytest.raises(ValueError, match="rule must be one of"):
+    relabel(jnp.ones((1, 2)), jnp.ones((1, 2), bool), jnp.ones((1,), bool), 1.0, rule="topk")
+  with pytest.raises(ValueError, match=r"fraction must be in \(0, 1\)"):
+    too_short_to_label(mask, z, rule="reachable", fraction=1.0)

@@ -14,10 +14,13 @@ import jax
 import jax.numpy as jnp
 
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.guidance.controls import make_random_direction
+from ppguide_jax.guidance.controls import make_call_random_direction, make_random_direction
 from ppguide_jax.guidance.rerank import classifier_score
 from ppguide_jax.guidance.steer import make_guidance, make_x0_guidance
 from ppguide_jax.rollout.episode import make_episode
+
+
+DIRECTIONS = ("guide", "random", "random_call")
 
 
 class GuideItem(NamedTuple):
@@ -50,11 +53,12 @@ def policy_args(policy: DiffusionPolicy, stochastic_steps: int, *, guide_apply: 
     scale_by_sigma: the gradient guidance's sigma scaling (``guidance.steer.make_guidance``).
     control_key: the key of the random-direction control's directions.
     family: "gradient", "x0" or "rerank" (see ``make_evaluator``).
-    direction: "guide", or "random": the gradient's direction replaced by the random control of
-      the same size (``guidance.controls``).
+    direction: "guide", "random" (the gradient's direction replaced by a fresh random direction of
+      the same size at every step) or "random_call" (one random direction held over each policy
+      call's steps; ``guidance.controls``).
   """
-  if direction not in ("guide", "random"):
-    raise ValueError(f"direction must be 'guide' or 'random', got {direction!r}")
+  if direction not in DIRECTIONS:
+    raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
   c = policy.config
   abar = policy.schedule.alphas_cumprod
   obs_shape = (c.obs_horizon, c.obs_dim)
@@ -74,7 +78,9 @@ def policy_args(policy: DiffusionPolicy, stochastic_steps: int, *, guide_apply: 
     else:
       g = make_guidance(apply_z, item.guide_params, item.w_sr, item.w_fr, alphas_cumprod=abar, obs_shape=obs_shape,
                         scale_by_sigma=scale_by_sigma, repulsion=item.rep_alt, shift=item.shift)
-    return make_random_direction(g, control_key) if direction == "random" else g
+    if direction == "random":
+      return make_random_direction(g, control_key)
+    return make_call_random_direction(g, control_key) if direction == "random_call" else g
 
   def scorer(args):
     guide_params, z_idx = args[0], args[1]

@@ -45,6 +45,13 @@ class Cell:
   w_fr: float
   shift: float
 
+  def scaled(self, factor: float) -> "Cell":
+    """The cell at ``factor`` times its strength: the shift for a shift cell (its w_sr : w_fr is a
+    direction), both weights otherwise (the guidance's correction is linear in them)."""
+    if self.shift > 0:
+      return dataclasses.replace(self, shift=self.shift * factor)
+    return dataclasses.replace(self, w_sr=self.w_sr * factor, w_fr=self.w_fr * factor)
+
 
 @dataclasses.dataclass(frozen=True)
 class Cells:
@@ -82,13 +89,14 @@ def _cells(rows: list[tuple[int, float, float, float, float]]) -> Cells:
 def method_cells(cfg, method: Method) -> Cells:
   """The grid cells of a method (``Cells``); shift 0 = raw weights.
 
-  DP and DP-SS: one cell of zeros. The Value-* methods: z index 0 and z NaN (one guide).
+  DP and DP-SS: one cell of zeros. The Value-*, truth and branch-label methods: z index 0 and z NaN
+  (one guide).
   """
   if not method.guided:
     return _cells([(0, 0.0, 0.0, 0.0, 0.0)])
   z_grid = [float(z) for z in cfg.z_grid]
   choices = tuple(cfg.eval.z_choices) or tuple(z_grid)
-  if method.guide in ("value", "truth"):  # one z-free guide
+  if method.guide in ("value", "truth", "branch"):  # one z-free guide
     zs = [(0, float("nan"))]
   else:
     zs = [(nearest_z_index(z_grid, z), float(z)) for z in choices]
@@ -111,7 +119,7 @@ class EvaluatorKey:
     family: "gradient", "x0" or "rerank" (``evaluate.make_evaluator``; DP's "none" runs as "gradient").
     guide: "mil" (the z classifiers) or "value" (the action-value guide).
     num_candidates: chunks sampled per call (the Rerank methods; 1 otherwise).
-    direction: "guide" or "random" (the random-direction control).
+    direction: "guide", "random" or "random_call" (the random-direction controls).
   """
   stochastic_steps: int
   family: str

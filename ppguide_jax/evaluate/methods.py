@@ -36,6 +36,18 @@ On the fork only, ``PPGuide-truth`` is PPGuide with its classifier trained on th
 labels instead of the MIL's (stage ``truth``: SR at route A's fork calls, FR at failed route B's),
 and ``PPGuide-truth-random`` its random control at the cell it chose.
 
+``PPGuide-branch`` (any task, beyond the paper, no oracle) is PPGuide with its classifier trained on
+labels from the branch outcomes instead of the MIL's (stage ``branch_labels``: a candidate is SR
+when its continuation success is above its state's mean by ``branches.label_margin``, FR when
+below); ``PPGuide-branch-random-call`` its control at the guide's measured shift.
+
+The controls at the guide's measured shift, ``<method>-random-call`` (PPGuide, PPGuide-truth,
+Value-shift): one random direction held over each policy call's denoising steps (a fresh one per
+step partly cancels and can move the chunk 2-4 times less than the guide), its strength scaled at
+the cell its source chose until its measured first-call chunk shift equals the source's there
+(``evaluate.shift``: to within 3% where the shift grows with the strength; the scale and both
+shifts stored in its file); test seeds only.
+
 The tables' control, ``PPGuide-random-matched``, is PPGuide's control at the cell PPGuide chose on
 the validation seeds (``cell_of``), run on the test seeds only: the control at the chosen cell's
 strength, with no validation search of its own (which would pick the control's least harmful cell).
@@ -65,13 +77,16 @@ class Method:
     stochastic: ITPS stochastic sampling (M = eval.ss_steps inner steps).
     family: "none", "gradient" (classifier gradient at x_k), "x0" (through the predicted x0) or
       "rerank" (best of eval.rerank_candidates samples, no gradient).
-    guide: "mil" (the z-threshold classifiers), "value" (the action-value guide) or "truth" (the
-      fork's ground-truth classifier, stage ``truth``).
+    guide: "mil" (the z-threshold classifiers), "value" (the action-value guide), "truth" (the
+      fork's ground-truth classifier, stage ``truth``) or "branch" (the paper's classifier on labels
+      from the branch outcomes, stage ``branch_labels``).
     repulsion: "log_p" (the paper's -log P(FR)) or "log_not_p" (log(1 - P(FR))).
     strength: "weights" (raw w_sr, w_fr: eval.w_sr_grid x eval.w_fr_grid) or "shift" (the RMS
       change of x0_hat per guided step: eval.shift_grid, direction w_sr : w_fr = eval.sr_fr_ratio : 1).
-    direction: "guide" (the guide's gradient) or "random" (the random-direction control of the
-      same size, ``guidance.controls.make_random_direction``).
+    direction: "guide" (the guide's gradient), "random" (the random-direction control of the
+      same size, ``guidance.controls.make_random_direction``) or "random_call" (one random direction
+      per policy call, ``make_call_random_direction``, scaled to its ``cell_of`` source's measured
+      shift).
     cell_of: the method whose validation-chosen cell this one runs on the test seeds ("" for its
       own grid search); that method runs first in the evaluation.
   """
@@ -86,6 +101,11 @@ class Method:
   direction: str = "guide"
   # The method whose chosen cell this one takes (no validation search of its own), or "".
   cell_of: str = ""
+
+  def __post_init__(self):
+    if self.direction == "random_call" and not self.cell_of:
+      raise ValueError(f"method {self.name!r}: a random_call control is scaled to its source's measured shift, "
+                       "so it needs cell_of (the source method)")
 
   def stochastic_steps(self, ss_steps: int) -> int:
     return ss_steps if self.stochastic else 1
@@ -117,6 +137,14 @@ METHODS = {
         Method("PPGuide-truth", True, "alternating", False, guide="truth"),
         Method("PPGuide-truth-random", True, "alternating", False, guide="truth", direction="random",
                cell_of="PPGuide-truth"),
+        Method("PPGuide-branch", True, "alternating", False, guide="branch"),
+        Method("PPGuide-branch-random-call", True, "alternating", False, guide="branch", direction="random_call",
+               cell_of="PPGuide-branch"),
+        Method("PPGuide-random-call", True, "alternating", False, direction="random_call", cell_of="PPGuide"),
+        Method("PPGuide-truth-random-call", True, "alternating", False, guide="truth", direction="random_call",
+               cell_of="PPGuide-truth"),
+        Method("Value-shift-random-call", True, "alternating", False, guide="value", repulsion="log_not_p",
+               strength="shift", direction="random_call", cell_of="Value-shift"),
     )
 }
 # The paper's methods, the default evaluation set (existing work directories keep their fingerprints).

@@ -1,5 +1,9 @@
 """Controls for guidance: a step of the same size in a random direction.
 
+Two forms: ``make_random_direction`` (a fresh direction at every denoising step, the guide's
+per-step RMS) and ``make_call_random_direction`` (one direction held over a policy call's steps,
+which the evaluation scales per cell until its measured chunk shift equals the guide's).
+
 A guide helps only if its direction carries information that a step of the same size in a random
 direction does not. ``make_random_direction`` wraps any guidance function: at every guided step it
 computes the guide's own correction delta_eps, then returns a fresh Gaussian direction scaled to the
@@ -53,6 +57,29 @@ def make_random_direction(guidance: GuidanceFn, key: jax.Array) -> GuidanceFn:
     delta = guidance(cond, x_k, k)
     key_k = jax.random.fold_in(key, jnp.asarray(k, jnp.uint32))
     keys = jax.vmap(lambda x: jax.random.fold_in(key_k, _bits_hash(x)))(x_k)
+    noise = jax.vmap(lambda kk: jax.random.normal(kk, x_k.shape[1:], jnp.float32))(keys)
+    scale = rms(delta) / jnp.maximum(rms(noise), _RMS_EPS)
+    return (noise * scale[:, None, None]).astype(delta.dtype)
+
+  return control
+
+
+def make_call_random_direction(guidance: GuidanceFn, key: jax.Array) -> GuidanceFn:
+  """A random control held over a policy call: one direction for all of a call's denoising steps.
+
+  ``make_random_direction`` draws a fresh direction at every step, and independent directions
+  partly cancel over a call's steps, so at the same per-step RMS it moves the sampled chunk less
+  than a guide whose direction persists. Here the direction's key is ``fold_in(key, hash(cond))``
+  per sample: the same at every denoising step of a call (the condition is the call's), fresh for
+  every call and episode (their observations differ), deterministic in the key and the inputs. Each
+  step's size is the guide's own per-sample RMS (times the cell's strength, as the guide's). Scaled
+  per cell (``evaluate.shift.match_scale``), its measured chunk shift can equal the guide's.
+
+  Args / Returns: as ``make_random_direction``.
+  """
+  def control(cond: jax.Array, x_k: jax.Array, k: jax.Array) -> jax.Array:
+    delta = guidance(cond, x_k, k)
+    keys = jax.vmap(lambda c: jax.random.fold_in(key, _bits_hash(c)))(cond)
     noise = jax.vmap(lambda kk: jax.random.normal(kk, x_k.shape[1:], jnp.float32))(keys)
     scale = rms(delta) / jnp.maximum(rms(noise), _RMS_EPS)
     return (noise * scale[:, None, None]).astype(delta.dtype)

@@ -7,6 +7,13 @@ bags FR; every other valid instance is IR; padding is IGNORE (-1).
 
 Note: with ddof = 0 the largest z-score a bag of n valid instances can reach is sqrt(n - 1), so
 a bag with n <= 1 + tau**2 valid instances never yields a relevant instance.
+
+Rules (``RULES``): "paper" is the rule above. "reachable" (a variant for short bags) caps each
+bag's threshold at a fraction of the largest z-score the bag can reach,
+tau_b = min(tau, fraction * sqrt(n_b - 1)): a long bag (n_b >= 1 + (tau / fraction)**2) is
+labelled exactly as by the paper's rule, and a short one labels its instances whose attention
+stands out by the same fraction of what its length allows (any bag of two or more non-flat
+instances can then yield a label).
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ _FLAT_RTOL = 1e-5
 
 
 
+RULES = ("paper", "reachable")
 REFERENCE_Z = 2.0  # the threshold whose classifier one-line summaries name (the paper's default)
 
 
@@ -56,8 +64,22 @@ def attention_zscore(attention: jax.Array, mask: jax.Array) -> jax.Array:
   return jnp.where(mask & ~flat, dev / jnp.where(flat, 1.0, std), 0.0)
 
 
+def thresholds(mask: jax.Array, z, rule: str = "paper", fraction: float = 0.9) -> jax.Array:
+  """(N_z, N, 1) per-bag thresholds of ``rule`` (see the module docstring) for the z grid ``z``."""
+  if rule not in RULES:
+    raise ValueError(f"relabel rule must be one of {RULES}, got {rule!r}")
+  if not 0.0 < float(fraction) < 1.0:
+    raise ValueError(f"the reachable fraction must be in (0, 1), got {fraction}")
+  taus = jnp.reshape(jnp.asarray(z, jnp.float32), (-1, 1, 1))
+  if rule == "paper":
+    return jnp.broadcast_to(taus, (taus.shape[0], jnp.shape(mask)[0], 1))
+  n = jnp.sum(jnp.asarray(mask, bool), axis=-1, keepdims=True).astype(jnp.float32)
+  reachable = jnp.sqrt(jnp.maximum(n - 1.0, 0.0))
+  return jnp.minimum(taus, float(fraction) * reachable[None])
+
+
 def relabel(attention: jax.Array, mask: jax.Array, success: jax.Array,
-            z: float | jax.Array) -> jax.Array:
+            z: float | jax.Array, rule: str = "paper", fraction: float = 0.9) -> jax.Array:
   """SR / FR / IR labels from MIL attention, for one threshold or a grid of thresholds.
 
   Args:
@@ -65,6 +87,8 @@ def relabel(attention: jax.Array, mask: jax.Array, success: jax.Array,
     mask: (N, L) bool, True for real instances.
     success: (N,) bool bag labels.
     z: z-score threshold tau, a scalar or a (N_z,) array (may be traced).
+    rule, fraction: "paper" (default), or "reachable" with the threshold capped per bag at
+      ``fraction`` of its largest reachable z-score (module docstring).
 
   Returns:
     int32 labels, (N, L) for a scalar z or (N_z, N, L) for a 1-D z: SR (0) for a relevant
@@ -84,30 +108,33 @@ def relabel(attention: jax.Array, mask: jax.Array, success: jax.Array,
   if z.ndim > 1:
     raise ValueError(f"z must be a scalar or a 1-D grid of thresholds, got shape {z.shape}")
   zscore = attention_zscore(attention, mask)
-  taus = jnp.reshape(z, (-1, 1, 1))
-  relevant = (zscore[None] > taus) & mask[None]
+  relevant = (zscore[None] > thresholds(mask, z, rule, fraction)) & mask[None]
   relevant_label = jnp.where(success[:, None], SR, FR)
   labels = jnp.where(relevant, relevant_label[None], IR)
   labels = jnp.where(mask[None], labels, IGNORE).astype(jnp.int32)
   return labels[0] if z.ndim == 0 else labels
 
 
-def too_short_to_label(mask: jax.Array, z) -> jax.Array:
+def too_short_to_label(mask: jax.Array, z, rule: str = "paper", fraction: float = 0.9) -> jax.Array:
   """Bags too short to yield any relevant instance at each threshold, whatever their attention.
 
   A bag of n valid instances reaches a z-score of at most sqrt(n - 1) (ddof = 0), so at threshold
-  tau (relevant: z-score > tau) a bag with n <= 1 + tau**2 can never be SR or FR.
+  tau (relevant: z-score > tau) a bag with n <= 1 + tau**2 can never be SR or FR under the paper's
+  rule; under "reachable" (threshold at most ``fraction`` < 1 of that maximum) only a bag of one
+  instance (n <= 1) can never be labelled.
 
   Args:
     mask: (N, L) bool.
     z: a scalar or a (N_z,) array of thresholds.
+    rule, fraction: as ``relabel``.
 
   Returns:
     bool, (N,) for a scalar z or (N_z, N): True where the bag is too short.
   """
   n = jnp.sum(jnp.asarray(mask, bool), axis=-1).astype(jnp.float32)
   z = jnp.asarray(z, jnp.float32)
-  short = n[None] <= 1.0 + jnp.reshape(z, (-1, 1)) ** 2
+  # The largest z-score of a bag is sqrt(n - 1), reached when one instance stands out alone.
+  short = jnp.sqrt(jnp.maximum(n[None] - 1.0, 0.0)) <= thresholds(mask, z, rule, fraction)[..., 0]
   return short[0] if z.ndim == 0 else short
 
 

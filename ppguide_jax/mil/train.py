@@ -45,6 +45,11 @@ class MILConfig:
       either way.
     skip_calls: the pipeline masks the first calls of every bag out of the MIL, relabelling and
       classifier training (0 = the paper's bags; see pipeline.artifacts.load_bags).
+    relabel_rule: how the relabel stage turns attention into labels (``mil.relabel.RULES``):
+      "paper" (z-score above each z of the grid) or "reachable" (each bag's threshold capped at
+      ``reachable_fraction`` of the largest z-score its length allows, so that short bags can be
+      labelled). Read by the relabel stage only (the MIL's training ignores it).
+    reachable_fraction: see relabel_rule, in (0, 1).
     batch_size: bags per step; None (default) trains full-batch, otherwise each step draws
       ``batch_size`` distinct bags at random (not a run setting).
   """
@@ -56,6 +61,8 @@ class MILConfig:
   val_fraction: float = 0.2
   select: str = "last"
   skip_calls: int = 0
+  relabel_rule: str = settings.added("paper", as_before="paper")
+  reachable_fraction: float = settings.added(0.9, as_before=0.9)
   batch_size: Optional[int] = settings.fixed(None)
 
   def __post_init__(self):
@@ -74,6 +81,10 @@ class MILConfig:
     check(self.select != "best_val" or self.val_fraction > 0, field="select",
           msg="'best_val' needs held-out bags: mil.val_fraction > 0")
     check(self.skip_calls >= 0, field="skip_calls", msg=f"must be >= 0, got {self.skip_calls}")
+    check(self.relabel_rule in ("paper", "reachable"), field="relabel_rule",
+          msg=f"must be 'paper' or 'reachable', got {self.relabel_rule!r}")
+    check(0.0 < self.reachable_fraction < 1.0, field="reachable_fraction",
+          msg=f"must be in (0, 1), got {self.reachable_fraction}")
 
   def model(self) -> GatedAttentionMIL:
     return GatedAttentionMIL(encoder_dims=tuple(self.encoder_dims), attention_dim=self.attention_dim)

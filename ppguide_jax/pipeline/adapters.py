@@ -73,7 +73,8 @@ def episode_keys(cfg: RunConfig, split: int, n: int) -> np.ndarray:
 
 
 def _guide_apply(cfg: RunConfig, guide: str):
-  # The truth guide (the fork's ground-truth labels) is the paper's classifier, as the MIL's.
+  # The truth guide (the fork's ground-truth labels) and the branch-label guide are the paper's
+  # classifier, as the MIL's.
   return (value_guide_config(cfg) if guide == "value" else guide_config(cfg)).model().apply
 
 

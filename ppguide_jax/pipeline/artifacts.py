@@ -82,9 +82,10 @@ def load_value_guide(cfg, policy: DiffusionPolicy, branches_dir: str | None):
 
 
 def load_guides(cfg, policy: DiffusionPolicy, classifiers_dir: str, branches_dir: str | None,
-                methods=(), truth_dir: str | None = None) -> dict:
+                methods=(), truth_dir: str | None = None, branch_labels_dir: str | None = None) -> dict:
   """{"mil": the z classifiers[, "value": the action-value guide][, "truth": the fork's ground-truth
-  guide]}: the value and truth guides only when one of ``methods`` (``evaluate.Method``) uses them."""
+  guide][, "branch": the branch-label guide]}: each of the last three only when one of ``methods``
+  (``evaluate.Method``) uses it."""
   guides = {"mil": load_classifiers(cfg, policy, classifiers_dir)}
   if any(m.guide == "value" for m in methods):
     guides["value"] = load_value_guide(cfg, policy, branches_dir)
@@ -93,6 +94,11 @@ def load_guides(cfg, policy: DiffusionPolicy, classifiers_dir: str, branches_dir
       raise ValueError("the PPGuide-truth methods need the truth stage (the fork's ground-truth guide)")
     one = jax.tree.map(lambda x: x[:1], guide_params_like(cfg, policy))  # a stack of one classifier
     guides["truth"] = checkpoint.load_tree(os.path.join(truth_dir, "truth.msgpack"), one)
+  if any(m.guide == "branch" for m in methods):
+    if branch_labels_dir is None:
+      raise ValueError("the PPGuide-branch methods need the branch_labels stage (the branch-label guide)")
+    one = jax.tree.map(lambda x: x[:1], guide_params_like(cfg, policy))
+    guides["branch"] = checkpoint.load_tree(os.path.join(branch_labels_dir, "branch_guide.msgpack"), one)
   return guides
 
 

@@ -47,7 +47,11 @@ def guard(main: Callable[[], object], argv: Sequence[str] | None = None) -> NoRe
       traceback.print_exc()
     terminated = isinstance(e, _Terminated)
     print(INTERRUPTED.replace("interrupted", "terminated") if terminated else INTERRUPTED, file=sys.stderr, flush=True)
-    sys.exit(143 if terminated else 130)
+    sys.stdout.flush()
+    # Exit without the interpreter's teardown: an interrupt can land while XLA's or a checkpoint
+    # writer's threads are busy, and tearing the runtime down under them has crashed the process
+    # (SIGSEGV instead of 130). What is finished is on disk already (every stage writes atomically).
+    os._exit(143 if terminated else 130)
   except Exception as e:  # pylint: disable=broad-except
     _close_progress_bars()
     if wants_traceback(argv):

@@ -18,14 +18,15 @@ import numpy as np
 from ppguide_jax import checkpoint
 from ppguide_jax.evaluate import TEST_SPLIT, VAL_SPLIT, call_shape, evaluator_key, get_method, method_cells, method_episodes
 from ppguide_jax.pipeline import artifacts
-from ppguide_jax.pipeline.adapters import episode_keys, log, make_evaluator
+from ppguide_jax.evaluate.shift import make_first_call_shift, match_scale, pooled_shift
+from ppguide_jax.pipeline.adapters import episode_keys, log, make_evaluator, method_policy_args
 from ppguide_jax.pipeline.chunks import batches_wall_s, clear_batches, run_cell, run_items
 from ppguide_jax.sections import RunConfig
 
 
 def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: str, out: str,
                      branches_dir: str | None = None, order: tuple[str, ...] = (),
-                     truth_dir: str | None = None) -> dict:
+                     truth_dir: str | None = None, branch_labels_dir: str | None = None) -> dict:
   """Grid search on validation seeds, then the chosen cell of each method on fresh test seeds.
 
   The methods run in ``eval.methods`` order, those named in ``order`` first. Each method's
@@ -40,7 +41,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   epochs = tuple(cfg.eval.epochs)
   params = artifacts.load_policy_series(policy, policy_dir, epochs)
   guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, [get_method(m) for m in cfg.eval.methods],
-                                 truth_dir=truth_dir)
+                                 truth_dir=truth_dir, branch_labels_dir=branch_labels_dir)
   n_val, n_test = cfg.eval.val_episodes, cfg.eval.test_episodes
   val_keys, test_keys = episode_keys(cfg, VAL_SPLIT, n_val), episode_keys(cfg, TEST_SPLIT, n_test)
   ndev = len(jax.local_devices())
@@ -72,16 +73,8 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     caches = [os.path.join(out, f"{name}.{phase}") for phase in ("val", "test")]
     earlier_s = sum(batches_wall_s(c) for c in caches)
     start = time.time()
-    if method.cell_of:  # the source method's chosen cell (it ran before: run_order), no search
-      result = {"best": checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"]}
-    elif method.guided or bool(cfg.eval.baselines_on_val):
-      val = _run_validation(cfg, (fn, params, guide_params, mask), val_keys, cells, rep_alt, f"{name} val", batch,
-                            caches[0])
-      best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
-      result = {"val": val, "cell_values": cells.values(), "best": np.int32(best)}
-    else:
-      result = {}
-    cell = cells.cell(int(result.get("best", 0)))
+    result, cell = _choose_cell(cfg, (env, policy), method, (fn, params, guide_params, mask), val_keys, cells,
+                                rep_alt, out, batch, caches[0])
     test = run_cell(fn, params, guide_params, mask, test_keys, cell.z_index, cell.w_sr, cell.w_fr, cfg.eval.chunk,
                     f"{name} test", shift=cell.shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
     n_items = test.size + (result["val"].size if "val" in result else 0)
@@ -102,6 +95,27 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   return {"test_success": summary, "wall_s_by_method": timing}
 
 
+def _choose_cell(cfg, task: tuple, method, call: tuple, val_keys: np.ndarray, cells, rep_alt: bool, out: str,
+                 batch: int, cache: str) -> tuple[dict, object]:
+  """(the method file's selection arrays, the test cell): the validation argmax of a guided method
+  (or of a baseline with ``eval.baselines_on_val``), a ``cell_of`` method's source's chosen cell
+  (that method ran before: ``run_order``), a held random control's scaled to its source's
+  measured shift there; the only cell otherwise."""
+  if method.cell_of:
+    result = {"best": checkpoint.load_arrays(os.path.join(out, f"{method.cell_of}.npz"))["best"]}
+  elif method.guided or bool(cfg.eval.baselines_on_val):
+    val = _run_validation(cfg, call, val_keys, cells, rep_alt, f"{method.name} val", batch, cache)
+    best = int(np.argmax(val.mean(axis=(0, 2))))  # first maximum: ties go to the earlier cell
+    result = {"val": val, "cell_values": cells.values(), "best": np.int32(best)}
+  else:
+    result = {}
+  cell = cells.cell(int(result.get("best", 0)))
+  if method.direction == "random_call":
+    cell, matched = _shift_matched_cell(cfg, *task, method, call[1:], val_keys, cell, rep_alt)
+    result.update(matched)
+  return result, cell
+
+
 def _run_validation(cfg, call: tuple, val_keys: np.ndarray, cells, rep_alt: bool, desc: str, batch: int,
                     cache: str) -> np.ndarray:
   """(C, G, E_val) success of every grid cell on the validation seeds (item = cell * E_val + episode);
@@ -111,6 +125,31 @@ def _run_validation(cfg, call: tuple, val_keys: np.ndarray, cells, rep_alt: bool
   return run_items(*call, np.concatenate([val_keys] * g), items.z_index, items.w_sr, items.w_fr, cfg.eval.chunk, desc,
                    extra=(items.shift, np.full((g * n_val,), rep_alt, bool)), batch=batch,
                    cache=cache).reshape(-1, g, n_val)
+
+
+def _shift_matched_cell(cfg, env, policy, method, call: tuple, keys: np.ndarray, cell, rep_alt: bool):
+  """The cell of a held random control (``random_call``) with its strength scaled so that its
+  measured first-call shift on ``keys`` (the validation seeds) equals its source method's at
+  ``cell`` (``evaluate.shift``); returns (the scaled cell, the matching's numbers for the file)."""
+  params, guide_params, mask = call
+
+  def shift_fn(m):
+    ek = evaluator_key(cfg, m)
+    return make_first_call_shift(env, policy, method_policy_args(
+        cfg, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide, direction=ek.direction))
+
+  def measure(fn, scale):
+    c = cell.scaled(scale)
+    return pooled_shift(fn(params, guide_params, jnp.asarray(keys), jnp.int32(c.z_index), jnp.float32(c.w_sr),
+                           jnp.float32(c.w_fr), jnp.float32(c.shift), jnp.bool_(rep_alt), mask))
+
+  target = measure(shift_fn(get_method(method.cell_of)), 1.0)
+  control = shift_fn(method)
+  scale, got, rounds = match_scale(lambda s: measure(control, s), target)
+  log(f"[evaluation] {method.name}: strength x{scale:.3g} gives shift {got:.4f} "
+      f"(its source {method.cell_of}: {target:.4f}; {rounds} rescales)")
+  return cell.scaled(scale), {"shift_scale": np.float32(scale), "shift_guide": np.float32(target),
+                              "shift_control": np.float32(got)}
 
 
 def run_order(methods, order=()) -> tuple[str, ...]:

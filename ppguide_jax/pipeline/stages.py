@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from ppguide_jax.evaluate.methods import METHODS
 from ppguide_jax.sections import RunConfig
-from ppguide_jax.pipeline import (artifacts, branches, classifiers, demos, evaluation, mil, policy, relabel, report,
+from ppguide_jax.pipeline import (artifacts, branch_labels, branches, classifiers, demos, evaluation, mil, policy, relabel, report,
                                   rollouts, truth, videos)
 
 
@@ -75,6 +75,8 @@ class Stage:
 # How the policy samples (DDPM/DDIM, step count, compute dtype) does not change its training, so
 # a DDIM sweep reuses the trained checkpoints and re-runs from the rollouts on.
 _INFERENCE_FIELDS = ("sampler", "num_inference_steps", "inference_dtype")
+# The mil section's fields that only the relabel stage reads (not the MIL's training).
+_RELABEL_FIELDS = ("relabel_rule", "reachable_fraction")
 
 def _branches_enabled(cfg) -> bool:
   return bool(cfg.branches.enabled)
@@ -85,7 +87,7 @@ def _videos_enabled(cfg) -> bool:
 
 
 def _uses_guide(cfg, guide: str) -> bool:
-  """Whether one of the evaluated methods guides with ``guide`` ("value", "truth")."""
+  """Whether one of the evaluated methods guides with ``guide`` ("value", "truth", "branch")."""
   return any(METHODS[m].guide == guide for m in cfg.eval.methods if m in METHODS)
 
 
@@ -106,13 +108,18 @@ def _uses_truth(cfg) -> bool:
   return _uses_guide(cfg, "truth")
 
 
+def _uses_branch_labels(cfg) -> bool:
+  return _uses_guide(cfg, "branch")
+
+
 def _evaluation_reads(cfg) -> tuple[str, ...]:
   return (("policy", "classifiers") + (("branches",) if _uses_value(cfg) else ())
-          + (("truth",) if _uses_truth(cfg) else ()))
+          + (("truth",) if _uses_truth(cfg) else ()) + (("branch_labels",) if _uses_branch_labels(cfg) else ()))
 
 
 def _evaluation_stale(ctx: Context, folder: str, rec: dict) -> str | None:
-  """The Value-* methods' files were made with the action-value guide of branches that ran again."""
+  """The Value-* methods' files were made with the action-value guide of branches that ran again
+  (the branch-label guide's stage then runs again too, and reruns the evaluation itself)."""
   return "the branches (its action-value guide) ran again" if _uses_value(ctx.cfg) and "branches" in ctx.ran else None
 
 
@@ -138,14 +145,14 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("rollouts", ("rollouts",) + tuple("policy." + f for f in _INFERENCE_FIELDS), ("policy",),
           lambda c, out: rollouts.stage_rollouts(c.cfg, c.env, c.policy, c.dirs["policy"], out),
           about=rollouts.about, stale=lambda c, folder, rec: rollouts.stale(c.cfg, c.env, c.policy, folder)),
-    Stage("mil", ("mil",), ("rollouts",),
+    Stage("mil", ("mil.-" + ",".join(_RELABEL_FIELDS),), ("rollouts",),
           lambda c, out: mil.stage_mil(c.cfg, c.dirs["rollouts"], out), about=mil.about),
-    Stage("relabel", ("z_grid",), ("rollouts", "mil"),
+    Stage("relabel", ("z_grid",) + tuple("mil." + f for f in _RELABEL_FIELDS), ("rollouts", "mil"),
           lambda c, out: relabel.stage_relabel(c.cfg, c.dirs["rollouts"], c.dirs["mil"], out), about=relabel.about),
     Stage("classifiers", ("classifier",), ("rollouts", "relabel"),
           lambda c, out: classifiers.stage_classifiers(c.cfg, c.policy, c.dirs["rollouts"], c.dirs["relabel"], out),
           about=classifiers.about),
-    Stage("branches", ("branches",), ("rollouts", "policy", "mil", "relabel", "classifiers"),
+    Stage("branches", ("branches.-label_margin",), ("rollouts", "policy", "mil", "relabel", "classifiers"),
           lambda c, out: branches.stage_branches(c.cfg, c.env, c.policy, c.dirs["rollouts"], c.dirs["policy"],
                                                  c.dirs["mil"], c.dirs["relabel"], c.dirs["classifiers"], out),
           enabled=_branches_enabled, stale=_branches_stale),
@@ -154,10 +161,15 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("truth", ("classifier",), ("policy", "rollouts"),
           lambda c, out: truth.stage_truth(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["rollouts"], out),
           enabled=_uses_truth, about=truth.about),
+    # The paper's classifier on labels from the branch outcomes, only for the PPGuide-branch methods.
+    Stage("branch_labels", ("classifier", "branches.label_margin"), ("policy", "branches"),
+          lambda c, out: branch_labels.stage_branch_labels(c.cfg, c.policy, c.dirs["branches"], out),
+          enabled=_uses_branch_labels, about=branch_labels.about),
     Stage("evaluation", ("eval",), _evaluation_reads,
           lambda c, out: evaluation.stage_evaluation(c.cfg, c.env, c.policy, c.dirs["policy"],
                                                      c.dirs["classifiers"], out, c.dirs.get("branches"),
-                                                     order=c.eval_order, truth_dir=c.dirs.get("truth")),
+                                                     order=c.eval_order, truth_dir=c.dirs.get("truth"),
+                                                     branch_labels_dir=c.dirs.get("branch_labels")),
           about=evaluation.about, redo_changed_only=True, stale=_evaluation_stale),
     Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
           + (("branches",) if _uses_value(cfg) else ()),

@@ -75,11 +75,13 @@ def _field(cfg: ml_collections.ConfigDict, name: str) -> Any:
 
 def _key(name: str) -> str:
   """The name a field is hashed under: a drop list ("a.-b,c") without its ``config.AS_BEFORE``
-  fields, so that dropping a new field from a section leaves the section's hash as it was."""
+  fields, so that dropping a new field from a section leaves the section's hash as it was (a list of
+  new fields alone hashes under the section's own name)."""
   section, _, field = name.partition(".")
   if not field.startswith("-"):
     return name
-  return f"{section}.-" + ",".join(f for f in field[1:].split(",") if f"{section}.{f}" not in config_lib.AS_BEFORE)
+  kept = [f for f in field[1:].split(",") if f"{section}.{f}" not in config_lib.AS_BEFORE]
+  return f"{section}.-" + ",".join(kept) if kept else section  # nothing dropped but new fields: the section
 
 
 def _hash(obj: dict) -> str:

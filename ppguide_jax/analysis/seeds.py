@@ -1,0 +1,90 @@
+"""Paired comparisons of evaluated methods over several master seeds (training runs).
+
+One training seed is an anecdote: the same config run with ``--config.seed`` 0, 1, 2 gives three
+independent training runs (demos, policy, MIL, guides) and three sets of test seeds. Within a run
+two methods are compared on the same test seeds (``stats.clustered_difference``: each test seed one
+cluster over the evaluation checkpoints); pooled, every run's test seeds are their own clusters
+(the runs' (C, E) outcomes concatenated along E), so the pooled interval counts 3 E independent
+clusters and not 3 C E episodes.
+"""
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+
+from ppguide_jax.analysis import stats
+
+
+def load_tests(eval_dir: str, methods: Sequence[str]) -> dict:
+  """{method: its evaluation file's arrays} for the methods whose ``<method>.npz`` exists in ``eval_dir``."""
+  out = {}
+  for m in methods:
+    path = os.path.join(eval_dir, f"{m}.npz")
+    if os.path.exists(path):
+      with np.load(path) as f:
+        out[m] = {k: f[k] for k in f.files}
+  return out
+
+
+def compare(runs: Sequence[dict], method: str, base: str) -> dict:
+  """``method`` against ``base`` per run and pooled over the runs that have both.
+
+  Args:
+    runs: one ``load_tests`` dict per master seed.
+  Returns:
+    {"per_seed": [clustered difference or None per run], "pooled": the pooled one or None,
+     "success": [mean test success of ``method`` per run or None], "runs": how many runs had both}.
+  """
+  per, a, b, succ = [], [], [], []
+  for r in runs:
+    succ.append(float(np.mean(r[method]["test"])) if method in r else None)
+    if method in r and base in r:
+      per.append(stats.clustered_difference(r[base]["test"], r[method]["test"]))
+      a.append(np.asarray(r[base]["test"]))
+      b.append(np.asarray(r[method]["test"]))
+    else:
+      per.append(None)
+  pooled = stats.clustered_difference(np.concatenate(a, 1), np.concatenate(b, 1)) if a else None
+  return {"per_seed": per, "pooled": pooled, "success": succ, "runs": len(a)}
+
+
+def _points(d: dict | None) -> str:
+  if d is None:
+    return "-"
+  return f"{100 * d['diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
+
+
+def markdown(runs: Sequence[dict], pairs: Sequence[tuple[str, str]], seeds: Sequence[int]) -> list[str]:
+  """A table: one row per (method, base) pair, its success and paired difference per seed and pooled."""
+  head = " | ".join(f"seed {s}" for s in seeds)
+  lines = [f"| comparison | {head} | pooled |", "| --- | " + " | ".join("---" for _ in seeds) + " | --- |"]
+  for m, base in pairs:
+    c = compare(runs, m, base)
+    lines.append(f"| {m} - {base} | " + " | ".join(_points(d) for d in c["per_seed"]) + f" | {_points(c['pooled'])} |")
+  return lines
+
+
+def success_lines(runs: Sequence[dict], methods: Sequence[str], seeds: Sequence[int]) -> list[str]:
+  """A table of each method's test success per seed and pooled (all runs' episodes)."""
+  lines = ["| method | " + " | ".join(f"seed {s}" for s in seeds) + " | pooled |",
+           "| --- | " + " | ".join("---" for _ in seeds) + " | --- |"]
+  for m in methods:
+    vals = [np.asarray(r[m]["test"]) if m in r else None for r in runs]
+    cells = [f"{100 * v.mean():.1f}%" if v is not None else "-" for v in vals]
+    have = [v for v in vals if v is not None]
+    pooled = f"{100 * np.concatenate([v.ravel() for v in have]).mean():.1f}%" if have else "-"
+    lines.append(f"| {m} | " + " | ".join(cells) + f" | {pooled} |")
+  return lines
+
+
+def shift_lines(runs: Sequence[dict], seeds: Sequence[int]) -> list[str]:
+  """Each held random control's measured first-call shift against its guide's, per seed."""
+  names = sorted({m for r in runs for m, a in r.items() if "shift_scale" in a})
+  lines = []
+  for m in names:
+    per = [f"seed {s}: {float(r[m]['shift_control']):.4f} vs {float(r[m]['shift_guide']):.4f} "
+           f"(x{float(r[m]['shift_scale']):.3g})" for s, r in zip(seeds, runs) if m in r]
+    lines.append(f"- {m} (control vs guide, strength factor): " + "; ".join(per))
+  return lines
