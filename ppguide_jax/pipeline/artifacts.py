@@ -27,7 +27,7 @@ def load_bags(rollouts_dir: str, skip_calls: int = 0) -> Bags:
 
   Why skip: on square the MIL put ~0.9 of every successful bag's attention on call 0, whose
   observation history is the initial observation repeated T_o times, so every SR label marked an
-  initial state (results/square/h100_partial_2026-12-14). A bag keeps at least its last call.
+  initial state (results/square/h100_2026-12-14_partial). A bag keeps at least its last call.
   """
   a = checkpoint.load_arrays(os.path.join(rollouts_dir, "bags.npz"))
   mask = a["mask"].astype(bool)
