@@ -43,19 +43,25 @@ def _task(name: str) -> str:
 
 
 BASE_TASKS = [n for n in MJX_TASKS if _task(n) == n and n not in TWO_STRATEGIES]
-CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in BASE_TASKS]
-         + [pytest.param(n, "expert", id=f"{n}-expert") for n in BASE_TASKS]
+# The expert cases that cost the most to compile on 2 cores (35-52 s each) run with -m slow; the
+# default run traces them (their shapes) and keeps the expert episodes of the other four, one task of
+# each kind of skill (pick-and-place, stacking, insertion, two-arm handover).
+SLOW_EXPERTS = {"coffee_prep", "kitchen", "mug_cleanup", "stack_three"}
+CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in BASE_TASKS or n in SLOW_EXPERTS]
+         + [pytest.param(n, "expert", id=f"{n}-expert", marks=[pytest.mark.slow] if n in SLOW_EXPERTS else [])
+            for n in BASE_TASKS]
          + [pytest.param(n, "rollout", id=f"{n}-rollout", marks=[pytest.mark.slow])
             for n in MJX_TASKS if n not in TWO_STRATEGIES])
 
 
 def test_every_task_has_a_default_run_case():
-  """Every MJX task has a case in the default run (an expert or a trace), and every base task an
-  expert case there."""
-  assert set(TEST_HORIZON) == set(BASE_TASKS)
+  """Every MJX task has one case in the default run (an expert or a trace), and every base task an
+  expert case (in the default run but for SLOW_EXPERTS)."""
+  assert set(TEST_HORIZON) == set(BASE_TASKS) and SLOW_EXPERTS <= set(BASE_TASKS)
   default = [p.values[0] for p in CASES if not p.marks]
   assert sorted(default) == sorted(MJX_TASKS)
-  assert {p.values[0] for p in CASES if p.values[1] == "expert" and not p.marks} == set(BASE_TASKS)
+  assert {p.values[0] for p in CASES if p.values[1] == "expert"} == set(BASE_TASKS)
+  assert {p.values[0] for p in CASES if p.values[1] == "expert" and not p.marks} == set(BASE_TASKS) - SLOW_EXPERTS
 
 
 @pytest.mark.parametrize("name,mode", CASES)

@@ -285,10 +285,14 @@ def test_first_call_shift_is_zero_unguided_and_the_chunk_difference_guided():
   on = np.asarray(fn(stack, None, jnp.asarray(keys), *scalars, jnp.ones((s,), bool)))
   assert on.shape == (1, 6) and np.all(on > 0)
   c = policy.config
-  key_reset, key_policy = jax.random.split(jax.random.wrap_key_data(keys[2]))
-  carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=env.episode_length)
-  cond = policy.cond_from_obs(params, carry.history[None])
-  key_call = jax.random.split(key_policy, num_calls(env.episode_length, c.action_horizon))[0]
-  guided = policy.sample_chunk(params, cond, key_call, guidance=push, guide_mask=jnp.ones((s,), bool))
-  plain = policy.sample_chunk(params, cond, key_call)
-  assert on[0, 2] == pytest.approx(float(jnp.sqrt(jnp.mean(jnp.square(guided - plain)))), rel=1e-5)
+
+  @jax.jit
+  def by_hand(key_data):
+    key_reset, key_policy = jax.random.split(jax.random.wrap_key_data(key_data))
+    carry = initial_carry(env, key_reset, obs_horizon=c.obs_horizon, horizon=env.episode_length)
+    cond = policy.cond_from_obs(params, carry.history[None])
+    key_call = jax.random.split(key_policy, num_calls(env.episode_length, c.action_horizon))[0]
+    guided = policy.sample_chunk(params, cond, key_call, guidance=push, guide_mask=jnp.ones((s,), bool))
+    return jnp.sqrt(jnp.mean(jnp.square(guided - policy.sample_chunk(params, cond, key_call))))
+
+  assert on[0, 2] == pytest.approx(float(by_hand(jnp.asarray(keys[2]))), rel=1e-5)

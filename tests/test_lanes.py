@@ -209,6 +209,7 @@ def test_step_budget_bounds_greedy_refill():
     assert free.max() <= lanes.step_budget(e, k, l)
 
 
+@pytest.mark.slow  # edge cases of the lane count: 14-19 s each on 2 cores
 def test_more_lanes_than_episodes_and_one_lane(toy):
   env, policy, params = toy
   one = jax.tree.map(lambda x: x[0], params)
@@ -225,6 +226,7 @@ def test_more_lanes_than_episodes_and_one_lane(toy):
     lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=3, num_groups=2)
 
 
+@pytest.mark.slow  # lane pools per device: 14-19 s each on 2 cores
 def test_lane_groups(toy):
   """num_groups = 2: two independent pools of 2 lanes over 5 items each; every item completes."""
   env, policy, params = toy
@@ -265,6 +267,7 @@ def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
   assert got.any() and not got.all()
 
 
+@pytest.mark.slow  # the padding's lanes: 14-19 s each on 2 cores
 def test_refill_never_runs_items_beyond_num_valid(toy):
   """num_valid = 5 of 9 keys: items 5..8 are never started (calls 0, lane -1), the others equal
   the run over the first 5 keys alone."""

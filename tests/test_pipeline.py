@@ -275,6 +275,7 @@ def test_videos_stage_renders_or_says_why(square_run):
     assert ("success" if r["rerun_success"] else "failure") in r["file"]
 
 
+@pytest.mark.slow  # ~28 s; the probe's functions are tests/test_probe.py's
 def test_probe_guidance_on_the_finished_workdir(uninterrupted, tmp_path):
   root, _ = uninterrupted
   cmd = [sys.executable, "-m", "experiments.probe_guidance", FORK[0],
@@ -369,6 +370,7 @@ def test_rollouts_and_branches_without_recorded_states_run_again(uninterrupted, 
   assert "branches" in stages._evaluation_stale(ctx, "", {})
 
 
+@pytest.mark.slow  # ~50 s: a branches stage of its own
 def test_branches_of_a_checkpoint_the_rollouts_did_not_run(uninterrupted):
   """branches.epoch an evaluation checkpoint outside rollouts.epochs: the branches stage rolls its
   episodes out itself (the rollouts' seeds, recording the states) and branches from them exactly."""
@@ -415,6 +417,7 @@ def test_read_only_finished_workdir(uninterrupted, monkeypatch, capsys):
   assert sorted(os.listdir(work)) == before
 
 
+@pytest.mark.slow  # ~100 s (experiments.control's dose cells); the shared sweep's own check is below
 def test_ground_truth_guide_steers_the_decision_and_beats_its_random_control(uninterrupted):
   """The positive control on the shared sweep: the value guide learnt from branch outcomes at the
   fork knows that route A succeeds; guiding with it must move the decision toward A and raise

@@ -122,6 +122,7 @@ def test_rerank_with_more_candidates_picks_the_best_scored(toy_rerank):
   assert not np.array_equal(np.asarray(four.bags.act_chunks), np.asarray(base.bags.act_chunks))
 
 
+@pytest.mark.slow  # ~37 s on 2 cores; its user, experiments.control, is tested with -m slow too
 def test_call_shift_is_the_executed_chunks_distance_from_the_unguided_one(toy_rerank):
   """``measure_shift``: DP's shift is 0 at every call; a guided episode's first-call shift is the RMS
   difference of its first chunk from DP's (same state, same key), later calls' shifts are measured

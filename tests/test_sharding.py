@@ -42,6 +42,7 @@ def check_sums(one, four, tol):
   np.testing.assert_allclose(four["sums"], one["sums"], rtol=tol, atol=tol)
 
 
+@pytest.mark.slow  # ~70 s on 2 cores: a process with four XLA CPU devices compiles the sweep's evaluator
 def test_four_devices_match_one_with_the_sweep_evaluator(tmp_path):
   one, four = both(tmp_path, "toy")
   # The toy feeds the running sum of the actions back into the observation, so the last-bit
