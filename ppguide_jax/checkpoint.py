@@ -170,7 +170,7 @@ def load_tree(path: str, like: Any) -> Any:
 
 def array_digest(arrays: Sequence[Any], prefix: str = "", suffix: str = "") -> str:
   """sha256 (hex) of ``prefix``, each array's dtype, shape and bytes in order, then ``suffix``: the
-  identity of a cached chunk's arguments (``pipeline/chunks.py``, ``rollout.branch.ChunkStore``)."""
+  identity of a cached batch's arguments (``pipeline/batches.py``, ``rollout.branch.BatchStore``)."""
   h = hashlib.sha256(prefix.encode())
   for a in arrays:
     a = np.ascontiguousarray(a)

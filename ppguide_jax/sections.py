@@ -98,7 +98,8 @@ class BranchesSection:
   Attributes:
     epoch: the branched checkpoint (``config.default_config`` sets the first evaluation one).
     calls: absolute call indices (decision states); when set, used instead of positions.
-    chunk: states per compiled call (each state runs num_candidates x num_continuations lanes).
+    chunk: states per compiled call, a batch of states (each runs num_candidates x
+      num_continuations lanes); the name is the one the stage fingerprints fix, no action chunk.
     value_steps: Adam steps of the action-value guide; value_hidden_dims: its widths.
     value_select: Adam steps chosen on the out-of-fold loss ("last": all value_steps).
     label_margin: the branch labels of the PPGuide-branch methods (stage ``branch_labels``): a

@@ -52,7 +52,7 @@ def tiny_policy(obs_dim: int, act_dim: int):
   return policy, params, jax.tree.map(lambda *x: jnp.stack(x), *params)
 
 
-def branch_every_state(env, policy, stacked, horizon: int, episodes: int, chunk: int):
+def branch_every_state(env, policy, stacked, horizon: int, episodes: int, batch: int):
   """A rollout of 2 checkpoints x ``episodes`` that records every call's carry and reports its
   progress (as the rollouts stage's does), then every (checkpoint, episode, call) branched."""
   key = jax.random.key(7)
@@ -66,7 +66,7 @@ def branch_every_state(env, policy, stacked, horizon: int, episodes: int, chunk:
                                                   indexing="ij"))
   episode_keys = jax.random.split(key, episodes)[ei]
   branch_key = jax.random.key(11)
-  out = run_branches(fn, stacked, episode_keys, calls, branch_key, ckpt_index=ci, chunk=chunk)
+  out = run_branches(fn, stacked, episode_keys, calls, branch_key, ckpt_index=ci, batch=batch)
   return dict(res=res, fn=fn, ci=ci, ei=ei, calls=calls, episode_keys=episode_keys, branch_key=branch_key, out=out,
               progress=sorted(int(c) for c in seen))
 
@@ -76,7 +76,7 @@ def drift():
   env = Drift()
   policy, params, stacked = tiny_policy(env.observation_size, env.action_size)
   return dict(env=env, policy=policy, params=params, stacked=stacked,
-              **branch_every_state(env, policy, stacked, HORIZON, EPISODES, chunk=5))
+              **branch_every_state(env, policy, stacked, HORIZON, EPISODES, batch=5))
 
 
 @pytest.fixture(scope="module")
@@ -113,14 +113,14 @@ def test_replayed_state_equals_the_rollout_bag(drift):
   assert not np.allclose(out.cand_chunks[:, 0], out.cand_chunks[:, 1])
   # Executing the bags' recorded chunks replays the same states.
   stored = run_branches(drift["fn"], drift["stacked"], drift["episode_keys"], calls, drift["branch_key"],
-                        ckpt_index=ci, prefix_chunks=res.bags.act_chunks[ci, ei], chunk=5)
+                        ckpt_index=ci, prefix_chunks=res.bags.act_chunks[ci, ei], batch=5)
   np.testing.assert_allclose(stored.obs, out.obs, rtol=0, atol=1e-5)  # (re-sampling is what rounds)
   np.testing.assert_array_equal(stored.obs, res.bags.obs_chunks[ci, ei, calls])
   np.testing.assert_array_equal(stored.success_step, out.success_step)
   # Shared params give the same branches as the checkpoint's slot of the stacked ones.
   first = ci == 0
   shared = run_branches(drift["fn"], drift["params"][0], drift["episode_keys"][first], calls[first],
-                        drift["branch_key"], chunk=5)
+                        drift["branch_key"], batch=5)
   for a, b in zip(jax.tree.leaves(shared), jax.tree.leaves(jax.tree.map(lambda x: x[first], out))):
     np.testing.assert_array_equal(a, b)
 
@@ -136,7 +136,7 @@ def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
   assert res.states.history.shape[:3] == (2, EPISODES, 3)
   states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
   at = jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], ckpt_index=ci,
-                                      chunk=5))
+                                      batch=5))
   np.testing.assert_array_equal(at.obs, res.bags.obs_chunks[ci, ei, calls])
   np.testing.assert_array_equal(at.valid, res.bags.mask[ci, ei, calls])
   np.testing.assert_array_equal(at.success_step, out.success_step)
@@ -148,12 +148,12 @@ def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
     rollout(drift["env"], drift["policy"], drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
 
 
-def test_an_interrupted_branch_run_resumes_from_its_stored_chunks(drift, tmp_path):
-  """``store``: every chunk run is saved; a second run with the same arguments takes them all back
+def test_an_interrupted_branch_run_resumes_from_its_stored_batches(drift, tmp_path):
+  """``store``: every batch run is saved; a second run with the same arguments takes them all back
   (nothing saved again) and gives the same result; other branch keys (other per-state arguments)
   run again. The pipeline's store keeps them as files and ignores one cut short or of another run."""
-  from ppguide_jax.pipeline.branches import chunk_store
-  from ppguide_jax.rollout.branch import ChunkStore
+  from ppguide_jax.pipeline.branches import batch_store
+  from ppguide_jax.rollout.branch import BatchStore
   res, ci, ei, calls = (drift[k] for k in ("res", "ci", "ei", "calls"))
   states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
   kept, saves, loads = {}, [], []
@@ -165,20 +165,20 @@ def test_an_interrupted_branch_run_resumes_from_its_stored_chunks(drift, tmp_pat
   def save(i, digest, arrays):
     saves.append(i)
     kept[(i, digest)] = arrays
-  store = ChunkStore(load=load, save=save)
+  store = BatchStore(load=load, save=save)
   run = lambda key, store: jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, key,
-                                                          ckpt_index=ci, chunk=5, store=store))
+                                                          ckpt_index=ci, batch=5, store=store))
   plain, first = run(drift["branch_key"], None), run(drift["branch_key"], store)
-  n_chunks = len(saves)
-  assert n_chunks >= 2 and sorted(saves) == list(range(n_chunks))
+  n_batches = len(saves)
+  assert n_batches >= 2 and sorted(saves) == list(range(n_batches))
   again = run(drift["branch_key"], store)
-  assert len(saves) == n_chunks and len(loads) == 2 * n_chunks
+  assert len(saves) == n_batches and len(loads) == 2 * n_batches
   for a, b, c in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(again)):
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a, c)
   run(jax.random.key(12), store)
-  assert len(saves) == 2 * n_chunks
-  files = chunk_store(str(tmp_path))
+  assert len(saves) == 2 * n_batches
+  files = batch_store(str(tmp_path))
   arrays = {k: np.asarray(v) for k, v in kept[next(iter(kept))].items()}
   files.save(0, "abc", arrays)
   back = files.load(0, "abc")
@@ -192,7 +192,7 @@ def fn_step(d):
   return d["policy"].config.action_horizon
 
 
-def test_common_random_numbers_and_given_chunks(drift):
+def test_common_random_numbers_and_given_batches(drift):
   """Identical candidates give identical branches; continuation seeds differ; from_chunks with the
   sampled candidates reproduces the branch."""
   fn, out, ci, calls, params = (drift[k] for k in ("fn", "out", "ci", "calls", "params"))
@@ -221,14 +221,14 @@ def test_replay_on_square_matches_the_rollout_bag(env):
   """On the MJX task, re-sampled and recorded prefixes, at a batch size other than the rollout's:
   equal to the last bits that XLA:CPU rounds differently in the branch program (~1e-7)."""
   policy, _, stacked = tiny_policy(env.observation_size, env.action_size)
-  d = branch_every_state(env, policy, stacked, HORIZON, 2, chunk=6)
+  d = branch_every_state(env, policy, stacked, HORIZON, 2, batch=6)
   out, res = d["out"], d["res"]
   bag_obs = res.bags.obs_chunks[d["ci"], d["ei"], d["calls"]]
   np.testing.assert_allclose(out.obs, bag_obs, rtol=0, atol=1e-5)
   np.testing.assert_array_equal(out.obs[d["calls"] == 0], bag_obs[d["calls"] == 0])  # the reset
   np.testing.assert_array_equal(out.valid, res.bags.mask[d["ci"], d["ei"], d["calls"]])
   stored = run_branches(d["fn"], stacked, d["episode_keys"], d["calls"], d["branch_key"], ckpt_index=d["ci"],
-                        prefix_chunks=res.bags.act_chunks[d["ci"], d["ei"]], chunk=6)
+                        prefix_chunks=res.bags.act_chunks[d["ci"], d["ei"]], batch=6)
   np.testing.assert_allclose(stored.obs, bag_obs, rtol=0, atol=1e-5)
 
 

@@ -34,7 +34,7 @@ from brax.envs.base import Wrapper
 from ppguide_jax import config as config_lib
 from ppguide_jax.rollout import lanes
 from ppguide_jax import make_env
-from ppguide_jax.pipeline import adapters, chunks
+from ppguide_jax.pipeline import adapters, batches
 from ppguide_jax.diffusion.policy import DiffusionPolicy, Normalizer, PolicyParams, fit_normalizer
 from ppguide_jax.diffusion.sampler import make_guide_mask
 from ppguide_jax.rollout import make_episode, rollout
@@ -80,7 +80,7 @@ def guided_items(n, seed):
 
 def in_chunks(fn, arrays, n, k):
   """fn over items in chunks of k (the last padded with copies of the first item, as
-  chunks.run_items pads), results concatenated along the item axis ``axis`` = 1."""
+  batches.run_items pads), results concatenated along the item axis ``axis`` = 1."""
   idx = np.concatenate([np.arange(n), np.zeros((-n) % k, int)])
   outs = [jax.device_get(fn(*(a[idx[s:s + k]] for a in arrays))) for s in range(0, idx.size, k)]
   return jax.tree.map(lambda *x: np.concatenate(x, axis=1)[:, :n], *outs)
@@ -105,7 +105,7 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   keys, z_idx, w_sr, w_fr = guided_items(n, seed=0)
   mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
   fixed = adapters.make_evaluator(cfg, env, policy, 1)
-  ref = chunks.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
+  ref = batches.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed")
   refill = lanes.make_refill_evaluator(env, policy, horizon=H, num_lanes=k,
                                        guidance_builder=paper_guidance_builder(cfg, policy), return_result=True)
   res = jax.device_get(refill(params, guides, keys, z_idx, w_sr, w_fr, mask))
@@ -260,8 +260,8 @@ def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
   fixed = adapters.make_evaluator(cfg, env, policy, 1, **kw)
   refill = adapters.make_evaluator(cfg, env, policy, 1, num_lanes=k, **kw)
   assert fixed.num_lanes == 0 and refill.num_lanes == k
-  ref = chunks.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed", extra=extra)
-  got = chunks.run_items(refill, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "refill", extra=extra, batch=8)
+  ref = batches.run_items(fixed, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "fixed", extra=extra)
+  got = batches.run_items(refill, params, guides, mask, keys, z_idx, w_sr, w_fr, 8, "refill", extra=extra, batch=8)
   assert got.shape == (2, n)
   np.testing.assert_array_equal(got, ref)
   assert got.any() and not got.all()

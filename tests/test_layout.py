@@ -127,6 +127,21 @@ def test_cells_and_evaluator_keys_are_read_by_name():
   assert _POSITIONAL_READS[3].search("_, family, guide, cands, _ = evaluate.evaluator_key(cfg, m)")
 
 
+# "Chunk" is an action chunk (T_p actions). A set of evaluation items or of branch states run by one
+# compiled call is a batch; only the two config fields that the stage fingerprints fix keep the old
+# word (eval.chunk, branches.chunk), documented as batches.
+_BATCH_AS_CHUNK = re.compile(r"\bChunkStore\b|\bchunk_store\b|\b_run_chunks\b|pipeline\.chunks\b"
+                             r"|from ppguide_jax\.pipeline import [^\n]*\bchunks\b|unit=\"chunk\"")
+
+
+def test_a_batch_is_not_called_a_chunk():
+  hits = [f"{rel}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(0)}" for rel, text in _sources()
+          for m in _BATCH_AS_CHUNK.finditer(text)]
+  assert not hits, "a batch named as an action chunk:\n" + "\n".join(hits)
+  assert _BATCH_AS_CHUNK.search("from ppguide_jax.pipeline import artifacts, chunks")
+  assert not os.path.exists(os.path.join(_REPO, "ppguide_jax", "pipeline", "chunks.py"))
+
+
 # Outside ppguide_jax/pipeline, the pipeline is used through its package (run, partial_report,
 # STAGES), its public module for experiments (api) and the command line's one-line errors.
 _PIPELINE_PUBLIC = {"ppguide_jax.pipeline", "ppguide_jax.pipeline.api", "ppguide_jax.pipeline.errors"}

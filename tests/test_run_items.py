@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 
-from ppguide_jax.pipeline import artifacts, chunks
+from ppguide_jax.pipeline import artifacts, batches
 
 
 @pytest.mark.parametrize("n,chunk,shapes", [(1200, 1024, [600, 600]), (200, 1024, [200]), (5, 2, [2, 2, 2]),
@@ -19,7 +19,7 @@ def test_run_items_splits_evenly_and_keeps_item_order(n, chunk, shapes):
   keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
   z = (np.arange(n) % 4).astype(np.int32)
   w = np.zeros(n, np.float32)
-  out = chunks.run_items(fn, None, None, None, keys, z, w, w, chunk, "test")
+  out = batches.run_items(fn, None, None, None, keys, z, w, w, chunk, "test")
   assert seen == shapes
   v = np.arange(n) + 1000 * z
   np.testing.assert_array_equal(out, np.stack([v % 3 == 0, v % 5 == 0]))
@@ -48,7 +48,7 @@ def test_run_items_fixed_batch_pads_to_one_shape():
   for n in (3, 8, 9):
     keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
     w = np.zeros(n, np.float32)
-    out = chunks.run_items(fn, None, None, None, keys, w.astype(np.int32), w, w, 1024, "test",
+    out = batches.run_items(fn, None, None, None, keys, w.astype(np.int32), w, w, 1024, "test",
                              extra=(np.arange(n) % 3 == 1,), batch=4)
     np.testing.assert_array_equal(out, np.stack([np.arange(n) % 2 == 0, np.arange(n) % 3 == 1]))
   assert set(seen) == {4}
@@ -62,7 +62,7 @@ def _counting_fn(calls):
   return fn
 
 
-def test_run_items_cache_resumes_at_the_last_finished_chunk(tmp_path):
+def test_run_items_cache_resumes_at_the_last_finished_batch(tmp_path):
   n, chunk = 10, 4  # 3 chunks of 4 (the last padded)
   keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
   z = (np.arange(n) % 2).astype(np.int32)
@@ -70,21 +70,21 @@ def test_run_items_cache_resumes_at_the_last_finished_chunk(tmp_path):
   mask = np.array([True, False, True])
   cache = str(tmp_path / "DP.test")
   calls = []
-  want = chunks.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
+  want = batches.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
   assert len(calls) == 3 and len(list(tmp_path.glob("DP.test.*.npz"))) == 3
   # An interrupted run: chunk 1's file lost, chunk 2's written for other items (another mask).
   (tmp_path / "DP.test.001.npz").unlink()
-  chunks.run_items(_counting_fn([]), None, None, ~mask, keys, z, w, w, chunk, "t", batch=chunk,
+  batches.run_items(_counting_fn([]), None, None, ~mask, keys, z, w, w, chunk, "t", batch=chunk,
                      cache=str(tmp_path / "other"))
   (tmp_path / "other.002.npz").replace(tmp_path / "DP.test.002.npz")
   calls = []
-  got = chunks.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
+  got = batches.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache)
   np.testing.assert_array_equal(got, want)
-  assert [c[0] for c in calls] == [4, 8]  # chunk 0 came from its file; 1 (missing) and 2 (stale) re-ran
+  assert [c[0] for c in calls] == [4, 8]  # batch 0 came from its file; 1 (missing) and 2 (stale) re-ran
   calls = []
   np.testing.assert_array_equal(
-      chunks.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache), want)
+      batches.run_items(_counting_fn(calls), None, None, mask, keys, z, w, w, chunk, "t", batch=chunk, cache=cache), want)
   assert calls == []
-  assert chunks.batches_wall_s(cache) >= 0.0
-  chunks.clear_batches(cache)
+  assert batches.batches_wall_s(cache) >= 0.0
+  batches.clear_batches(cache)
   assert not list(tmp_path.glob("DP.test.*.npz"))

@@ -5,7 +5,7 @@ demos -> policy -> rollouts -> mil -> relabel -> classifiers [-> branches] -> ev
 Each stage is a function of the config and the outputs of earlier stages, one module each
 (``demos.py`` ... ``report.py``), side by side; ``stages.py`` holds the stage table,
 ``artifacts.py`` the loaders of each stage's outputs, ``adapters.py`` the config -> library-object
-adapters and the named PRNG streams (``stage_key``), ``chunks.py`` the batched, resumable runner
+adapters and the named PRNG streams (``stage_key``), ``batches.py`` the batched, resumable runner
 of evaluation items, ``workdir.py`` the fingerprints, stage folders and lock, ``run.py`` the
 runner, ``errors.py`` the one-line errors of the command line. ``api.py`` is what experiments and
 benchmarks use instead of those internal modules (open a finished work directory, load its

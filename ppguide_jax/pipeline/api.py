@@ -31,7 +31,7 @@ from ppguide_jax.pipeline.adapters import (episode_keys, guide_config, make_eval
                                            method_policy_args, policy_config, stage_key)
 from ppguide_jax.pipeline.artifacts import (guide_params_like, load_bags, load_classifiers, load_guides,
                                             load_policy_series, load_value_guide)
-from ppguide_jax.pipeline.chunks import run_cell, run_items
+from ppguide_jax.pipeline.batches import run_cell, run_items
 from ppguide_jax.pipeline.workdir import Workdir, file_checksums, fingerprints, open_workdir
 
 __all__ = ["Workdir", "episode_keys", "file_checksums", "fingerprints", "guide_config", "guide_params_like",

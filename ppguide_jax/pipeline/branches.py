@@ -39,7 +39,7 @@ from ppguide_jax.analysis.branch_summary import (auc_summary, headroom_summary, 
 from ppguide_jax.guidance.classifier import train_guide_classifiers, train_value_guide
 from ppguide_jax.mil.relabel import FR, REFERENCE_Z, SR, nearest_z_index
 from ppguide_jax.mil.train import mil_predict
-from ppguide_jax.pipeline import artifacts, chunks
+from ppguide_jax.pipeline import artifacts, batches
 from ppguide_jax.pipeline.adapters import guide_config, log, mil_config, stage_key, value_guide_config
 from ppguide_jax.pipeline import rollouts as rollouts_stage
 from ppguide_jax.rollout import branch as branch_lib
@@ -97,13 +97,14 @@ def _episodes(cfg, env, policy, rollouts_dir: str, params, key) -> tuple:
   return np.arange(n_per), key, arrays, states
 
 
-_CHUNKS = "chunks"  # finished chunks of branch episodes while the stage runs (removed when it ends)
+_BATCHES = "chunks"  # finished batches of branch states while the stage runs (removed when it ends;
+# the folder keeps its name so that a stage cut short by an earlier version resumes)
 
 
-def chunk_store(out: str) -> branch_lib.ChunkStore:
-  """The branch chunks kept in ``<out>/chunks/``: a run of the stage cut short (its folder is kept
-  while the fingerprint is the same) resumes after its last finished chunk."""
-  folder = os.path.join(out, _CHUNKS)
+def batch_store(out: str) -> branch_lib.BatchStore:
+  """The finished batches of branch states kept in ``<out>/chunks/``: a run of the stage cut short
+  (its folder is kept while the fingerprint is the same) resumes after its last finished batch."""
+  folder = os.path.join(out, _BATCHES)
 
   def path(i: int) -> str:
     return os.path.join(folder, f"{i:04d}.npz")
@@ -111,12 +112,12 @@ def chunk_store(out: str) -> branch_lib.ChunkStore:
   def save(i: int, digest: str, arrays: dict) -> None:
     os.makedirs(folder, exist_ok=True)
     checkpoint.save_arrays(path(i), dict(arrays, digest=np.asarray(digest)))
-  return branch_lib.ChunkStore(load=lambda i, digest: chunks.load_batch(path(i), digest, "branches"), save=save)
+  return branch_lib.BatchStore(load=lambda i, digest: batches.load_batch(path(i), digest, "branches"), save=save)
 
 
 def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, store=None) -> tuple:
   """Selects the states, takes each one's recorded carry (or replays its bag's prefix) and runs the
-  branches (``store``: a ChunkStore to resume from): (rows, sel, res, state_err, "recorded" or
+  branches (``store``: a BatchStore to resume from): (rows, sel, res, state_err, "recorded" or
   "replayed")."""
   b = cfg.branches
   n_per = int(cfg.rollouts.episodes_per_checkpoint)
@@ -137,13 +138,13 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, st
       f"candidates x {r} continuations = {s * n * r} branch episodes, from the {source} states")
   key_branch = jax.random.fold_in(key, _KEY_BRANCH)
   if states is not None:  # the rollouts' own carries: each branch starts from its bag's exact state
-    res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, chunk=int(b.chunk), desc="branches",
+    res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, batch=int(b.chunk), desc="branches",
                                      store=store)
   else:
     # The prefix executes the bag's recorded chunks (no sampling before the branch point): the
     # state is the rollout's own, up to the physics' last bits in another compiled program.
     res = branch_lib.run_branches(fn, params, ep_keys, sel.call, key_branch, prefix_chunks=a["act_chunks"][sel.bag],
-                                  valid_length=mask.sum(1)[sel.bag], chunk=int(b.chunk), desc="branches",
+                                  valid_length=mask.sum(1)[sel.bag], batch=int(b.chunk), desc="branches",
                                   store=store)
   stored_obs = a["obs_chunks"][sel.bag, sel.call]
   # Per state: how far the branched condition is from the rollout's (0 from recorded states). In a
@@ -266,7 +267,7 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
   b = cfg.branches
   key = stage_key(cfg, "branches")
   rows, sel, res, state_err, source = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key,
-                                                     chunk_store(out))
+                                                     batch_store(out))
   s, n, r = len(sel.call), int(b.num_candidates), int(b.num_continuations)
   replay_err = float(np.max(state_err))
   succ = np.asarray(res.success, bool)
@@ -297,7 +298,7 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
                           "value_loss": np.asarray(value_losses)})
   checkpoint.save_tree(os.path.join(out, "value_guide.msgpack"), value_params)
   checkpoint.save_text(os.path.join(out, "diagnostics.json"), json.dumps(diag, indent=1, default=float))
-  shutil.rmtree(os.path.join(out, _CHUNKS))  # in branches.npz now
+  shutil.rmtree(os.path.join(out, _BATCHES))  # in branches.npz now
   zmid = f"classifier z={float(cfg.z_grid[nearest_z_index(cfg.z_grid, REFERENCE_Z)]):g}"
   return {"states": s, "branch_episodes": int(succ.size), "base_success": float(succ.mean()),
           "relevance_share": float(rel.share), "replay_max_abs_diff": replay_err,

@@ -1,7 +1,7 @@
 """Stage evaluation: the grid search on validation seeds, then each method's cell on test seeds.
 
 The evaluator (``evaluate.make_evaluator``, built from the config by ``adapters.make_evaluator``)
-is one jitted function over (checkpoint, item); ``chunks.run_items`` feeds it equal batches of
+is one jitted function over (checkpoint, item); ``batches.run_items`` feeds it equal batches of
 items sharded over the local devices; episode keys depend only on (seed, split, episode), so
 every method and cell sees the same episodes (paired evaluation). The grid of each method is
 ``evaluate.method_cells``.
@@ -20,7 +20,7 @@ from ppguide_jax.evaluate import TEST_SPLIT, VAL_SPLIT, call_shape, evaluator_ke
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.evaluate.shift import make_first_call_shift, match_scale, pooled_shift
 from ppguide_jax.pipeline.adapters import episode_keys, log, make_evaluator, method_policy_args
-from ppguide_jax.pipeline.chunks import batches_wall_s, clear_batches, run_cell, run_items
+from ppguide_jax.pipeline.batches import batches_wall_s, clear_batches, run_cell, run_items
 from ppguide_jax.sections import RunConfig
 
 

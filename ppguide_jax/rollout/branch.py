@@ -447,27 +447,27 @@ def _checkpoint_groups(params: PolicyParams, ckpt_index, calls: np.ndarray) -> l
       raise ValueError(f"ckpt_index must be in [0, {num_ckpt}) (the params' checkpoint axis), got "
                        f"[{ckpt_index.min()}, {ckpt_index.max()}]")
     groups = [(int(ci), np.flatnonzero(ckpt_index == ci)) for ci in np.unique(ckpt_index)]
-  # Chunks of similar call indices: a vmapped while loop runs as long as its longest lane.
+  # Batches of similar call indices: a vmapped while loop runs as long as its longest lane.
   return [(ci, idx[np.argsort(calls[idx], kind="stable")]) for ci, idx in groups]
 
 
-class ChunkStore(NamedTuple):
-  """Where finished chunks of a long branch run are kept, so an interrupted run resumes after them
-  (the caller does the file I/O, e.g. ``pipeline/branches.py``). ``load(i, digest)`` returns chunk
+class BatchStore(NamedTuple):
+  """Where finished batches of a long branch run are kept, so an interrupted run resumes after them
+  (the caller does the file I/O, e.g. ``pipeline/branches.py``). ``load(i, digest)`` returns batch
   i's arrays (a dict of BranchResult's fields) if it holds them under ``digest``, else None;
-  ``save(i, digest, arrays)`` keeps them. The digest covers the chunk's per-state arguments."""
+  ``save(i, digest, arrays)`` keeps them. The digest covers the batch's per-state arguments."""
   load: Callable[[int, str], Optional[dict]]
   save: Callable[[int, str, dict], None]
 
 
-def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
-                num_states: int, store: Optional[ChunkStore] = None, salt: str = "") -> BranchResult:
-  """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) chunk of ``work``.
+def _run_batches(fn: Callable, params: PolicyParams, work, per_state: tuple, size: int, sharded, replicated,
+                num_states: int, store: Optional[BatchStore] = None, salt: str = "") -> BranchResult:
+  """Runs ``fn`` (``_batched``) on each (checkpoint or None, state indices) batch of ``work``.
 
-  Each chunk is padded to ``size`` states with copies of its first; ``per_state`` holds the
+  Each batch is padded to ``size`` states with copies of its first; ``per_state`` holds the
   per-state arrays (or pytrees of them) with a leading (S,) axis, ``fn``'s arguments after the
-  params. With ``store`` a chunk it holds (same digest: ``salt``, the checkpoint, the per-state
-  arguments) is taken from it and every chunk run is saved to it. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
+  params. With ``store`` a batch it holds (same digest: ``salt``, the checkpoint, the per-state
+  arguments) is taken from it and every batch run is saved to it. Returns the BranchResult of NumPy arrays (S, ...), the padding dropped.
   """
   out, last_ci, p = None, object(), None
   names = [f.name for f in dataclasses.fields(BranchResult)]
@@ -492,16 +492,16 @@ def _run_chunks(fn: Callable, params: PolicyParams, work, per_state: tuple, size
 
 
 def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls, key: jax.Array, *,
-                 ckpt_index=None, prefix_chunks=None, valid_length=None, chunk: int = 256,
-                 desc: Optional[str] = None, store: Optional[ChunkStore] = None) -> BranchResult:
-  """Runs the branches of S states: vmapped chunks of states, sharded over the local devices.
+                 ckpt_index=None, prefix_chunks=None, valid_length=None, batch: int = 256,
+                 desc: Optional[str] = None, store: Optional[BatchStore] = None) -> BranchResult:
+  """Runs the branches of S states: vmapped batches of states, sharded over the local devices.
 
   Params per state: with ``ckpt_index`` the states are grouped by checkpoint on the host and each
-  group runs with its checkpoint's params shared by the whole chunk (gathering a U-Net per state
+  group runs with its checkpoint's params shared by the whole batch (gathering a U-Net per state
   inside the vmap would copy its weights S times and turn every matmul into a batched one). All
-  chunks have one size (``even_batches`` of the largest group, a multiple of the device count),
-  so one program is compiled; short chunks are padded with copies of their first state, whose
-  results are dropped. State s uses the branch key ``fold_in(key, s)`` whatever the chunking.
+  batches have one size (``even_batches`` of the largest group, a multiple of the device count),
+  so one program is compiled; short batches are padded with copies of their first state, whose
+  results are dropped. State s uses the branch key ``fold_in(key, s)`` whatever the batching.
 
   Args:
     branch_fn: from ``make_branch_fn``.
@@ -516,9 +516,10 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
       ``make_branch_fn``); None re-samples them from the episode keys.
     valid_length: optional (S,) number of valid calls of each state's bag (``mask.sum(-1)``);
       a call at or past it raises.
-    chunk: at most this many states per compiled call.
+    batch: at most this many states per compiled call (a batch of states; the config's
+      ``branches.chunk``).
     desc: a tqdm progress-bar label, or None for no bar.
-    store: optional ChunkStore: each finished chunk is kept there, and a chunk it already holds
+    store: optional BatchStore: each finished batch is kept there, and a batch it already holds
       with the same per-state arguments is taken from it instead of run (an interrupted run resumes).
 
   Returns:
@@ -526,13 +527,13 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
   """
   calls, episode_keys, prefix_chunks = _check_states(branch_fn, calls, episode_keys, prefix_chunks, valid_length)
   start = "resample" if prefix_chunks is None else "prefix"
-  return _run_states(branch_fn, start, params, calls, key, ckpt_index, chunk, desc,
+  return _run_states(branch_fn, start, params, calls, key, ckpt_index, batch, desc,
                      (episode_keys,), () if prefix_chunks is None else (prefix_chunks,), store)
 
 
 def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry, calls, key: jax.Array, *,
-                    ckpt_index=None, chunk: int = 256, desc: Optional[str] = None,
-                    store: Optional[ChunkStore] = None) -> BranchResult:
+                    ckpt_index=None, batch: int = 256, desc: Optional[str] = None,
+                    store: Optional[BatchStore] = None) -> BranchResult:
   """``run_branches`` from given states: no prefix replay, each branch starts from ``states``.
 
   Args:
@@ -543,35 +544,35 @@ def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry
     The other arguments and the keys are ``run_branches``': state s uses ``fold_in(key, s)``,
     split into candidate and continuation keys as ``BranchFn.at_state`` does, so a state whose
     replay is exact gives the same branches either way.
-    store: a ChunkStore: finished chunks are kept there and a rerun takes them back (resume).
+    store: a BatchStore: finished batches are kept there and a rerun takes them back (resume).
   """
   calls = _check_call_array(calls)
   _check_call_range(branch_fn, calls)
   lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(states)}
   if lead != {calls.size}:
     raise ValueError(f"states must have a leading axis S={calls.size} (one carry per call), got {sorted(lead, key=str)}")
-  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, chunk, desc, (states,), (), store)
+  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, batch, desc, (states,), (), store)
 
 
-def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key, ckpt_index, chunk: int, desc,
-                before: tuple, after: tuple, store: Optional[ChunkStore] = None) -> BranchResult:
-  """The chunked, sharded run of ``_batched(branch_fn, start)`` on S states; per-state arguments
+def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key, ckpt_index, batch: int, desc,
+                before: tuple, after: tuple, store: Optional[BatchStore] = None) -> BranchResult:
+  """The batched, sharded run of ``_batched(branch_fn, start)`` on S states; per-state arguments
   ``before`` + (calls, branch keys) + ``after``."""
   S = calls.shape[0]
   groups = _checkpoint_groups(params, ckpt_index, calls)
   state_keys = np.asarray(jax.random.key_data(
       jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(S))), np.uint32)
   sharded, replicated, ndev = _state_sharding()
-  size, _ = even_batches(max(len(idx) for _, idx in groups), chunk, ndev)
+  size, _ = even_batches(max(len(idx) for _, idx in groups), batch, ndev)
   work = [(ci, idx[s:s + size]) for ci, idx in groups for s in range(0, len(idx), size)]
   if desc is not None:
     from tqdm.auto import tqdm
-    work = tqdm(work, desc=desc, unit="chunk", leave=False)
+    work = tqdm(work, desc=desc, unit="batch", leave=False)
   per_state = before + (calls.astype(np.int32), state_keys) + after
-  # What the digest of a stored chunk adds to its per-state arguments: how the branches run.
+  # What the digest of a stored batch adds to its per-state arguments: how the branches run.
   salt = (f"{start}|L={branch_fn.num_calls}|H={branch_fn.horizon}|N={branch_fn.num_candidates}"
           f"|R={branch_fn.num_continuations}")
-  return _run_chunks(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store, salt)
+  return _run_batches(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store, salt)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:

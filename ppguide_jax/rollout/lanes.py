@@ -19,7 +19,7 @@ outcome therefore does not depend on the lane it ran in or when it started, as l
 element of a batched computation depends neither on the batch size nor on the program around
 it. On XLA:CPU neither holds to the last bit (YNNPACK's dots depend on the row count; the fusion
 emitters compile MJX's step differently in the two loops): with the fixed evaluator run in
-chunks of ``num_lanes`` items and ``xla_cpu_use_fusion_emitters`` off, every episode is
+batches of ``num_lanes`` items and ``xla_cpu_use_fusion_emitters`` off, every episode is
 bitwise the same (``tests/test_lanes.py`` has the measurements).
 
 Step budget. Episodes are handed out in index order, and each takes at most L calls. A lane's
