@@ -93,6 +93,7 @@ def test_inference_params_cast_and_originals_untouched(setup):
   assert cast_net_params(params.net, jnp.float32) is params.net
 
 
+@pytest.mark.slow  # ~33 s on 2 cores; the bf16 dtypes and float32 training are checked in the default run
 def test_bf16_sampler_close_to_float32(setup):
   """Same params, cond and key: float32 output, close to the float32 sampler's (DDPM and DDIM)."""
   f32, bf16, params, cond = setup

@@ -41,6 +41,7 @@ def test_labels_follow_the_rate_not_the_index(margin):
   np.testing.assert_array_equal(branch_labels(s[:, perm], margin), branch_labels(s, margin)[:, perm])
 
 
+@pytest.mark.slow  # ~18 s: three classifier trainings
 def test_stage_learns_a_decisive_action_and_ranks_held_out_states(tmp_path):
   """A synthetic branches.npz whose candidates succeed when their first action coordinate is
   positive: the stage's classifier, scored out of fold (states split by episode), ranks the

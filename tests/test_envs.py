@@ -43,10 +43,9 @@ def _task(name: str) -> str:
 
 
 BASE_TASKS = [n for n in MJX_TASKS if _task(n) == n and n not in TWO_STRATEGIES]
-# The expert cases that cost the most to compile on 2 cores (35-52 s each) run with -m slow; the
-# default run traces them (their shapes) and keeps the expert episodes of the other four, one task of
-# each kind of skill (pick-and-place, stacking, insertion, two-arm handover).
-SLOW_EXPERTS = {"coffee_prep", "kitchen", "mug_cleanup", "stack_three"}
+# Each expert case costs 26-52 s of compiling on 2 cores: the default run keeps square's (the main
+# job's task) and traces the others (their shapes); their expert episodes run with -m slow.
+SLOW_EXPERTS = {"coffee", "coffee_prep", "kitchen", "mug_cleanup", "stack", "stack_three", "transport"}
 CASES = ([pytest.param(n, "trace", id=f"{n}-trace") for n in MJX_TASKS if n not in BASE_TASKS or n in SLOW_EXPERTS]
          + [pytest.param(n, "expert", id=f"{n}-expert", marks=[pytest.mark.slow] if n in SLOW_EXPERTS else [])
             for n in BASE_TASKS]

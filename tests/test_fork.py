@@ -262,6 +262,7 @@ def test_ground_truth_labels_mark_the_choice_of_each_route():
                                          [IR, IR, IGNORE, IGNORE]])
 
 
+@pytest.mark.slow  # ~25 s; the shared fork sweep checks the matched shift end to end (test_pipeline)
 def test_first_call_shift_is_zero_unguided_and_the_chunk_difference_guided():
   """``evaluate.shift.make_first_call_shift`` on the fork with a random tiny policy: zero where no
   step is guided; with a constant correction on every step, the RMS difference of the first call's

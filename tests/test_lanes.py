@@ -126,6 +126,7 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   assert (res.start + res.calls <= res.steps[:, :1]).all()
 
 
+@pytest.mark.slow  # ~22 s; the evaluator's equality below covers the sweep's use
 def test_refill_rollout_bags_equal_rollout_under_mask(toy):
   """refill_rollout (3 lanes, 7 episodes, stochastic sampling M = 2) against rollout() in chunks of
   3 episodes: bags equal where the mask is True, the mask itself equal, and the padding zero."""
@@ -244,7 +245,7 @@ def test_lane_groups(toy):
   np.testing.assert_array_equal(res.start[:, [0, 1, 5, 6]], 0)
 
 
-@pytest.mark.parametrize("family", ["gradient", "rerank"])
+@pytest.mark.parametrize("family", ["gradient", pytest.param("rerank", marks=pytest.mark.slow)])
 def test_sweep_evaluator_with_lanes_equals_fixed(toy, family):
   """adapters.make_evaluator(num_lanes=K) through run_items, as the sweep calls it (calls of 8
   items, the last one mostly padding, on K = 4 lanes; shift and alternative repulsion per item),

@@ -317,6 +317,7 @@ def test_square_pipeline_writes_report(square_run):
   assert diag["state_source"] == "recorded" and diag["replay_max_abs_diff"] == 0.0
 
 
+@pytest.mark.slow  # ~24 s: one method evaluated again
 def test_a_changed_method_file_redoes_only_that_method(uninterrupted):
   """A truncated per-method file of a finished evaluation: only that method runs again, to the same
   numbers; the other methods' files are kept."""

@@ -11,6 +11,7 @@ from ppguide_jax import envs
 from ppguide_jax.data.demos import generate_demos
 
 
+@pytest.mark.slow  # ~25 s (an MJX compile)
 def test_mode_drawn_at_its_rate_and_not_observed():
   env = envs.make_env("square_bimodal", expert_mode_b_prob=0.3)
   keys = jax.random.split(jax.random.key(0), 400)
