@@ -41,6 +41,13 @@ def rms(x: jax.Array) -> jax.Array:
   return jnp.sqrt(jnp.mean(jnp.square(x).reshape(x.shape[0], -1), axis=1))
 
 
+def _random_like(delta: jax.Array, keys: jax.Array) -> jax.Array:
+  """A Gaussian direction per sample (one key each) scaled to ``delta``'s per-sample RMS."""
+  noise = jax.vmap(lambda kk: jax.random.normal(kk, delta.shape[1:], jnp.float32))(keys)
+  scale = rms(delta) / jnp.maximum(rms(noise), _RMS_EPS)
+  return (noise * scale[:, None, None]).astype(delta.dtype)
+
+
 def make_random_direction(guidance: GuidanceFn, key: jax.Array) -> GuidanceFn:
   """The random-direction control of ``guidance``: same per-sample RMS, a random direction.
 
@@ -56,10 +63,7 @@ def make_random_direction(guidance: GuidanceFn, key: jax.Array) -> GuidanceFn:
   def control(cond: jax.Array, x_k: jax.Array, k: jax.Array) -> jax.Array:
     delta = guidance(cond, x_k, k)
     key_k = jax.random.fold_in(key, jnp.asarray(k, jnp.uint32))
-    keys = jax.vmap(lambda x: jax.random.fold_in(key_k, _bits_hash(x)))(x_k)
-    noise = jax.vmap(lambda kk: jax.random.normal(kk, x_k.shape[1:], jnp.float32))(keys)
-    scale = rms(delta) / jnp.maximum(rms(noise), _RMS_EPS)
-    return (noise * scale[:, None, None]).astype(delta.dtype)
+    return _random_like(delta, jax.vmap(lambda x: jax.random.fold_in(key_k, _bits_hash(x)))(x_k))
 
   return control
 
@@ -79,9 +83,6 @@ def make_call_random_direction(guidance: GuidanceFn, key: jax.Array) -> Guidance
   """
   def control(cond: jax.Array, x_k: jax.Array, k: jax.Array) -> jax.Array:
     delta = guidance(cond, x_k, k)
-    keys = jax.vmap(lambda c: jax.random.fold_in(key, _bits_hash(c)))(cond)
-    noise = jax.vmap(lambda kk: jax.random.normal(kk, x_k.shape[1:], jnp.float32))(keys)
-    scale = rms(delta) / jnp.maximum(rms(noise), _RMS_EPS)
-    return (noise * scale[:, None, None]).astype(delta.dtype)
+    return _random_like(delta, jax.vmap(lambda c: jax.random.fold_in(key, _bits_hash(c)))(cond))
 
   return control
