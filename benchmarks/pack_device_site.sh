@@ -8,7 +8,7 @@
 # typing_extensions already (as a JAX image does); viewer, server and test-only packages are left out.
 #   bash benchmarks/pack_device_site.sh   (versions: those of the local .venv)
 set -eu
-pkgs=$(python3 -m pip freeze | grep -v -i -E '^(#|-e|ppguide|jax==|jaxlib==|numpy==|scipy==|ml_dtypes==|opt_einsum==|typing_extensions==|pytest==|pluggy==|iniconfig==|uvloop==|PyOpenGL==|glfw==|tensorboardX==|rich==|markdown-it-py==|mdurl==|Pygments==|Flask==|flask-cors==|Werkzeug==|Jinja2==|MarkupSafe==|itsdangerous==|blinker==|click==|websockets==|prometheus_client==|fsspec==|tzdata==)')
+pkgs=$(python3 -m pip freeze | grep -v -i -E '^(#|-e|ppguide|jax==|jaxlib==|numpy==|scipy==|ml_dtypes==|opt_einsum==|typing_extensions==|pytest==|pluggy==|cosmic_ray==|yattag==|iniconfig==|uvloop==|PyOpenGL==|glfw==|tensorboardX==|rich==|markdown-it-py==|mdurl==|Pygments==|Flask==|flask-cors==|Werkzeug==|Jinja2==|MarkupSafe==|itsdangerous==|blinker==|click==|websockets==|prometheus_client==|fsspec==|tzdata==)')
 plat="--python-version 3.12 --implementation cp --only-binary=:all: --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform manylinux_2_5_x86_64 --platform manylinux_2_12_x86_64 --platform manylinux2010_x86_64"
 tmp=$(mktemp -d)
 python3 -m pip download -q --no-deps $plat -d "$tmp/wheels" $pkgs

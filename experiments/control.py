@@ -23,26 +23,21 @@ route, for paired re-analysis) and success_vs_shift.png (atomically).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from absl import flags, logging
 
-from ppguide_jax import checkpoint, runtime
+from ppguide_jax import checkpoint, evaluate, runtime
 from ppguide_jax.analysis import stats
 from ppguide_jax.diffusion.policy import DiffusionPolicy
-from ppguide_jax.evaluate import TEST_SPLIT, GuideItem, Method, evaluator_key, get_method
+from ppguide_jax.evaluate import TEST_SPLIT, get_method
 from ppguide_jax.mil.relabel import nearest_z_index
 from ppguide_jax.pipeline import api
-from ppguide_jax.pipeline.api import episode_keys, method_policy_args
 from ppguide_jax.pipeline.errors import run_app
-from ppguide_jax.rollout import make_episode
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A sweep's work directory (stages up to branches done).")
 _W_FR = flags.DEFINE_list("w_fr", ["0.003", "0.01", "0.03", "0.1", "0.25", "1"], "PPGuide's repulsion strengths.")
@@ -60,13 +55,17 @@ _SCALE_BY_SIGMA = flags.DEFINE_bool("scale_by_sigma", None, "Scale the gradient 
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
-  """One evaluated cell: a method at one strength."""
+  """One dose-response cell: a method at one strength, and the label its row and file carry."""
   label: str
   method: str
   w_sr: float = 0.0
   w_fr: float = 0.0
   shift: float = 0.0
   z_idx: int = 0
+
+  def grid_cell(self, z: float) -> evaluate.Cell:
+    """The cell as the evaluation runs it (``z``: the value of ``z_idx``, recorded only)."""
+    return evaluate.Cell(z_index=self.z_idx, z=z, w_sr=self.w_sr, w_fr=self.w_fr, shift=self.shift)
 
 
 def dose_cells(w_fr, sr_ratio: float, shifts, candidates: int, z_idx: int, value: bool) -> list[Cell]:
@@ -86,95 +85,53 @@ def dose_cells(w_fr, sr_ratio: float, shifts, candidates: int, z_idx: int, value
   return cells
 
 
-def guide_mask(policy: DiffusionPolicy, method: Method) -> jax.Array:
-  """(S,) bool: the denoising steps ``method`` guides (DP none, PPGuide alternating, ...)."""
-  return jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
-
-
-def make_cell_runner(cfg, env, policy: DiffusionPolicy, method: Method, candidates: int,
-                     measure_shift: bool = False):
-  """A jitted ``fn(params (C, ...), guide_params, keys (E, 2), z_idx, w_sr, w_fr, shift, rep_alt, mask (S,))
-  -> RolloutResult`` with leaves (C, E): one compile per evaluator key (methods that share it, e.g. DP
-  and PPGuide, share the runner), the strengths, the repulsion form and the step mask traced;
-  ``measure_shift``: with the chunk shift of every call (``RolloutResult.call_shift``)."""
-  ek = evaluator_key(cfg, method)
-  n = candidates if ek.family == "rerank" else 1
-  episode = make_episode(env, policy, horizon=env.episode_length, measure_shift=measure_shift, **method_policy_args(
-      cfg, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide, num_candidates=n, direction=ek.direction))
-
-  def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
-    args = GuideItem(guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)
-    return episode(params, jax.random.wrap_key_data(key_data), mask, args)
-
-  over_seeds = jax.vmap(one, in_axes=(None, None, 0) + (None,) * 6)
-  return jax.jit(jax.vmap(over_seeds, in_axes=(0, None, None) + (None,) * 6))
-
-
-def _run_in_batches(run, keys: np.ndarray, batch: int) -> dict:
-  """``run(keys (batch, 2)) -> RolloutResult`` over ``keys`` (E, 2) in calls of ``batch`` episodes (the
-  last padded with repeats of its final key, one compiled shape), joined along the episode axis."""
-  e = keys.shape[0]
-  batch = max(1, min(int(batch), e))
-  padded = np.concatenate([keys, np.repeat(keys[-1:], (-e) % batch, 0)])
-  parts = []
-  for i in range(0, padded.shape[0], batch):
-    r = jax.device_get(run(jnp.asarray(padded[i:i + batch])))
-    part = {"success": r.success, "route": r.metrics.get("route") if isinstance(r.metrics, dict) else None,
-            "first_chunk": r.bags.act_chunks[:, :, 0]}
-    if r.call_shift is not None:
-      part.update(call_shift=r.call_shift, call_valid=r.bags.mask)
-    parts.append(part)
-  join = lambda name: None if parts[0][name] is None else np.concatenate(
-      [np.asarray(p[name]) for p in parts], 1)[:, :e]
-  return {name: join(name) for name in parts[0]}
-
-
-def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray,
-              candidates: int = 8, log=print, done: dict | None = None, on_cell=None, batch: int = 0,
-              measure_shift: bool = False) -> dict:
-  """Runs every cell on the same episode keys.
+def run_cells(cfg, env, policy, params, guides: dict, cells: list[Cell], keys: np.ndarray, z: float = 0.0, *,
+              batch: int = 0, measure_shift: bool = False, store: api.CellStore | None = None, on_cell=None,
+              log=print) -> dict:
+  """Runs every cell on the same episode keys through the sweep's outcome evaluators (one compile per
+  ``evaluate.EvaluatorKey``: DP and PPGuide share one, their step masks and strengths are arguments).
 
   Args:
     params: PolicyParams stacked over C checkpoints.
     guides: {"mil": (N_z, ...) classifier params, "value": (1, ...) value-guide params (optional)}.
-    cells: the cells; keys: (E, 2) raw episode keys.
-    done: results of cells finished earlier ({label: result}); those cells are not run again.
-    on_cell: called as ``on_cell(cell, result)`` after each newly run cell (e.g. to save it).
+    cells: the cells; keys: (E, 2) raw episode keys; z: the MIL guide's z (recorded only).
     batch: episodes per compiled call (0: all E at once); part of the compiled program, so keep it
       fixed within a comparison (the cells of one run share it). On CPU keep C x batch below 100
       MJX episodes: one call of 2 x 250 square episodes on 2 cores hung inside jaxlib's batched
       Cholesky (both pool threads waiting on each other), as ``data.demos`` notes for kitchen.
-    measure_shift: record the chunk shift of every call (``make_cell_runner``).
+    measure_shift: record the chunk shift of every call.
+    store: cells finished earlier are read from it, not run again; each newly run cell is saved to
+      it, and a cell cut mid-way resumes at its last finished batch.
+    on_cell: called as ``on_cell(cell, result)`` after each newly run cell.
 
   Returns:
     {label: {"success": (C, E) bool, "route": (C, E) float or None, "first_chunk": (C, E, T_p, A)}},
     with ``measure_shift`` also "call_shift" (C, E, L) float32 and "call_valid" (C, E, L) bool.
   """
-  runners, out = {}, dict(done or {})
-  batch = batch or keys.shape[0]
+  evaluators, out = {}, {}
+  batch = min(batch or keys.shape[0], keys.shape[0])
   for cell in cells:
-    if cell.label in out:
-      log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} (finished earlier)")
+    done = store.load(cell.label) if store else None
+    if done is not None:
+      out[cell.label] = dict(done, route=done.get("route"))
+      log(f"[control] {cell.label}: success {np.mean(done['success']):.3f} (finished earlier)")
       continue
     method = get_method(cell.method)
-    ek = evaluator_key(cfg, method)
-    if ek not in runners:
-      runners[ek] = make_cell_runner(cfg, env, policy, method, candidates, measure_shift)
+    ek = evaluate.evaluator_key(cfg, method)
+    if ek not in evaluators:
+      evaluators[ek] = api.method_evaluator(cfg, env, policy, method, outcomes=True, measure_shift=measure_shift)
     start = time.time()
-    # The mask and the repulsion form are the cell's method's, passed in: a runner is shared by every
-    # method of its evaluator key (a mask closed over would be the first method's, DP's "none").
-    run = functools.partial(runners[ek], params, guides[method.guide])
-    rest = (jnp.int32(cell.z_idx), jnp.float32(cell.w_sr), jnp.float32(cell.w_fr), jnp.float32(cell.shift),
-            jnp.asarray(method.repulsion == "log_not_p"), guide_mask(policy, method))
-    out[cell.label] = _run_in_batches(lambda k: run(k, *rest), keys, batch)
-    log(f"[control] {cell.label}: success {np.mean(out[cell.label]['success']):.3f} ({time.time() - start:.1f} s)")
+    cache = store.path(cell.label)[:-len(".npz")] + ".batch" if store else None
+    r = api.run_method_cell(evaluators[ek], params, guides, policy, method, cell.grid_cell(z), keys, batch,
+                            cell.label, batch=batch, cache=cache)
+    out[cell.label] = dict(r, route=r.get("route"))
+    log(f"[control] {cell.label}: success {np.mean(r['success']):.3f} ({time.time() - start:.1f} s)")
+    if store:
+      store.save(cell.label, out[cell.label])
+      api.clear_batches(cache)
     if on_cell is not None:
       on_cell(cell, out[cell.label])
   return out
-
-
-def _cell_file(out: str, label: str) -> str:
-  return os.path.join(out, "cells", "".join(c if c.isalnum() or c in "-_.=" else "_" for c in label) + ".npz")
 
 
 def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, batch: int) -> dict:
@@ -189,37 +146,13 @@ def run_identity(wd, cfg, keys: np.ndarray, z_idx: int, sr_ratio: float, batch: 
           "z_idx": int(z_idx), "sr_ratio": float(sr_ratio), "chunk": int(batch)}
 
 
-def load_done(out: str, identity: dict, cells: list[Cell]) -> dict:
-  """Results of the cells an earlier run of the same identity finished (``control/cells/*.npz``).
-
-  Raises ValueError (one line) when ``out`` holds cells of another run: they are kept, not overwritten."""
-  path = os.path.join(out, "run.json")
-  if not os.path.exists(path):
-    return {}
-  with open(path) as f:
-    old = json.load(f)
-  old.pop("candidates", None)  # run.json files written before N moved into the re-ranking labels
-  # run.json files written before the sigma scaling was a flag ran the config's own
-  old.get("eval", {}).setdefault("scale_by_sigma", identity["eval"]["scale_by_sigma"])
-  if old != identity:
-    diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
-    raise ValueError(f"{out} holds cells of another run (differs in {', '.join(diff)}); move it aside or "
-                     "use the same flags")
-  done = {}
-  for cell in cells:
-    f = _cell_file(out, cell.label)
-    if os.path.exists(f):
-      a = checkpoint.load_arrays(f)
-      done[cell.label] = {"success": a["success"], "route": a.get("route"), "first_chunk": a["first_chunk"]}
-      if "call_shift" in a:
-        done[cell.label].update(call_shift=a["call_shift"], call_valid=a["call_valid"])
-  return done
-
-
-def save_cell(out: str, label: str, result: dict) -> None:
-  """One finished cell's arrays, atomically: a run cut by a time limit resumes after it."""
-  os.makedirs(os.path.join(out, "cells"), exist_ok=True)
-  checkpoint.save_arrays(_cell_file(out, label), {k: v for k, v in result.items() if v is not None})
+def migrate_identity(old: dict, scale_by_sigma: bool) -> dict:
+  """An earlier run.json's identity in today's keys: N moved into the re-ranking labels; before the
+  sigma scaling was a flag a run ran the config's own."""
+  old = dict(old)
+  old.pop("candidates", None)
+  old.setdefault("eval", {}).setdefault("scale_by_sigma", scale_by_sigma)
+  return old
 
 
 def summarise(cells: list[Cell], results: dict) -> list[dict]:
@@ -341,30 +274,28 @@ def main(argv):
   if opened[0].deterministic:  # before load_run starts the backends
     runtime.request_deterministic_gpu()
   cfg, wd, env, policy, params, guides = load_run(root, opened)
+  cfg = cfg.copy_and_resolve_references()
   if _SCALE_BY_SIGMA.value is not None:
-    cfg = cfg.copy_and_resolve_references()
     cfg.eval.scale_by_sigma = bool(_SCALE_BY_SIGMA.value)
+  if _CANDIDATES.value > 0:  # the re-ranking cells' N (the sweep's own is eval.rerank_candidates)
+    cfg.eval.rerank_candidates = _CANDIDATES.value
   z_grid = [float(z) for z in cfg.z_grid]
   z_idx = nearest_z_index(z_grid, _Z.value if _Z.value is not None else max(z_grid))
   cells = dose_cells([float(w) for w in _W_FR.value], _SR_RATIO.value, [float(s) for s in _SHIFT.value],
                      _CANDIDATES.value, z_idx, "value" in guides)
-  keys = episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
+  keys = api.episode_keys(cfg, TEST_SPLIT, _EPISODES.value or int(cfg.eval.test_episodes))
   out = os.path.join(root, "control")
   batch = min(_BATCH.value or int(cfg.eval.chunk), keys.shape[0])
   identity = run_identity(wd, cfg, keys, z_idx, _SR_RATIO.value, batch)
-  done = load_done(out, identity, cells)
-  os.makedirs(out, exist_ok=True)
-  checkpoint.save_text(os.path.join(out, "run.json"), json.dumps(identity, indent=1))
-
-  done_now = dict(done)
+  store = api.CellStore(out, identity, migrate=lambda old: migrate_identity(old, identity["eval"]["scale_by_sigma"]))
+  done = {}
 
   def on_cell(cell, result):
-    save_cell(out, cell.label, result)
-    done_now[cell.label] = result
-    write_outputs(out, [c for c in cells if c.label in done_now], done_now, cfg, keys.shape[0], z_grid[z_idx])
+    done[cell.label] = result
+    write_outputs(out, [c for c in cells if c.label in done], done, cfg, keys.shape[0], z_grid[z_idx])
 
-  results = run_cells(cfg, env, policy, params, guides, cells, keys, _CANDIDATES.value, done=done, on_cell=on_cell,
-                      batch=batch, measure_shift=_CALL_SHIFT.value)
+  results = run_cells(cfg, env, policy, params, guides, cells, keys, z_grid[z_idx], batch=batch,
+                      measure_shift=_CALL_SHIFT.value, store=store, on_cell=on_cell)
   print(write_outputs(out, cells, results, cfg, keys.shape[0], z_grid[z_idx]))
 
 

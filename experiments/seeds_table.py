@@ -5,7 +5,8 @@
 
 Prints (or writes to --out) the success of each method per seed and pooled, the paired differences
 of each pair (per seed: each test seed one cluster; pooled: every run's seeds their own clusters,
-``analysis.seeds``) and the held random controls' measured shifts against their guides'.
+``analysis.seeds``), the same for the share of route-A decisions where the evaluations stored the
+route (the fork), and the held random controls' measured shifts against their guides'.
 """
 from absl import flags
 
@@ -32,8 +33,13 @@ def main(argv):
   names = sorted(set(_METHODS.value) | {m for p in pairs for m in p})
   runs = [seeds.load_tests(d, names) for d in _DIRS.value]
   lines = (["Test success:", ""] + seeds.success_lines(runs, _METHODS.value, _SEEDS.value)
-           + ["", "Paired differences, points (95% CI):", ""] + seeds.markdown(runs, pairs, _SEEDS.value)
-           + [""] + seeds.shift_lines(runs, _SEEDS.value))
+           + ["", "Paired differences, points (95% CI):", ""] + seeds.markdown(runs, pairs, _SEEDS.value))
+  if seeds.has_outcome(runs, "route_a"):
+    lines += (["", "Share of test episodes that took route A (the decision):", ""]
+              + seeds.success_lines(runs, _METHODS.value, _SEEDS.value, "route_a")
+              + ["", "Paired differences of the route-A share, points (95% CI):", ""]
+              + seeds.markdown(runs, pairs, _SEEDS.value, "route_a"))
+  lines += [""] + seeds.shift_lines(runs, _SEEDS.value)
   text = "\n".join(lines) + "\n"
   if _OUT.value:
     with open(_OUT.value, "w") as f:

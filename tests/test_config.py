@@ -324,3 +324,15 @@ def test_committed_config_json_files_build_the_typed_view_and_derive_back():
       c = config_lib.config_from_dict(json.load(f))
     back = config_dict(RunConfig.of(c))
     assert back.to_dict() == c.to_dict() and fingerprints(back) == fingerprints(c), path
+
+
+def test_the_guide_classifiers_library_defaults_are_its_sections():
+  """One definition: the library's GuideTrainConfig and GuideClassifier take their defaults from the
+  run config's ``classifier`` section (ClassifierConfig), so a default changed there is the default
+  everywhere (the noise-aware mode is GuideTrainConfig's own)."""
+  import dataclasses
+  from ppguide_jax.guidance.classifier import ClassifierConfig, GuideClassifier, GuideTrainConfig
+  section, lib = ClassifierConfig(), GuideTrainConfig()
+  assert dataclasses.replace(section, mode="noise_aware").train_config() == lib
+  assert GuideClassifier().hidden_dims == section.hidden_dims == lib.hidden_dims
+  assert GuideClassifier().step_embed_dim == lib.step_embed_dim

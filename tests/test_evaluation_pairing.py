@@ -94,6 +94,7 @@ def stage_with_stand_in(monkeypatch, tmp_path):
   monkeypatch.setattr(artifacts, "load_guides", lambda *a, **k: {"mil": None, "value": None})
   monkeypatch.setattr(adapters, "make_evaluator", make_evaluator)
   monkeypatch.setattr(evaluation, "make_evaluator", make_evaluator, raising=False)
+  monkeypatch.setattr(evaluation, "reports_route", lambda env: False)  # the stand-in returns success only
   policy = types.SimpleNamespace(config=types.SimpleNamespace(num_train_steps=cfg.policy.num_train_steps,
                                                                num_inference_steps=cfg.policy.num_inference_steps))
   env = types.SimpleNamespace(episode_length=10)

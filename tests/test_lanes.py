@@ -126,6 +126,37 @@ def test_refill_evaluator_equals_fixed_batch_evaluator(toy):
   assert (res.start + res.calls <= res.steps[:, :1]).all()
 
 
+def test_outcome_evaluator_keeps_the_success_evaluators_numbers(toy):
+  """make_evaluator(outcomes=True), the program experiments.control runs: the same success per
+  (checkpoint, item) as the success-only evaluator, bitwise, through run_items in batches; its
+  first chunk is the episode's first sampled chunk (make_episode's bags), and with measure_shift
+  the unguided items' every-call shift is 0 and the guided ones' is not."""
+  env, policy, params = toy
+  cfg = config_lib.base_config("square", "ci")
+  n, k = 6, 4
+  guides = random_guides(cfg, policy, 2)
+  keys, z_idx, w_sr, w_fr = guided_items(n, seed=1)
+  w_sr[::2], w_fr[::2] = 0.0, 0.0  # every other item unguided
+  mask = jnp.asarray(make_guide_mask("alternating", policy.config.num_train_steps))
+  want = batches.run_items(adapters.make_evaluator(cfg, env, policy, 1), params, guides, mask, keys, z_idx, w_sr,
+                           w_fr, k, "success")
+  fn = adapters.make_evaluator(cfg, env, policy, 1, outcomes=True, measure_shift=True)
+  got = batches.run_items(fn, params, guides, mask, keys, z_idx, w_sr, w_fr, k, "outcomes")
+  np.testing.assert_array_equal(got["success"], want)
+  assert got["first_chunk"].shape == (2, n, policy.config.pred_horizon, 2) and "route" not in got
+  ep = make_episode(env, policy, horizon=H, guidance_builder=paper_guidance_builder(cfg, policy))
+  one = lambda p, kd, z, a, b: ep(p, jax.random.wrap_key_data(kd), mask, (guides, z, a, b)).bags.act_chunks[0]
+  first = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, None, None, None, None)))
+  # Another program (this vmap nest, without the shift pass): equal up to float32 rounding (4e-5 seen).
+  np.testing.assert_allclose(got["first_chunk"], in_chunks(lambda *a: first(params, *a), (keys, z_idx, w_sr, w_fr),
+                                                           n, k), atol=2e-4)
+  shift = np.where(got["call_valid"], got["call_shift"], 0.0).max(axis=-1)  # (C, n)
+  guided = np.asarray(w_fr) > 0
+  assert (shift[:, ~guided] == 0).all() and (shift[:, guided] > 0).all()
+  with pytest.raises(ValueError, match="measure_shift needs outcomes"):
+    adapters.make_evaluator(cfg, env, policy, 1, measure_shift=True)
+
+
 @pytest.mark.slow  # ~22 s; the evaluator's equality below covers the sweep's use
 def test_refill_rollout_bags_equal_rollout_under_mask(toy):
   """refill_rollout (3 lanes, 7 episodes, stochastic sampling M = 2) against rollout() in chunks of

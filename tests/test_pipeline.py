@@ -474,9 +474,15 @@ def test_paper_guidance_with_ground_truth_labels_steers_and_beats_its_random_con
   ev = root / "a" / "evaluation"
   r = dict(np.load(ev / "PPGuide-truth-random-call.npz"))
   g = dict(np.load(ev / "PPGuide-truth.npz"))
-  vs_dp = stats.clustered_difference(np.load(ev / "DP.npz")["test"], g["test"])
+  dp = dict(np.load(ev / "DP.npz"))
+  vs_dp = stats.clustered_difference(dp["test"], g["test"])
   vs_random = stats.clustered_difference(r["test"], g["test"])
   assert vs_dp["ci_low"] > 0 and vs_random["ci_low"] > 0, (vs_dp, vs_random)
+  # Through the decision: the evaluation stores each test episode's route (the fork reports it), and
+  # the guide raises the share of route A over DP's on the same seeds.
+  assert g["test_route"].shape == g["test"].shape and set(np.unique(g["test_route"])) <= {-1.0, 0.0, 1.0}
+  route = stats.clustered_difference(dp["test_route"] > 0, g["test_route"] > 0)
+  assert route["ci_low"] > 0, route
   guide, control = float(r["shift_guide"]), float(r["shift_control"])
   assert guide > 0 and abs(control / guide - 1) <= 0.10, (guide, control)
   # The control ran at the cell the guide chose, with both weights times the stored scale, on the
@@ -490,6 +496,28 @@ def test_paper_guidance_with_ground_truth_labels_steers_and_beats_its_random_con
   truth = json.loads((root / "a" / "truth" / "stage.json").read_text())["summary"]
   sr, fr, _ = truth["counts_SR_FR_IR"]
   assert sr > 0 and fr > 0  # the labels the MIL could not give (no SR at z 1.5 or 2 on 3-call bags)
+
+def test_guides_are_scored_at_fresh_fork_states_beside_a_random_scorer(uninterrupted):
+  """experiments.guide_auc on the shared sweep: fresh episodes of the first evaluation checkpoint that
+  is no rollouts checkpoint, branched at the fork (call 0); every guide the sweep trained is scored
+  (the z classifiers, the ground-truth guide, the action-value guide) beside a random scorer. The
+  action-value guide, learnt from branch outcomes at the fork of other episodes, ranks these
+  candidates: its 95% interval above 0.5. A rollouts checkpoint is refused in one line."""
+  root, _ = uninterrupted
+  cmd = [sys.executable, "-m", "experiments.guide_auc", f"--workdir={root / 'a'}", "--calls=0", "--states=8"]
+  env = sweep_env(root / "cache")
+  proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+  r = json.loads((root / "a" / "guide_auc" / "guide_auc.json").read_text())
+  assert r["epoch"] == 60 and r["calls"] == [0] and r["states"] == 8
+  assert set(r["auc"]) == {"classifier z=1.5", "classifier z=2", "ground-truth guide", "value guide",
+                           "random (control)"}
+  assert r["auc"]["value guide"]["lo"] > 0.5, r["auc"]
+  assert "| value guide |" in (root / "a" / "guide_auc" / "guide_auc.md").read_text()
+  bad = subprocess.run(cmd + ["--epoch=40"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  errs = [l for l in bad.stderr.splitlines() if l.startswith("error:")]
+  assert bad.returncode == 1 and len(errs) == 1 and "is a rollouts checkpoint" in errs[0], bad.stderr[-2000:]
+
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):
   root, _ = uninterrupted

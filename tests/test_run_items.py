@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -88,3 +90,73 @@ def test_run_items_cache_resumes_at_the_last_finished_batch(tmp_path):
   assert batches.batches_wall_s(cache) >= 0.0
   batches.clear_batches(cache)
   assert not list(tmp_path.glob("DP.test.*.npz"))
+
+
+def test_run_items_joins_and_caches_an_outcome_evaluators_dict(tmp_path):
+  """An outcome evaluator returns a dict of (C, B, ...) arrays: run_items joins each along the item
+  axis (padding dropped) and a rerun reads every finished batch back from its cache, all keys."""
+  def fn(params, guide_params, keys, z_idx, w_sr, w_fr, mask):
+    fn.calls += 1
+    k = np.asarray(keys)[:, 0].astype(np.float32)
+    chunk = np.stack([k, -k])[..., None, None] * np.ones((1, 1, 4, 2))
+    return {"success": np.stack([k % 2 == 0, k % 3 == 0]), "first_chunk": chunk, "route": np.stack([k, k + 1])}
+  fn.calls = 0
+  n = 7
+  keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
+  z = np.zeros(n, np.int32)
+  w = np.zeros(n, np.float32)
+  cache = str(tmp_path / "cell.batch")
+  out = batches.run_items(fn, None, None, None, keys, z, w, w, 3, "t", batch=3, cache=cache)
+  k = np.arange(n, dtype=np.float32)
+  np.testing.assert_array_equal(out["success"], np.stack([k % 2 == 0, k % 3 == 0]))
+  np.testing.assert_array_equal(out["route"], np.stack([k, k + 1]))
+  assert out["first_chunk"].shape == (2, n, 4, 2) and (out["first_chunk"][1, :, 0, 0] == -k).all()
+  assert fn.calls == 3
+  again = batches.run_items(fn, None, None, None, keys, z, w, w, 3, "t", batch=3, cache=cache)
+  assert fn.calls == 3 and sorted(again) == sorted(out)
+  for name in out:
+    np.testing.assert_array_equal(again[name], out[name])
+
+
+def test_cell_store_resumes_one_identity_and_refuses_another(tmp_path):
+  """api.CellStore: a finished cell's arrays come back; a folder of another run's identity is
+  refused in one line naming the differing key, its cells left in place; a migration maps an
+  older identity's keys before the comparison."""
+  from ppguide_jax.pipeline import api
+  identity = {"episodes": 64, "eval": {"scale_by_sigma": False}}
+  store = api.CellStore(str(tmp_path / "run"), identity)
+  assert store.load("DP") is None
+  store.save("PPGuide w_fr=0.25", {"success": np.array([[True, False]]), "route": None})
+  store = api.CellStore(str(tmp_path / "run"), identity)
+  got = store.load("PPGuide w_fr=0.25")
+  assert sorted(got) == ["success"] and got["success"].tolist() == [[True, False]]
+  assert store.path("PPGuide w_fr=0.25").endswith("PPGuide_w_fr=0.25.npz")
+  with pytest.raises(ValueError, match=r"holds cells of another run \(differs in episodes\)") as e:
+    api.CellStore(str(tmp_path / "run"), dict(identity, episodes=128))
+  assert "\n" not in str(e.value) and store.load("PPGuide w_fr=0.25") is not None
+  old = {"episodes": 64, "eval": {}, "candidates": 8}
+  for name in ("old", "old_unmigrated"):
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "run.json").write_text(json.dumps(old))
+  migrate = lambda o: {"episodes": o["episodes"], "eval": dict(o["eval"], scale_by_sigma=False)}
+  api.CellStore(str(tmp_path / "old"), identity, migrate=migrate)
+  with pytest.raises(ValueError, match=r"differs in candidates, eval\)"):
+    api.CellStore(str(tmp_path / "old_unmigrated"), identity)
+
+
+def test_a_cached_batch_of_the_other_output_kind_runs_again(tmp_path):
+  """A success-only evaluator's batch files resumed by an outcome evaluator (``fn.outcomes``), e.g. an
+  evaluation cut before an upgrade: those batches run again instead of mixing arrays and dicts."""
+  n = 4
+  keys = np.stack([np.arange(n, dtype=np.uint32), np.zeros(n, np.uint32)], 1)
+  z, w = np.zeros(n, np.int32), np.zeros(n, np.float32)
+  cache = str(tmp_path / "DP.test")
+  plain = lambda params, guide_params, keys, *rest: np.stack([np.asarray(keys)[:, 0] % 2 == 0])
+  batches.run_items(plain, None, None, None, keys, z, w, w, 2, "t", batch=2, cache=cache)
+
+  def outcomes(params, guide_params, keys, *rest):
+    outcomes.calls += 1
+    return {"success": plain(None, None, keys), "route": np.stack([np.asarray(keys)[:, 0].astype(np.float32)])}
+  outcomes.calls, outcomes.outcomes = 0, True
+  got = batches.run_items(outcomes, None, None, None, keys, z, w, w, 2, "t", batch=2, cache=cache)
+  assert outcomes.calls == 2 and got["route"].tolist() == [[0, 1, 2, 3]]

@@ -46,3 +46,29 @@ def test_coin_flip_methods_cover_zero_about_95_percent_of_the_time():
     p = seeds.compare(runs, "G", "DP")["pooled"]
     covered += p["ci_low"] <= 0 <= p["ci_high"]
   assert 0.92 <= covered / 400 <= 0.98, covered
+
+
+def test_route_share_is_compared_like_success_and_only_where_stored(tmp_path):
+  """The route-A outcome (test_route > 0): a guide that moves the route shows a positive pooled
+  difference of the share while its success may not move; runs without a stored route have none."""
+  rng = np.random.default_rng(3)
+  runs = []
+  for i in range(3):
+    d = tmp_path / f"r{i}"
+    d.mkdir()
+    route_dp = np.where(rng.random((2, 80)) < 0.4, 1.0, -1.0)
+    route_g = np.where(rng.random((2, 80)) < 0.3, 1.0, route_dp)  # more episodes take route A
+    success = rng.random((2, 80)) < 0.5
+    np.savez(d / "DP.npz", test=success, test_route=route_dp)
+    np.savez(d / "G.npz", test=success, test_route=route_g)
+    runs.append(seeds.load_tests(str(d), ["DP", "G"]))
+  route = seeds.compare(runs, "G", "DP", "route_a")
+  want = stats.clustered_difference(np.concatenate([r["DP"]["test_route"] > 0 for r in runs], 1),
+                                    np.concatenate([r["G"]["test_route"] > 0 for r in runs], 1))
+  assert route["pooled"] == pytest.approx(want) and route["pooled"]["ci_low"] > 0
+  assert seeds.compare(runs, "G", "DP")["pooled"]["diff"] == 0.0  # same success arrays
+  assert seeds.has_outcome(runs, "route_a")
+  plain = [{m: {"test": a["test"]} for m, a in r.items()} for r in runs]
+  assert not seeds.has_outcome(plain, "route_a") and seeds.compare(plain, "G", "DP", "route_a")["runs"] == 0
+  with pytest.raises(ValueError, match="outcome must be one of"):
+    seeds.outcome(runs[0]["DP"], "length")

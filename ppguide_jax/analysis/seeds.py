@@ -28,22 +28,38 @@ def load_tests(eval_dir: str, methods: Sequence[str]) -> dict:
   return out
 
 
-def compare(runs: Sequence[dict], method: str, base: str) -> dict:
+OUTCOMES = ("success", "route_a")
+
+
+def outcome(arrays: dict, name: str = "success") -> np.ndarray | None:
+  """(C, E) bool test outcome of one method's evaluation file: "success" (``test``) or "route_a"
+  (the episode took route A: ``test_route`` > 0, on a task that reports its route; None without it)."""
+  if name == "success":
+    return np.asarray(arrays["test"], bool)
+  if name == "route_a":
+    return np.asarray(arrays["test_route"]) > 0 if "test_route" in arrays else None
+  raise ValueError(f"outcome must be one of {OUTCOMES}, got {name!r}")
+
+
+def compare(runs: Sequence[dict], method: str, base: str, name: str = "success") -> dict:
   """``method`` against ``base`` per run and pooled over the runs that have both.
 
   Args:
     runs: one ``load_tests`` dict per master seed.
+    name: the outcome compared (``outcome``).
   Returns:
     {"per_seed": [clustered difference or None per run], "pooled": the pooled one or None,
-     "success": [mean test success of ``method`` per run or None], "runs": how many runs had both}.
+     "success": [mean outcome of ``method`` per run or None], "runs": how many runs had both}.
   """
   per, a, b, succ = [], [], [], []
   for r in runs:
-    succ.append(float(np.mean(r[method]["test"])) if method in r else None)
-    if method in r and base in r:
-      per.append(stats.clustered_difference(r[base]["test"], r[method]["test"]))
-      a.append(np.asarray(r[base]["test"]))
-      b.append(np.asarray(r[method]["test"]))
+    x = outcome(r[method], name) if method in r else None
+    y = outcome(r[base], name) if base in r else None
+    succ.append(float(np.mean(x)) if x is not None else None)
+    if x is not None and y is not None:
+      per.append(stats.clustered_difference(y, x))
+      a.append(y)
+      b.append(x)
     else:
       per.append(None)
   pooled = stats.clustered_difference(np.concatenate(a, 1), np.concatenate(b, 1)) if a else None
@@ -56,22 +72,29 @@ def _points(d: dict | None) -> str:
   return f"{100 * d['diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
 
 
-def markdown(runs: Sequence[dict], pairs: Sequence[tuple[str, str]], seeds: Sequence[int]) -> list[str]:
-  """A table: one row per (method, base) pair, its success and paired difference per seed and pooled."""
+def markdown(runs: Sequence[dict], pairs: Sequence[tuple[str, str]], seeds: Sequence[int],
+             name: str = "success") -> list[str]:
+  """A table: one row per (method, base) pair, its paired difference of outcome ``name`` per seed and pooled."""
   head = " | ".join(f"seed {s}" for s in seeds)
   lines = [f"| comparison | {head} | pooled |", "| --- | " + " | ".join("---" for _ in seeds) + " | --- |"]
   for m, base in pairs:
-    c = compare(runs, m, base)
+    c = compare(runs, m, base, name)
     lines.append(f"| {m} - {base} | " + " | ".join(_points(d) for d in c["per_seed"]) + f" | {_points(c['pooled'])} |")
   return lines
 
 
-def success_lines(runs: Sequence[dict], methods: Sequence[str], seeds: Sequence[int]) -> list[str]:
-  """A table of each method's test success per seed and pooled (all runs' episodes)."""
+def has_outcome(runs: Sequence[dict], name: str) -> bool:
+  """Whether any method of any run has outcome ``name`` (route A: only a task that reports its route)."""
+  return any(outcome(a, name) is not None for r in runs for a in r.values())
+
+
+def success_lines(runs: Sequence[dict], methods: Sequence[str], seeds: Sequence[int],
+                  name: str = "success") -> list[str]:
+  """A table of each method's mean test outcome ``name`` per seed and pooled (all runs' episodes)."""
   lines = ["| method | " + " | ".join(f"seed {s}" for s in seeds) + " | pooled |",
            "| --- | " + " | ".join("---" for _ in seeds) + " | --- |"]
   for m in methods:
-    vals = [np.asarray(r[m]["test"]) if m in r else None for r in runs]
+    vals = [outcome(r[m], name) if m in r else None for r in runs]
     cells = [f"{100 * v.mean():.1f}%" if v is not None else "-" for v in vals]
     have = [v for v in vals if v is not None]
     pooled = f"{100 * np.concatenate([v.ravel() for v in have]).mean():.1f}%" if have else "-"

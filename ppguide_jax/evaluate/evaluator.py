@@ -94,10 +94,10 @@ def policy_args(policy: DiffusionPolicy, stochastic_steps: int, *, guide_apply: 
 def make_evaluator(env, policy: DiffusionPolicy, stochastic_steps: int, *, guide_apply: Callable,
                    scale_by_sigma: bool, control_key: jax.Array, family: str = "gradient", num_candidates: int = 1,
                    num_lanes: int = 0, num_groups: int = 1, return_result: bool = False,
-                   direction: str = "guide") -> Callable:
+                   direction: str = "guide", outcomes: bool = False, measure_shift: bool = False) -> Callable:
   """A jitted ``fn(params (C,...), guide_params (G,...), keys (B, 2), z_idx (B,), w_sr (B,), w_fr (B,)
   [, shift (B,), rep_alt (B,)], mask (S,)[, num_valid=()]) -> success (C, B)``: one rollout per item
-  and checkpoint.
+  and checkpoint (with ``outcomes``, a dict of them: ``episode_outcomes``).
 
   Every classifier of ``guide_params`` (the N_z MIL classifiers, or the one value guide) is
   evaluated and the item's one selected (all are tiny next to the U-Net), so classifier weights
@@ -119,6 +119,8 @@ def make_evaluator(env, policy: DiffusionPolicy, stochastic_steps: int, *, guide
       must divide K and B.
     return_result: with lanes, return the whole ``lanes.RefillResult`` (leaves (C, B); calls,
       lanes and loop steps for a benchmark's utilisation) instead of the success array.
+    outcomes: without lanes, return ``episode_outcomes``' dict (success, route, first chunk and,
+      with ``measure_shift``, the chunk shift at every call) instead of the success array.
   """
   args = policy_args(policy, stochastic_steps, guide_apply=guide_apply, scale_by_sigma=scale_by_sigma,
                      control_key=control_key, family=family, num_candidates=num_candidates, direction=direction)
@@ -126,11 +128,14 @@ def make_evaluator(env, policy: DiffusionPolicy, stochastic_steps: int, *, guide
     return _refill_evaluator(env, policy, args, num_lanes, num_groups, return_result)
   if return_result:
     raise ValueError("return_result needs lane refill (num_lanes > 0)")
-  episode = make_episode(env, policy, horizon=env.episode_length, **args)
+  if measure_shift and not outcomes:
+    raise ValueError("measure_shift needs outcomes=True (the shift is an outcome, not success)")
+  episode = make_episode(env, policy, horizon=env.episode_length, measure_shift=measure_shift, **args)
+  read = episode_outcomes if outcomes else (lambda r: r.success)
 
   def one(params, guide_params, key_data, z_idx, w_sr, w_fr, shift, rep_alt, mask):
     key = jax.random.wrap_key_data(key_data)
-    return episode(params, key, mask, GuideItem(guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)).success
+    return read(episode(params, key, mask, GuideItem(guide_params, z_idx, w_sr, w_fr, shift, rep_alt, params.net)))
 
   items = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, None))
   jitted = jax.jit(jax.vmap(items, in_axes=(0, None, None, None, None, None, None, None, None)))
@@ -139,8 +144,21 @@ def make_evaluator(env, policy: DiffusionPolicy, stochastic_steps: int, *, guide
     del num_valid  # every item runs (padding included)
     return jitted(params, guide_params, keys, z_idx, w_sr, w_fr, *_full_form(w_sr, rest))
 
-  fn.num_lanes = 0
+  fn.num_lanes, fn.outcomes = 0, outcomes
   return fn
+
+
+def episode_outcomes(result) -> dict:
+  """What an outcome evaluator keeps of a ``RolloutResult`` (one episode; leading axes added by vmap):
+  "success" () bool; "first_chunk" (T_p, A): the first call's sampled chunk (normalised); "route" ()
+  float32 where the env reports ``metrics['route']`` (the fork's decision); with ``measure_shift``
+  "call_shift" (L,) float32 and "call_valid" (L,) bool (the executed calls)."""
+  out = {"success": result.success, "first_chunk": result.bags.act_chunks[0]}
+  if isinstance(result.metrics, dict) and "route" in result.metrics:
+    out["route"] = result.metrics["route"]
+  if result.call_shift is not None:
+    out.update(call_shift=result.call_shift, call_valid=result.bags.mask)
+  return out
 
 
 def _full_form(w_sr, rest: tuple) -> tuple:

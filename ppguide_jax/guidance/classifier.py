@@ -66,6 +66,11 @@ def sinusoidal_embedding(k: jax.Array, dim: int, max_period: float = 10000.0) ->
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
+# The guide's network defaults, shared by the module, the run config's section and the training config.
+HIDDEN_DIMS = (256, 256)
+STEP_EMBED_DIM = 32  # the noise-aware classifier's step embedding; 0: no step input
+
+
 class GuideClassifier(nn.Module):
   """MLP over concat(flatten(obs chunk), flatten(action chunk)[, step embedding]) -> 3 logits.
 
@@ -76,8 +81,8 @@ class GuideClassifier(nn.Module):
     step_embed_dim: size of the sinusoidal embedding of the diffusion step k; 0 means the
       network ignores k.
   """
-  hidden_dims: Sequence[int] = (256, 256)
-  step_embed_dim: int = 32
+  hidden_dims: Sequence[int] = HIDDEN_DIMS
+  step_embed_dim: int = STEP_EMBED_DIM
 
   @nn.compact
   def __call__(self, obs: jax.Array, act: jax.Array, k: Optional[jax.Array] = None) -> jax.Array:
@@ -106,66 +111,6 @@ class GuideClassifier(nn.Module):
 
 
 @dataclasses.dataclass(frozen=True)
-class GuideTrainConfig:
-  """Static settings of the guide classifier and its training.
-
-  Attributes:
-    hidden_dims: MLP widths.
-    step_embed_dim: step-embedding size (0 = no step input). Must be 0 when noise_actions is
-      False: a classifier that only ever saw k = 0 has an untrained response to other k.
-    steps: Adam steps.
-    batch_size: instances per step (drawn with replacement).
-    imbalance: "weighted" (default, inverse-frequency loss weights), "balanced" (class-balanced
-      sampling) or "none".
-    noise_actions: train on noised action chunks x_k (default True); needs alphas_cumprod.
-  """
-  hidden_dims: tuple[int, ...] = (256, 256)
-  step_embed_dim: int = 32
-  steps: int = 2000
-  batch_size: int = 256
-  imbalance: str = "weighted"
-  noise_actions: bool = True
-
-  def model(self) -> GuideClassifier:
-    return GuideClassifier(hidden_dims=tuple(self.hidden_dims), step_embed_dim=self.step_embed_dim)
-
-  def validate(self) -> None:
-    """Raises ValueError naming the field that is out of range."""
-    if self.imbalance not in IMBALANCE_MODES:
-      raise ValueError(f"GuideTrainConfig.imbalance must be one of {IMBALANCE_MODES}, got {self.imbalance!r}")
-    if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
-      raise ValueError(f"GuideTrainConfig.steps must be a positive integer, got {self.steps!r}")
-    if not isinstance(self.batch_size, (int, np.integer)) or self.batch_size < 1:
-      raise ValueError(f"GuideTrainConfig.batch_size must be a positive integer, got {self.batch_size!r}")
-    if any(d < 1 for d in self.hidden_dims):
-      raise ValueError(f"GuideTrainConfig.hidden_dims must be positive, got {self.hidden_dims}")
-    if self.step_embed_dim != 0 and (self.step_embed_dim < 4 or self.step_embed_dim % 2):
-      raise ValueError(f"GuideTrainConfig.step_embed_dim must be 0 or an even number >= 4, "
-                       f"got {self.step_embed_dim}")
-    if self.step_embed_dim and not self.noise_actions:
-      raise ValueError("GuideTrainConfig.step_embed_dim must be 0 when noise_actions is False "
-                       "(the step input would only ever see k = 0)")
-
-
-def classifier_mode_config(mode: str, *, hidden_dims=(256, 256), steps: int = 2000, batch_size: int = 256,
-                           imbalance: str = "weighted", noise_actions: bool = True) -> GuideTrainConfig:
-  """The GuideTrainConfig of a classifier mode.
-
-  "paper": clean chunks, no step input, plain cross-entropy (``imbalance`` and ``noise_actions``
-  are ignored). "noise_aware": ``noise_actions`` and ``imbalance`` as given, a 32-wide step
-  embedding when ``noise_actions``.
-  """
-  if mode not in CLASSIFIER_MODES:
-    raise ValueError(f"classifier mode must be one of {CLASSIFIER_MODES}, got {mode!r}")
-  if mode == "paper":
-    return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=0, steps=steps, batch_size=batch_size,
-                            imbalance="none", noise_actions=False)
-  return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=32 if noise_actions else 0, steps=steps,
-                          batch_size=batch_size, imbalance=imbalance, noise_actions=noise_actions)
-
-
-
-@dataclasses.dataclass(frozen=True)
 class ClassifierConfig:
   """The guide classifiers, one per z threshold, trained in one vmapped call; the run config's
   ``classifier`` section (``train_config()`` gives the library's GuideTrainConfig).
@@ -182,7 +127,7 @@ class ClassifierConfig:
       input, ``imbalance`` as set (this library's earlier default; a config without the field
       means it).
   """
-  hidden_dims: tuple[int, ...] = (256, 256)
+  hidden_dims: tuple[int, ...] = HIDDEN_DIMS
   num_steps: int = 3000
   batch_size: int = 512
   learning_rate: float = 1e-3
@@ -208,6 +153,68 @@ class ClassifierConfig:
     return classifier_mode_config(self.mode, hidden_dims=tuple(kw["hidden_dims"]), steps=kw["num_steps"],
                                   batch_size=kw["batch_size"], imbalance=kw["imbalance"],
                                   noise_actions=kw["noise_actions"])
+
+
+@dataclasses.dataclass(frozen=True)
+class GuideTrainConfig:
+  """Static settings of the guide classifier and its training (defaults: ``ClassifierConfig``'s, the
+  noise-aware mode's step embedding).
+
+  Attributes:
+    hidden_dims: MLP widths.
+    step_embed_dim: step-embedding size (0 = no step input). Must be 0 when noise_actions is
+      False: a classifier that only ever saw k = 0 has an untrained response to other k.
+    steps: Adam steps.
+    batch_size: instances per step (drawn with replacement).
+    imbalance: "weighted" (default, inverse-frequency loss weights), "balanced" (class-balanced
+      sampling) or "none".
+    noise_actions: train on noised action chunks x_k (default True); needs alphas_cumprod.
+  """
+  hidden_dims: tuple[int, ...] = ClassifierConfig.hidden_dims
+  step_embed_dim: int = STEP_EMBED_DIM
+  steps: int = ClassifierConfig.num_steps
+  batch_size: int = ClassifierConfig.batch_size
+  imbalance: str = ClassifierConfig.imbalance
+  noise_actions: bool = ClassifierConfig.noise_actions
+
+  def model(self) -> GuideClassifier:
+    return GuideClassifier(hidden_dims=tuple(self.hidden_dims), step_embed_dim=self.step_embed_dim)
+
+  def validate(self) -> None:
+    """Raises ValueError naming the field that is out of range."""
+    if self.imbalance not in IMBALANCE_MODES:
+      raise ValueError(f"GuideTrainConfig.imbalance must be one of {IMBALANCE_MODES}, got {self.imbalance!r}")
+    if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
+      raise ValueError(f"GuideTrainConfig.steps must be a positive integer, got {self.steps!r}")
+    if not isinstance(self.batch_size, (int, np.integer)) or self.batch_size < 1:
+      raise ValueError(f"GuideTrainConfig.batch_size must be a positive integer, got {self.batch_size!r}")
+    if any(d < 1 for d in self.hidden_dims):
+      raise ValueError(f"GuideTrainConfig.hidden_dims must be positive, got {self.hidden_dims}")
+    if self.step_embed_dim != 0 and (self.step_embed_dim < 4 or self.step_embed_dim % 2):
+      raise ValueError(f"GuideTrainConfig.step_embed_dim must be 0 or an even number >= 4, "
+                       f"got {self.step_embed_dim}")
+    if self.step_embed_dim and not self.noise_actions:
+      raise ValueError("GuideTrainConfig.step_embed_dim must be 0 when noise_actions is False "
+                       "(the step input would only ever see k = 0)")
+
+
+def classifier_mode_config(mode: str, *, hidden_dims=ClassifierConfig.hidden_dims,
+                           steps: int = ClassifierConfig.num_steps, batch_size: int = ClassifierConfig.batch_size, imbalance: str = ClassifierConfig.imbalance,
+                           noise_actions: bool = ClassifierConfig.noise_actions) -> GuideTrainConfig:
+  """The GuideTrainConfig of a classifier mode.
+
+  "paper": clean chunks, no step input, plain cross-entropy (``imbalance`` and ``noise_actions``
+  are ignored). "noise_aware": ``noise_actions`` and ``imbalance`` as given, a ``STEP_EMBED_DIM``-wide
+  step embedding when ``noise_actions``. Defaults: ``ClassifierConfig``'s.
+  """
+  if mode not in CLASSIFIER_MODES:
+    raise ValueError(f"classifier mode must be one of {CLASSIFIER_MODES}, got {mode!r}")
+  if mode == "paper":
+    return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=0, steps=steps, batch_size=batch_size,
+                            imbalance="none", noise_actions=False)
+  return GuideTrainConfig(hidden_dims=tuple(hidden_dims), step_embed_dim=STEP_EMBED_DIM if noise_actions else 0,
+                          steps=steps, batch_size=batch_size, imbalance=imbalance, noise_actions=noise_actions)
+
 
 def class_weights(labels: jax.Array) -> jax.Array:
   """Inverse-frequency class weights from valid labels (sklearn's "balanced" rule).

@@ -56,9 +56,10 @@ def make_task_env(cfg: RunConfig):
 
 
 # The named PRNG streams of a sweep: stream i is fold_in(key(cfg.seed), i). The random-direction
-# controls and the guidance probe share stream 7 (neither feeds another stage).
+# controls and the guidance probe share stream 7 (neither feeds another stage); stream 8 draws the fresh
+# episodes of experiments.guide_auc.
 STREAMS = {"demos": 0, "policy": 1, "rollouts": 2, "mil": 3, "classifiers": 4, "episodes": 5, "branches": 6,
-           "controls": 7, "probe": 7}
+           "controls": 7, "probe": 7, "guide_auc": 8}
 
 
 def stage_key(cfg: RunConfig, name: str) -> jax.Array:
@@ -89,9 +90,10 @@ def method_policy_args(cfg: RunConfig, policy, stochastic_steps: int, *, family:
 
 def make_evaluator(cfg: RunConfig, env, policy, stochastic_steps: int, *, family: str = "gradient", guide: str = "mil",
                    num_candidates: int = 1, num_lanes: int = 0, num_groups: int = 1, return_result: bool = False,
-                   direction: str = "guide"):
+                   direction: str = "guide", outcomes: bool = False, measure_shift: bool = False):
   """``evaluate.make_evaluator`` with the config's guide, sigma scaling and control stream."""
   return evaluate.make_evaluator(env, policy, stochastic_steps, guide_apply=_guide_apply(cfg, guide),
                                  scale_by_sigma=cfg.eval.scale_by_sigma, control_key=stage_key(cfg, "controls"),
                                  family=family, num_candidates=num_candidates, num_lanes=num_lanes,
-                                 num_groups=num_groups, return_result=return_result, direction=direction)
+                                 num_groups=num_groups, return_result=return_result, direction=direction,
+                                 outcomes=outcomes, measure_shift=measure_shift)

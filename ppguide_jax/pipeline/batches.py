@@ -30,7 +30,8 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, max_items
   """Runs items in equal batches of at most ``max_items`` (one compile), sharded over local devices.
 
   keys: (n, 2) uint32 raw episode keys; z_idx, w_sr, w_fr and each array of ``extra`` (further
-  per-item arguments of ``fn``, after w_fr): (n,). Returns (C, n) bool.
+  per-item arguments of ``fn``, after w_fr): (n,). Returns (C, n) bool; an outcome evaluator's
+  (``evaluate.make_evaluator(outcomes=True)``) dict of (C, n, ...) arrays instead.
   The n items are split into ceil(n / max_items) equal batches (rounded up to a multiple of the
   device count), so 1200 items with max_items 1024 run as 2 x 600, not 2 x 1024 with 848 padded;
   a set smaller than ``max_items`` runs at its own size (one more compiled shape, cached by jit).
@@ -63,22 +64,36 @@ def run_items(fn, params, guide_params, mask, keys, z_idx, w_sr, w_fr, max_items
     path = f"{cache}.{i:03d}.npz" if cache else None
     digest = _batch_digest(host, mask, min(size, n - s)) if cache else ""
     cached = load_batch(path, digest, "evaluation") if cache else None
+    # An evaluator says whether it returns outcomes (``fn.outcomes``): a batch of the other kind (a
+    # success-only run resumed by an outcome evaluator, or the reverse) runs again.
+    if cached is not None and ("success" in cached) == getattr(fn, "outcomes", "success" not in cached):
+      log(f"[evaluation] ignoring {os.path.basename(path)}: written by an evaluator of other outputs")
+      cached = None
     if cached is not None:
-      outs.append(cached["success"])
+      cached.pop("wall_s", None)
+      outs.append(cached["success"] if "success" in cached else  # else an outcome evaluator's batch
+                  {k[len("outcome/"):]: v for k, v in cached.items()})
     else:
       start = time.time()
       args = [jax.device_put(x, sharding) for x in host]
       # A lane-refill evaluator never runs the padded items (num_valid); a fixed one runs them all.
       kw = {"num_valid": min(size, n - s)} if getattr(fn, "num_lanes", 0) else {}
-      outs.append(np.asarray(fn(params, guide_params, *args, mask, **kw)))
+      outs.append(jax.tree.map(np.asarray, jax.device_get(fn(params, guide_params, *args, mask, **kw))))
       if cache:
-        checkpoint.save_arrays(path, {"success": outs[-1], "digest": np.asarray(digest),
-                                      "wall_s": np.float32(time.time() - start)})
+        saved = ({f"outcome/{k}": v for k, v in outs[-1].items()} if isinstance(outs[-1], dict)
+                 else {"success": outs[-1]})
+        checkpoint.save_arrays(path, saved | {"digest": np.asarray(digest), "wall_s": np.float32(time.time() - start)})
+    num_ckpt = _num_checkpoints(outs[-1])
     if bar.total is None:
-      bar.total = n * outs[-1].shape[0]
-    bar.update(max(0, min(size, n - s)) * outs[-1].shape[0])
+      bar.total = n * num_ckpt
+    bar.update(max(0, min(size, n - s)) * num_ckpt)
   bar.close()
-  return np.concatenate(outs, axis=1)[:, :n]
+  return jax.tree.map(lambda *parts: np.concatenate(parts, axis=1)[:, :n], *outs)
+
+
+def _num_checkpoints(out) -> int:
+  """C of one batch's (C, B) success array or outcome dict."""
+  return int((out["success"] if isinstance(out, dict) else out).shape[0])
 
 
 def _batch_digest(host: list, mask, num_valid: int) -> str:

@@ -34,6 +34,7 @@ import numpy as np
 
 from ppguide_jax import checkpoint
 from ppguide_jax.analysis import branch_stats
+from ppguide_jax.evaluate import get_method
 from ppguide_jax.analysis.branch_summary import (auc_summary, headroom_summary, relevance_summary, replay_summary,
                                                  undecided)
 from ppguide_jax.guidance.classifier import train_guide_classifiers, train_value_guide
@@ -305,3 +306,58 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
           "auc": {k: v["auc"] for k, v in auc.items()}, "auc_ci_" + zmid.split()[1]: [auc[zmid]["lo"], auc[zmid]["hi"]]}
 
 
+
+
+def trained_guides(cfg: RunConfig, policy, wd) -> dict:
+  """{label: (apply, params with a leading axis of 1)} of every guide a finished work directory has:
+  each z classifier ("classifier z=..."), the fork's ground-truth guide (stage truth), the
+  branch-label guide (stage branch_labels) and the action-value guide (stage branches)."""
+  apply = guide_config(cfg).model().apply
+  one = lambda tree, i=0: jax.tree.map(lambda x: x[i:i + 1], tree)
+  mil = artifacts.load_classifiers(cfg, policy, wd.done_dir("classifiers"))
+  out = {f"classifier z={float(z):g}": (apply, one(mil, i)) for i, z in enumerate(cfg.z_grid)}
+  done = lambda stage: wd.record(stage) is not None
+  methods = [get_method(m) for m, stage in (("PPGuide-truth", "truth"), ("PPGuide-branch", "branch_labels"))
+             if done(stage)]
+  extra = artifacts.load_guides(cfg, policy, wd.done_dir("classifiers"), None, methods,
+                                truth_dir=wd.done_dir("truth") if done("truth") else None,
+                                branch_labels_dir=wd.done_dir("branch_labels") if done("branch_labels") else None)
+  for name, label in (("truth", "ground-truth guide"), ("branch", "branch-label guide")):
+    if name in extra:
+      out[label] = (apply, extra[name])
+  if done("branches"):
+    out["value guide"] = (value_guide_config(cfg).model().apply,
+                          artifacts.load_value_guide(cfg, policy, wd.done_dir("branches")))
+  return out
+
+
+def fresh_state_aucs(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: str, guides: dict, *, epoch: int,
+                     num_states: int, calls: tuple = (), key) -> dict:
+  """Does each guide rank the policy's own candidates at states no guide trained on.
+
+  Episodes of checkpoint ``epoch`` (not a rollouts checkpoint: its episodes are rolled out here, on
+  fresh seeds from ``key``) give ``num_states`` states (at ``calls``, else at ``branches.positions``);
+  from each, the branches stage's N candidates x R continuations. Every guide of ``guides``
+  (``trained_guides``) scores the candidates by log P(SR) - log P(FR) at k = 0 (the value guide: its
+  log P(success) - log P(failure)); its pooled within-state AUC against the candidates' continuation
+  success has a bootstrap 95% interval over states (``analysis.branch_stats.within_state_auc``),
+  beside a random scorer's.
+
+  Returns {"epoch", "states", "calls", "base_success", "undecided_states", "auc": {label: summary}}.
+  """
+  if int(epoch) in tuple(int(e) for e in cfg.rollouts.epochs):
+    raise ValueError(f"epoch {epoch} is a rollouts checkpoint (the guides trained on its episodes); "
+                     "take another saved checkpoint")
+  cfg = cfg.copy_and_resolve_references()
+  cfg.branches.epoch, cfg.branches.num_states, cfg.branches.calls = int(epoch), int(num_states), tuple(calls)
+  _, sel, res, _, _ = _branch_states(cfg, env, policy, rollouts_dir, policy_dir, key)
+  succ = np.asarray(res.success, bool)
+  obs, cands = np.asarray(res.obs, np.float32), np.asarray(res.cand_chunks, np.float32)
+  key_stats = jax.random.fold_in(key, _KEY_STATS)
+  auc = {}
+  for i, (label, (apply, params)) in enumerate(guides.items()):
+    auc[label] = auc_summary(_score_classifiers(apply, params, obs, cands)[0], succ, jax.random.fold_in(key_stats, i))
+  rand = np.asarray(jax.random.normal(jax.random.fold_in(key_stats, 1000), succ.shape[:2]))
+  auc["random (control)"] = auc_summary(rand, succ, jax.random.fold_in(key_stats, 1001))
+  return {"epoch": int(epoch), "states": int(succ.shape[0]), "calls": sorted({int(c) for c in np.asarray(sel.call)}),
+          "base_success": float(succ.mean()), "undecided_states": int(undecided(succ).sum()), "auc": auc}

@@ -36,7 +36,9 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
 
   Writes ``<method>.npz`` per method (resumable): ``val`` (C, G, E_val) success over the grid
   cells (guided methods; DP and DP-SS with G = 1 when ``eval.baselines_on_val``), ``cell_values``
-  (G, 4) (z, w_sr, w_fr, shift), ``best``, ``test`` (C, E_test) success, and the chosen cell.
+  (G, 4) (z, w_sr, w_fr, shift), ``best``, ``test`` (C, E_test) success, and the chosen cell; for a
+  task whose env reports ``metrics['route']`` (the fork's decision) also ``test_route`` (C, E_test)
+  float32, the route each test episode took (evaluators without lane refill).
   """
   epochs = tuple(cfg.eval.epochs)
   params = artifacts.load_policy_series(policy, policy_dir, epochs)
@@ -46,6 +48,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
   val_keys, test_keys = episode_keys(cfg, VAL_SPLIT, n_val), episode_keys(cfg, TEST_SPLIT, n_test)
   ndev = len(jax.local_devices())
   batch, lanes = call_shape(cfg, n_test, ndev)
+  routes = not lanes and reports_route(env)
   evaluators, summary, timing = {}, {}, {}
   names = run_order(cfg.eval.methods, order)
   for name in names:
@@ -59,7 +62,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
       log(f"[evaluation] {name}: compiling its evaluator (the first batch's progress includes the compile)")
       evaluators[ek] = make_evaluator(cfg, env, policy, ek.stochastic_steps, family=ek.family, guide=ek.guide,
                                       num_candidates=ek.num_candidates, num_lanes=lanes, direction=ek.direction,
-                                      num_groups=ndev if lanes else 1)
+                                      num_groups=ndev if lanes else 1, outcomes=routes)
     fn = evaluators[ek]
     guide_params = guides[method.guide]
     mask = jnp.asarray(method.guide_mask(policy.config.num_train_steps, policy.config.num_inference_steps))
@@ -77,6 +80,8 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
                                 rep_alt, out, batch, caches[0])
     test = run_cell(fn, params, guide_params, mask, test_keys, cell.z_index, cell.w_sr, cell.w_fr, cfg.eval.chunk,
                     f"{name} test", shift=cell.shift, rep_alt=rep_alt, batch=batch, cache=caches[1])
+    if routes:
+      result["test_route"], test = np.asarray(test["route"], np.float32), test["success"]
     n_items = test.size + (result["val"].size if "val" in result else 0)
     wall = earlier_s + time.time() - start
     guided, weighted = method.guided, method.guided and method.family != "rerank"
@@ -122,9 +127,15 @@ def _run_validation(cfg, call: tuple, val_keys: np.ndarray, cells, rep_alt: bool
   ``call``: the evaluator and its (params, guide params, step mask)."""
   n_val, g = len(val_keys), len(cells)
   items = cells.repeat(n_val)
-  return run_items(*call, np.concatenate([val_keys] * g), items.z_index, items.w_sr, items.w_fr, cfg.eval.chunk, desc,
-                   extra=(items.shift, np.full((g * n_val,), rep_alt, bool)), batch=batch,
-                   cache=cache).reshape(-1, g, n_val)
+  out = run_items(*call, np.concatenate([val_keys] * g), items.z_index, items.w_sr, items.w_fr, cfg.eval.chunk, desc,
+                  extra=(items.shift, np.full((g * n_val,), rep_alt, bool)), batch=batch, cache=cache)
+  return (out["success"] if isinstance(out, dict) else out).reshape(-1, g, n_val)
+
+
+def reports_route(env) -> bool:
+  """Whether ``env``'s state metrics carry ``route`` (the decision an episode took: the fork's)."""
+  metrics = jax.eval_shape(env.reset, jax.random.key(0)).metrics
+  return isinstance(metrics, dict) and "route" in metrics
 
 
 def _shift_matched_cell(cfg, env, policy, method, call: tuple, keys: np.ndarray, cell, rep_alt: bool):
