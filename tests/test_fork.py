@@ -297,3 +297,15 @@ def test_first_call_shift_is_zero_unguided_and_the_chunk_difference_guided():
     return jnp.sqrt(jnp.mean(jnp.square(guided - policy.sample_chunk(params, cond, key_call))))
 
   assert on[0, 2] == pytest.approx(float(by_hand(jnp.asarray(keys[2]))), rel=1e-5)
+
+
+def test_videos_of_a_truth_or_branch_guided_method_read_those_guides_stages():
+  """The videos stage re-runs the evaluated methods' episodes: with a PPGuide-truth or PPGuide-branch
+  method it reads the truth / branch_labels stage (their guides), as the evaluation does."""
+  from ppguide_jax import config as config_lib
+  from ppguide_jax.pipeline.stages import STAGE_BY_NAME
+  cfg = config_lib.base_config("fork", "ci")
+  reads = STAGE_BY_NAME["videos"].reads
+  assert "truth" not in reads(cfg) and "branch_labels" not in reads(cfg)
+  cfg.eval.methods = ("DP", "PPGuide-truth", "PPGuide-branch")
+  assert {"truth", "branch_labels", "evaluation"} <= set(reads(cfg))

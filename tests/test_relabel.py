@@ -183,5 +183,6 @@ def test_too_short_bags_under_each_rule():
                                 [[True, False, False]] * 3)
   with pytest.raises(ValueError, match="rule must be one of"):
     relabel(jnp.ones((1, 2)), jnp.ones((1, 2), bool), jnp.ones((1,), bool), 1.0, rule="topk")
-  with pytest.raises(ValueError, match=r"fraction must be in \(0, 1\)"):
-    too_short_to_label(mask, z, rule="reachable", fraction=1.0)
+  for bad in (1.0, 0.0, -0.5):  # both ends open: a fraction of 0 would set every threshold to 0
+    with pytest.raises(ValueError, match=r"fraction must be in \(0, 1\)"):
+      too_short_to_label(mask, z, rule="reachable", fraction=bad)

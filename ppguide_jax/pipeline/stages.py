@@ -172,9 +172,12 @@ STAGE_TABLE: tuple[Stage, ...] = (
                                                      branch_labels_dir=c.dirs.get("branch_labels")),
           about=evaluation.about, redo_changed_only=True, stale=_evaluation_stale),
     Stage("videos", ("videos",), lambda cfg: ("policy", "classifiers", "evaluation")
-          + (("branches",) if _uses_value(cfg) else ()),
+          + (("branches",) if _uses_value(cfg) else ()) + (("truth",) if _uses_truth(cfg) else ())
+          + (("branch_labels",) if _uses_branch_labels(cfg) else ()),
           lambda c, out: videos.stage_videos(c.cfg, c.env, c.policy, c.dirs["policy"], c.dirs["classifiers"],
-                                             c.dirs["evaluation"], out, c.dirs.get("branches")),
+                                             c.dirs["evaluation"], out, c.dirs.get("branches"),
+                                             truth_dir=c.dirs.get("truth"),
+                                             branch_labels_dir=c.dirs.get("branch_labels")),
           enabled=_videos_enabled, about=videos.about, stale=lambda c, folder, rec: videos.stale(folder, rec)),
     Stage("report", (), _report_reads,
           lambda c, out: report.stage_report(c.cfg, c.root, c.dirs, c.timings, out), about=report.about,

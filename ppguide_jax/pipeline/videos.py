@@ -51,7 +51,8 @@ def _picked(cfg, evaluation_dir: str, name: str) -> tuple[dict, np.ndarray]:
 
 
 def stage_videos(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: str, evaluation_dir: str, out: str,
-                 branches_dir: str | None = None) -> dict:
+                 branches_dir: str | None = None, *, truth_dir: str | None = None,
+                 branch_labels_dir: str | None = None) -> dict:
   """Renders the picked test episodes of every method into ``out``; writes ``videos.json``.
 
   videos.json: {"epoch", "skipped" (None or the reason), "videos": [{"method", "file" (None when
@@ -70,7 +71,8 @@ def stage_videos(cfg: RunConfig, env, policy, policy_dir: str, classifiers_dir: 
     return _write(out, epoch, no_gl, rows)
   params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, (epoch,)))
   methods = [get_method(name) for name in _methods(cfg)]
-  guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, methods)
+  guides = artifacts.load_guides(cfg, policy, classifiers_dir, branches_dir, methods, truth_dir=truth_dir,
+                                 branch_labels_dir=branch_labels_dir)
   test_keys = episode_keys(cfg, TEST_SPLIT, cfg.eval.test_episodes)
   horizon = int(env.episode_length)
   episodes_fns = {}
