@@ -3,6 +3,10 @@
 get_config("full") (default), "hetero", "smoke" or "ci"; see ppguide_jax/config.py. Untuned:
 only square's presets have been run end to end; smoke / ci keep the task's default horizon
 (square's shorter CPU horizons would cut its longer expert).
+DP is below range at the full preset: on one H200 (2026-12-25,
+results/table/h200_2026-12-25_dp_check_coffee_prep_kitchen/, 100 episodes per checkpoint, one
+training seed) 1% / 1% at epochs 500 / 550 (0-2% over 250-550; the paper's DP: 16% / 16%). No
+preset change has been tried yet.
 """
 from ppguide_jax.config import base_config
 
