@@ -50,8 +50,9 @@ def markdown(result: dict, task: str) -> str:
       f"# Within-state AUC of every guide at fresh states of `{task}`", "",
       f"{result['states']} states (calls {result['calls']}) of fresh episodes of checkpoint {result['epoch']}, "
       f"no guide trained on them; {result['undecided_states']} of them undecided (their outcome varies over the "
-      "candidates and continuations; only those have pairs). Base success of the branches {100 * result['base_success']:.1f}%. AUC: probability that the guide "
-      "scores the better of two candidates of one state higher (pairs with different continuation success; 0.5: "
+      "candidates and continuations; only those have pairs). "
+      f"Base success of the branches {100 * result['base_success']:.1f}%. AUC: probability that the guide scores "
+      "the better of two candidates of one state higher (pairs with different continuation success; 0.5: "
       "chance), bootstrap 95% interval over states.", "",
       "| guide | AUC | 95% CI | states with a pair | pairs |", "| --- | --- | --- | --- | --- |"] + rows) + "\n"
 

@@ -513,10 +513,27 @@ def test_guides_are_scored_at_fresh_fork_states_beside_a_random_scorer(uninterru
   assert set(r["auc"]) == {"classifier z=1.5", "classifier z=2", "ground-truth guide", "value guide",
                            "random (control)"}
   assert r["auc"]["value guide"]["lo"] > 0.5, r["auc"]
-  assert "| value guide |" in (root / "a" / "guide_auc" / "guide_auc.md").read_text()
+  text = (root / "a" / "guide_auc" / "guide_auc.md").read_text()
+  assert "| value guide |" in text and "{" not in text and f"{100 * r['base_success']:.1f}%" in text
   bad = subprocess.run(cmd + ["--epoch=40"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   errs = [l for l in bad.stderr.splitlines() if l.startswith("error:")]
   assert bad.returncode == 1 and len(errs) == 1 and "is a rollouts checkpoint" in errs[0], bad.stderr[-2000:]
+
+
+def test_learning_curve_of_the_shared_sweeps_branches(uninterrupted):
+  """experiments.learning_curve on the shared sweep's branches: rows per size with the split's
+  counts (the curve's numbers: tests/test_learning_curve.py); an unknown guide is refused in one line."""
+  root, _ = uninterrupted
+  cmd = [sys.executable, "-m", "experiments.learning_curve", f"--workdir={root / 'a'}", "--sizes=4,100",
+         "--guides=value"]
+  env = sweep_env(root / "cache")
+  proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+  curve = json.loads((root / "a" / "learning_curve" / "curve.json").read_text())
+  assert sum(v["states"] for v in curve["split"].values()) == 16  # the ci preset's branched states
+  assert [r["size"] for r in curve["rows"]] == [4, 100] and curve["rows"][1]["states"] == curve["split"]["train"]["states"]
+  bad = subprocess.run(cmd[:-1] + ["--guides=mil"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+  assert bad.returncode == 1 and "--guides: 'mil' unknown" in bad.stderr
 
 
 def test_changed_eval_field_reruns_only_evaluation(uninterrupted):

@@ -24,7 +24,8 @@ Running items (cell x episode) on an evaluator, in batches of at most ``max_item
   of success alone.
 Whether the guides rank actions at states none trained on: ``trained_guides(cfg, policy, wd)`` (every
   guide a work directory has, by label) and ``fresh_state_aucs`` (their within-state AUCs on branches
-  of fresh episodes of a checkpoint).
+  of fresh episodes of a checkpoint); ``learning_curve`` with ``curve_setup(cfg, policy)`` (the
+  guides' held-out AUC against the number of training states, from branch arrays).
 An experiment's own results, resumable cell by cell: ``CellStore`` (a folder with the run's
   identity and one file per finished cell).
 """
@@ -40,18 +41,19 @@ from typing import Callable
 from ppguide_jax import checkpoint
 from ppguide_jax.evaluate import Cell, Method, evaluator_key
 from ppguide_jax.pipeline.adapters import (episode_keys, guide_config, make_evaluator, make_task_env,
-                                           method_policy_args, policy_config, stage_key)
+                                           method_policy_args, policy_config, stage_key, value_guide_config)
 from ppguide_jax.pipeline.artifacts import (guide_params_like, load_bags, load_classifiers, load_guides,
                                             load_policy_series, load_value_guide)
 from ppguide_jax.pipeline.batches import clear_batches, run_cell, run_items
 from ppguide_jax.pipeline.branches import fresh_state_aucs, trained_guides
+from ppguide_jax.pipeline.learning_curve import CurveSetup, learning_curve
 from ppguide_jax.pipeline.workdir import Workdir, file_checksums, fingerprints, open_workdir
 
-__all__ = ["CellStore", "Workdir", "clear_batches", "episode_keys", "file_checksums", "fingerprints",
-           "fresh_state_aucs", "guide_config", "guide_params_like", "load_bags", "load_classifiers", "load_guides", "load_policy_series",
-           "load_value_guide", "make_evaluator", "make_task_env", "method_evaluator", "method_policy_args",
-           "open_workdir", "policy_config", "run_cell", "run_items", "run_method_cell", "stage_key", "trained_guides",
-           "workdir_of"]
+__all__ = ["CellStore", "CurveSetup", "Workdir", "clear_batches", "curve_setup", "episode_keys", "file_checksums",
+           "fingerprints", "fresh_state_aucs", "guide_config", "guide_params_like", "learning_curve", "load_bags",
+           "load_classifiers", "load_guides", "load_policy_series", "load_value_guide", "make_evaluator",
+           "make_task_env", "method_evaluator", "method_policy_args", "open_workdir", "policy_config", "run_cell",
+           "run_items", "run_method_cell", "stage_key", "trained_guides", "workdir_of"]
 
 
 def workdir_of(cfg, root: str) -> Workdir:
@@ -127,3 +129,12 @@ class CellStore:
   def save(self, label: str, arrays: dict) -> None:
     """Cell ``label``'s arrays (None values left out), atomically."""
     checkpoint.save_arrays(self.path(label), {k: v for k, v in arrays.items() if v is not None})
+
+
+def curve_setup(cfg, policy) -> CurveSetup:
+  """The learning curve's training settings as the sweep's stages train those guides: the action-value
+  guide's config (``branches.value_*``), the branch-label classifier's (the ``classifier`` section),
+  the policy's noise schedule, the classifiers' step size and ``branches.label_margin``."""
+  return CurveSetup(value_config=value_guide_config(cfg), label_config=guide_config(cfg),
+                    alphas_cumprod=np.asarray(policy.schedule.alphas_cumprod),
+                    learning_rate=float(cfg.classifier.learning_rate), label_margin=float(cfg.branches.label_margin))
