@@ -38,7 +38,9 @@ def main(argv):
     lines += (["", "Share of test episodes that took route A (the decision):", ""]
               + seeds.success_lines(runs, _METHODS.value, _SEEDS.value, "route_a")
               + ["", "Paired differences of the route-A share, points (95% CI):", ""]
-              + seeds.markdown(runs, pairs, _SEEDS.value, "route_a"))
+              + seeds.markdown(runs, pairs, _SEEDS.value, "route_a")
+              + ["", "Routes and the success on each, pooled over the runs (episodes in brackets):", ""]
+              + seeds.route_lines(runs, _METHODS.value))
   lines += [""] + seeds.shift_lines(runs, _SEEDS.value)
   text = "\n".join(lines) + "\n"
   if _OUT.value:

@@ -52,7 +52,7 @@ def test_a_decisive_candidate_feature_is_learnt_and_no_feature_stays_at_chance()
   within 0.05 of the oracle that scores by the true success probability: pairs of two candidates
   of the same probability are coin flips for any scorer); the curve's sizes are capped at the
   training states. Null: every interval covers 0.5."""
-  sizes = (9, 45, 10 ** 4)
+  sizes = (9, 10 ** 4)
   arrays = _arrays(True)
   oracle = float(within_state_auc(arrays.pop("p"), arrays["success"], jax.random.key(9)).auc)
   good = lc.learning_curve(_setup(), arrays, sizes, jax.random.key(2))

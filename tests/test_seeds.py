@@ -70,5 +70,9 @@ def test_route_share_is_compared_like_success_and_only_where_stored(tmp_path):
   assert seeds.has_outcome(runs, "route_a")
   plain = [{m: {"test": a["test"]} for m, a in r.items()} for r in runs]
   assert not seeds.has_outcome(plain, "route_a") and seeds.compare(plain, "G", "DP", "route_a")["runs"] == 0
+  lines = seeds.route_lines(runs, ["DP", "G", "absent"])
+  assert len(lines) == 4 and lines[2].startswith("| DP | ")  # one row per method with routes
+  dp_a = np.concatenate([r["DP"]["test_route"].ravel() > 0 for r in runs])
+  assert f"| {100 * dp_a.mean():.1f}% |" in lines[2] and lines[2].endswith("| 0.0% |")
   with pytest.raises(ValueError, match="outcome must be one of"):
     seeds.outcome(runs[0]["DP"], "length")

@@ -111,3 +111,22 @@ def shift_lines(runs: Sequence[dict], seeds: Sequence[int]) -> list[str]:
            f"(x{float(r[m]['shift_scale']):.3g})" for s, r in zip(seeds, runs) if m in r]
     lines.append(f"- {m} (control vs guide, strength factor): " + "; ".join(per))
   return lines
+
+
+def route_lines(runs: Sequence[dict], methods: Sequence[str]) -> list[str]:
+  """Pooled over the runs, per method: the share of test episodes on route A, on route B and on
+  neither (the fork never reached), and the success on each route. Success on route A is the
+  ceiling's estimate: what the policy would score if every episode took route A."""
+  lines = ["| method | route A | success on A | route B | success on B | no route |",
+           "| --- | --- | --- | --- | --- | --- |"]
+  share = lambda m: f"{100 * m.mean():.1f}%"
+  rate = lambda ok, m: f"{100 * ok[m].mean():.1f}% ({int(m.sum())})" if m.any() else "-"
+  for m in methods:
+    have = [r[m] for r in runs if m in r and "test_route" in r[m]]
+    if not have:
+      continue
+    route = np.concatenate([np.asarray(a["test_route"]).ravel() for a in have])
+    ok = np.concatenate([np.asarray(a["test"], bool).ravel() for a in have])
+    a, b = route > 0, route < 0
+    lines.append(f"| {m} | {share(a)} | {rate(ok, a)} | {share(b)} | {rate(ok, b)} | {share(~a & ~b)} |")
+  return lines
