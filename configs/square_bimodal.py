@@ -8,16 +8,21 @@ strategy, guidance should move the policy toward mode A; the ``ceiling`` variant
 demos only (``env.expert_mode_b_prob = 0``).
 
 get_config("full") (default), "hetero", "smoke" or "ci", each optionally followed by ",ceiling"
-(e.g. ``configs/square_bimodal.py:full,ceiling``); see ppguide_jax/config.py.
+(e.g. ``configs/square_bimodal.py:full,ceiling``) and / or ",decisions" (``config.decision_data``:
+the branches stage at the scale of the guides' learning curve); see ppguide_jax/config.py.
 """
-from ppguide_jax.config import base_config
+from ppguide_jax.config import base_config, decision_data
 
 
 def get_config(arg: str = "full"):
   preset, _, variant = (arg or "full").partition(",")
   c = base_config("square_bimodal", preset or "full")
-  if variant == "ceiling":
-    c.env.expert_mode_b_prob = 0.0
-  elif variant:
-    raise ValueError(f"unknown variant {variant!r} of square_bimodal; expected 'ceiling' (e.g. full,ceiling)")
+  for v in filter(None, variant.split(",")):
+    if v == "ceiling":
+      c.env.expert_mode_b_prob = 0.0
+    elif v == "decisions":
+      c = decision_data(c)
+    else:
+      raise ValueError(f"unknown variant {v!r} of square_bimodal; expected 'ceiling' or 'decisions' "
+                       "(e.g. full,ceiling)")
   return c

@@ -163,6 +163,21 @@ def _ci(c: ConfigDict) -> ConfigDict:
   return c
 
 
+def decision_data(c: ConfigDict) -> ConfigDict:
+  """Decision data at scale (a variant of a preset, e.g. ``configs/square_bimodal.py:full,decisions``):
+  the branches stage on 2,000 decision states (calls 0..8) of 500 fresh episodes of the first
+  evaluation checkpoint, 8 candidates x 2 continuations each (32,000 branch episodes), the data the
+  guides' learning curve (``experiments.learning_curve``) trains on."""
+  c.branches.enabled = True
+  c.branches.epoch = int(c.eval.epochs[0])
+  c.branches.num_episodes = 500
+  c.branches.num_states = 2000
+  c.branches.calls = tuple(range(9))
+  c.branches.num_candidates = 8
+  c.branches.num_continuations = 2
+  return c
+
+
 PRESET_TABLE: dict[str, Callable[[ConfigDict], ConfigDict]] = {
     "full": _full,
     "hetero": _hetero,

@@ -105,6 +105,8 @@ class BranchesSection:
     label_margin: the branch labels of the PPGuide-branch methods (stage ``branch_labels``): a
       candidate is SR when its continuation success exceeds its state's mean by more than this,
       FR when it falls short by more, IR otherwise. Read by that stage only.
+    num_episodes: episodes of checkpoint ``epoch`` the stage rolls out itself when it is not a
+      rollouts checkpoint, the states' source (0: ``rollouts.episodes_per_checkpoint``).
   """
   enabled: bool = True
   epoch: int = 450
@@ -118,6 +120,7 @@ class BranchesSection:
   value_hidden_dims: Ints = (256, 256)
   value_select: str = settings.added("held_out", as_before="last")
   label_margin: float = settings.added(0.25, as_before=0.25)
+  num_episodes: int = settings.added(0, as_before=0)
 
   def __post_init__(self):
     if not self.enabled:
@@ -127,6 +130,7 @@ class BranchesSection:
     check(all(int(q) == q and q >= 0 for q in self.calls), field="calls",
           msg=f"call indices must be integers >= 0, got {tuple(self.calls)}")
     check(0.0 <= self.label_margin < 1.0, field="label_margin", msg=f"must be in [0, 1), got {self.label_margin}")
+    check(self.num_episodes >= 0, field="num_episodes", msg=f"must be >= 0, got {self.num_episodes}")
     check(self.value_select in ("held_out", "last"), field="value_select",
           msg=f"must be 'held_out' or 'last', got {self.value_select!r}")
     check(bool(self.positions) and all(0.0 <= q < 1.0 for q in self.positions), field="positions",

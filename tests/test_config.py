@@ -1,6 +1,7 @@
 import importlib.util
 import os
 
+import jax
 import pytest
 
 from ppguide_jax.config import PRESET_TABLE, PRESETS, base_config, default_config, validate_config
@@ -38,6 +39,50 @@ def test_square_bimodal_ceiling_variant():
   assert fa["demos"] != fb["demos"]
   with pytest.raises(ValueError, match="unknown variant 'celing' of square_bimodal"):
     preset_config("square_bimodal", "full,celing")
+
+
+def test_decision_data_variant_changes_only_the_branches_stage_and_its_readers():
+  """`<preset>,decisions` (square and square_bimodal, with or without ,ceiling): the branches stage on
+  2,000 states of 500 fresh episodes of the first evaluation checkpoint, 8 x 2 each; every stage
+  before it keeps its fingerprint, so the decision data reuses a finished run's policy and guides."""
+  for task, arg in (("square", "full,decisions"), ("square_bimodal", "full,decisions"),
+                    ("square_bimodal", "full,ceiling,decisions")):
+    main = preset_config(task, arg.replace(",decisions", ""))
+    big = preset_config(task, arg)
+    validate_config(big)
+    b = big.branches
+    assert (b.num_states, b.num_episodes, b.num_candidates, b.num_continuations) == (2000, 500, 8, 2)
+    assert tuple(b.calls) == tuple(range(9)) and b.epoch == big.eval.epochs[0]
+    assert b.epoch not in tuple(big.rollouts.epochs)  # fresh episodes: no guide trained on them
+    fa, fb = fingerprints(main), fingerprints(big)
+    for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
+      assert fa[stage] == fb[stage], (task, arg, stage)
+    assert fa["branches"] != fb["branches"]
+  with pytest.raises(ValueError, match="unknown variant 'decision' of square"):
+    preset_config("square", "full,decision")
+
+
+def test_the_branches_stage_rolls_out_its_num_episodes_of_a_fresh_checkpoint(monkeypatch):
+  """branches.num_episodes: the episodes the stage rolls out itself of a checkpoint that is not a
+  rollouts checkpoint (0: rollouts.episodes_per_checkpoint, as before the field)."""
+  from ppguide_jax.diffusion.policy import DiffusionPolicy
+  from ppguide_jax.pipeline import api, branches
+
+  class Rolled(Exception):
+    pass
+
+  def fake_rollout(env, policy, params, key, n, record_calls=()):
+    raise Rolled(n)
+  monkeypatch.setattr(branches, "rollout", fake_rollout)
+  cfg = preset_config("fork", "ci")
+  env = api.make_task_env(cfg)
+  policy = DiffusionPolicy(api.policy_config(cfg, env))
+  cfg.branches.epoch = 60  # an evaluation checkpoint, not one of rollouts.epochs (20, 40)
+  for n, want in ((0, cfg.rollouts.episodes_per_checkpoint), (5, 5)):
+    cfg.branches.num_episodes = n
+    with pytest.raises(Rolled) as e:
+      branches._episodes(cfg, env, policy, "", None, jax.random.key(0))
+    assert e.value.args[0] == want
 
 
 @pytest.mark.parametrize("field,value,match", [

@@ -85,6 +85,7 @@ def _episodes(cfg, env, policy, rollouts_dir: str, params, key) -> tuple:
     return (rows, stage_key(cfg, "rollouts"), arrays,
             lambda bags, calls: artifacts.load_states(rollouts_dir, env, policy, rows[bags], calls))
   record = rollouts_stage.branch_calls(cfg, env, policy)
+  n_per = int(b.num_episodes) or n_per
   log(f"[branches] epoch {b.epoch} is not a rollouts checkpoint: rolling out {n_per} episodes of it on fresh seeds "
       "first")
   res = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, n_per, record_calls=record))(params, key))
@@ -121,10 +122,10 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, st
   branches (``store``: a BatchStore to resume from): (rows, sel, res, state_err, "recorded" or
   "replayed")."""
   b = cfg.branches
-  n_per = int(cfg.rollouts.episodes_per_checkpoint)
   params = jax.tree.map(lambda x: x[0], artifacts.load_policy_series(policy, policy_dir, [int(b.epoch)]))
   rows, key_episodes, a, recorded = _episodes(cfg, env, policy, rollouts_dir, params,
                                               jax.random.fold_in(key, _KEY_EPISODES))
+  n_per = len(rows)  # the checkpoint's episodes: the rollouts stage's, or this stage's own
   mask, success = a["mask"].astype(bool), a["success"].astype(bool)
   sel = branch_lib.select_states(success, mask, int(b.num_states), jax.random.fold_in(key, _KEY_STATES),
                                  positions=tuple(float(p) for p in b.positions),
