@@ -318,3 +318,14 @@ def test_non_scalar_shift_raises(random_classifier):
   apply, params, _, _ = random_classifier
   with pytest.raises(ValueError, match="shift must be a scalar"):
     make_guidance(apply, params, 0.1, 0.1, alphas_cumprod=ALPHAS_CUMPROD, obs_shape=OBS_SHAPE, shift=jnp.ones(2))
+
+
+def test_x0_guidance_checks_its_alphas_cumprod_with_or_without_shift(random_classifier):
+  """x0 guidance always needs the schedule's alpha-bar (its x0 estimate divides by it): a (K,) array
+  is checked whether or not ``shift`` is given."""
+  apply, params, _, _ = random_classifier
+  eps_fn = lambda x, k, cond: jnp.zeros_like(x)
+  for shift in (None, 0.1):
+    with pytest.raises(ValueError, match=r"alphas_cumprod must be \(K,\)"):
+      make_x0_guidance(apply, params, 0.1, 0.1, eps_fn=eps_fn, alphas_cumprod=np.ones((2, 3), np.float32),
+                       obs_shape=OBS_SHAPE, shift=shift)
