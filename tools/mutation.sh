@@ -27,7 +27,7 @@ MODULES=(
   "controls|ppguide_jax/guidance/controls.py|tests/test_fork.py -k random|"
   "steer|ppguide_jax/guidance/steer.py|tests/test_steer.py|"
   "sampler|ppguide_jax/diffusion/sampler.py|tests/test_sampler.py|"
-  "ema|ppguide_jax/diffusion/train.py|tests/test_train.py -k ema|82-86,130-131"
+  "ema|ppguide_jax/diffusion/train.py|tests/test_train.py -k ema|92-96,140-141"
   "mil_model|ppguide_jax/mil/model.py|tests/test_mil.py|"
   "branch_stats|ppguide_jax/analysis/branch_stats.py|tests/test_stats_oracles.py tests/test_report.py|"
 )
@@ -76,7 +76,9 @@ name = "local"
 exclude-operators = ["core/(?!($KEEP)\$)"]
 TOML
   if [ -n "$lines" ]; then
-    printf '\n[cosmic-ray.filters.line-filter.lines]\n"%s" = ["%s"]\n' "$module" "$lines" >> "$dir/config.toml"
+    # One TOML string per range: "82-86,130-131" -> ["82-86", "130-131"] (a single string with a
+    # comma is no range, and the filter then skips every mutant).
+    printf '\n[cosmic-ray.filters.line-filter.lines]\n"%s" = ["%s"]\n' "$module" "${lines//,/\", \"}" >> "$dir/config.toml"
   fi
   cd "$dir/tree"
   # The copy is the package on the path; the shared compilation cache lets unmutated code skip compiles.
