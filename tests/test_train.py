@@ -2,6 +2,7 @@
 
 The trainings (the toy policy and its rerun, the interrupted and resumed short run) run in one
 process of their own, tests/helpers/train_toy.py; the tests read and sample their checkpoints."""
+import dataclasses
 import json
 import os
 import subprocess
@@ -26,6 +27,11 @@ def test_ema_decay_matches_reference_schedule():
   d = np.asarray(jax.vmap(lambda s: ema_decay(s, cfg))(jnp.array([0, 1, 2, 11, 10 ** 7])))
   # DP's EMAModel: step n -> max(0, n - 1); 0 -> decay 0; else 1 - (1 + n')^-0.75 capped at 0.9999.
   np.testing.assert_allclose(d, [0.0, 0.0, 1 - 2 ** -0.75, 1 - 11 ** -0.75, 0.9999], rtol=1e-6)
+  # The other knobs of the reference's formula: inv_gamma divides the step, and the first updates
+  # (n' = 0) have decay 0 even above a positive floor, which clamps the later ones.
+  other = dataclasses.replace(cfg, ema_inv_gamma=2.0, ema_power=0.5, ema_min=0.3)
+  d = np.asarray(jax.vmap(lambda s: ema_decay(s, other))(jnp.array([0, 1, 2, 7])))
+  np.testing.assert_allclose(d, [0.0, 0.0, max(0.3, 1 - 1.5 ** -0.5), 1 - 4.0 ** -0.5], rtol=1e-6)
 
 
 def test_training_loop_ema_matches_a_hand_rolled_average():
