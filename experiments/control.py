@@ -253,9 +253,7 @@ def load_run(root: str, opened=None):
   """(cfg, wd, env, policy, params (eval checkpoints), guides) of a finished sweep's work directory;
   ``opened``: its ``api.open_workdir(root)`` when the caller has it."""
   cfg, wd = opened or api.open_workdir(root)
-  for stage in ("policy", "classifiers"):
-    if wd.record(stage) is None:
-      raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
+  api.require_stages(wd, root, ("policy", "classifiers"))
   env = api.make_task_env(cfg)
   policy = DiffusionPolicy(api.policy_config(cfg, env))
   params = api.load_policy_series(policy, wd.done_dir("policy"), tuple(cfg.eval.epochs))

@@ -65,9 +65,7 @@ def main(argv):
   cfg, wd = api.open_workdir(root)
   if cfg.deterministic:
     runtime.request_deterministic_gpu()
-  for stage in ("policy", "rollouts", "classifiers"):
-    if wd.record(stage) is None:
-      raise FileNotFoundError(f"{root}: stage '{stage}' is not done; run experiments.sweep first")
+  api.require_stages(wd, root, ("policy", "rollouts", "classifiers"))
   epoch = _EPOCH.value if _EPOCH.value is not None else fresh_epoch(cfg)
   calls = tuple(int(c) for c in _CALLS.value) if _CALLS.value is not None else tuple(cfg.branches.calls)
   env = api.make_task_env(cfg)

@@ -49,8 +49,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   root = os.path.abspath(_WORKDIR.value)
   cfg, wd = api.open_workdir(root)
-  if wd.record("branches") is None:
-    raise FileNotFoundError(f"{root}: stage 'branches' is not done; run experiments.sweep with it enabled first")
+  api.require_stages(wd, root, ("branches",), hint="run experiments.sweep with it enabled first")
   unknown = sorted(set(_GUIDES.value) - {"value", "branch labels"})
   if unknown:
     raise ValueError(f"--guides: {unknown[0]!r} unknown; choose from 'value', 'branch labels'")

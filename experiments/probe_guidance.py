@@ -63,9 +63,7 @@ class Probe:
 
 def parse_probe(cfg, wd, root: str) -> Probe:
   """The flags checked against the work directory; raises ValueError / FileNotFoundError naming the flag."""
-  for stage in ("policy", "rollouts", "classifiers"):
-    if wd.record(stage) is None:
-      raise FileNotFoundError(f"{root}: stage '{stage}' is not done for this config; run experiments.sweep first")
+  api.require_stages(wd, root, ("policy", "rollouts", "classifiers"))
   epoch = int(_EPOCH.value if _EPOCH.value is not None else cfg.eval.epochs[0])
   saved = checkpoint.saved_steps(os.path.join(wd.done_dir("policy"), "series"))
   if epoch not in saved:

@@ -5,7 +5,7 @@ for ``run``, ``errors.run_app`` for their one-line errors), never the pipeline's
 so those can change without breaking them. Everything here reads or runs exactly as the sweep
 does, so a number measured through it is comparable with the sweep's.
 
-A finished work directory:
+A finished work directory (``require_stages(wd, root, stages)`` refuses one without them in one line):
   ``open_workdir(root) -> (cfg, wd)``: the config its config.json holds (migrated, see
     ``config.config_from_dict``) and its ``Workdir`` (``wd.done_dir(stage)``, ``wd.record(stage)``
     None unless the stage is finished for that config); ``workdir_of(cfg, root)`` for a config
@@ -52,8 +52,16 @@ from ppguide_jax.pipeline.workdir import Workdir, file_checksums, fingerprints, 
 __all__ = ["CellStore", "CurveSetup", "Workdir", "clear_batches", "curve_setup", "episode_keys", "file_checksums",
            "fingerprints", "fresh_state_aucs", "guide_config", "guide_params_like", "learning_curve", "load_bags",
            "load_classifiers", "load_guides", "load_policy_series", "load_value_guide", "make_evaluator",
-           "make_task_env", "method_evaluator", "method_policy_args", "open_workdir", "policy_config", "run_cell",
-           "run_items", "run_method_cell", "stage_key", "trained_guides", "workdir_of"]
+           "make_task_env", "method_evaluator", "method_policy_args", "open_workdir", "policy_config",
+           "require_stages", "run_cell", "run_items", "run_method_cell", "stage_key", "trained_guides", "workdir_of"]
+
+
+def require_stages(wd: Workdir, root: str, stages, hint: str = "run experiments.sweep first") -> None:
+  """Raises FileNotFoundError (one line naming the first missing stage and ``hint``) unless every
+  stage of ``stages`` is finished in ``wd`` for its config."""
+  for stage in stages:
+    if wd.record(stage) is None:
+      raise FileNotFoundError(f"{root}: stage '{stage}' is not done for this config; {hint}")
 
 
 def workdir_of(cfg, root: str) -> Workdir:

@@ -307,8 +307,6 @@ def stage_branches(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir: s
           "auc": {k: v["auc"] for k, v in auc.items()}, "auc_ci_" + zmid.split()[1]: [auc[zmid]["lo"], auc[zmid]["hi"]]}
 
 
-
-
 def trained_guides(cfg: RunConfig, policy, wd) -> dict:
   """{label: (apply, params with a leading axis of 1)} of every guide a finished work directory has:
   each z classifier ("classifier z=..."), the fork's ground-truth guide (stage truth), the
