@@ -12,7 +12,9 @@
 # rebuild the stages up to `branches`, check them against <dir>/digests.json and, if they match,
 # resume the evaluation from <dir>/evaluation.partial (benchmarks/restore_eval.py). When <dir> holds
 # the branches stage whole (branches/stage.json and its files), the rebuild stops at classifiers
-# and the branches stage is taken from <dir> after its files and the rebuilt stages check out.
+# and the branches stage is taken from <dir> after its files and the rebuilt stages check out; when
+# it holds a branches stage cut short (branches.partial/: fingerprint and chunks/), the rebuild stops
+# at classifiers too and the stage resumes after its last returned batch.
 set -u
 limit=${1:-540}; shift || true
 wd=${WD:-workdir/square_full}
@@ -23,7 +25,8 @@ python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 mkdir -p "$wd"
 start=$(date +%s)
 if [ -n "${RESTORE:-}" ] && [ ! -d "$wd/evaluation" ] && [ ! -d "$wd/evaluation.partial" ]; then
-  until=branches; [ -f "$RESTORE/branches/stage.json" ] && until=classifiers
+  until=branches
+  [ -f "$RESTORE/branches/stage.json" ] || [ -f "$RESTORE/branches.partial/fingerprint" ] && until=classifiers
   timeout --kill-after=30 "$limit" python3 -m experiments.sweep --config="$config" --workdir="$wd" "$@" \
     --until=$until >>"$wd/sweep.log" 2>&1 && python3 -m benchmarks.restore_eval restore --workdir="$wd" --source="$RESTORE"
 fi
@@ -55,6 +58,10 @@ for d in "$wd"/*/ "$wd"/*.partial/; do
   find "$d" -maxdepth 1 -type f \( -name '*.json' -o -name '*.npz' -o -name '*.msgpack' -o -name 'fingerprint' \) \
     -size -8M -exec cp {} "$pack/$n/" \;
 done
+# A branches stage cut short: its finished batches too (a fresh machine resumes after the last).
+if [ -d "$wd/branches.partial/chunks" ]; then
+  mkdir -p "$pack/branches.partial/chunks" && cp "$wd"/branches.partial/chunks/*.npz "$pack/branches.partial/chunks/" 2>/dev/null
+fi
 for n in demos policy rollouts; do
   [ -f "$wd/$n/stage.json" ] && mkdir -p "$pack/$n" && cp "$wd/$n/stage.json" "$pack/$n/"
 done

@@ -11,6 +11,10 @@ really are the same. This tool checks that by content digests and only then puts
   python -m benchmarks.restore_eval restore --workdir=<workdir> --source=<dir>
 
 <dir> holds digests.json and evaluation.partial/ (the returned per-method files and fingerprint).
+A branches stage cut short comes back as <dir>/branches.partial/ (its fingerprint and its finished
+batches, ``chunks/``): stop the rebuild before it (``--until=classifiers``) and ``restore`` puts the
+batches back after the stages before it matched, so the stage resumes after its last batch (each
+batch is read only if its digest, that of the states it ran, is the rebuilt run's).
 A finished stage of STAGES that was copied whole (``<dir>/<stage>/stage.json`` and every file it
 lists, e.g. the branches stage, 200 s on an H100) need not be rebuilt: stop the rebuild before it
 (``--until=classifiers``) and ``restore`` copies it in, after checking its files against the
@@ -36,6 +40,8 @@ from ppguide_jax.pipeline.api import file_checksums
 # difference upstream shows there).
 STAGES = ("mil", "relabel", "classifiers", "branches")
 SUFFIXES = (".npz", ".msgpack", "fingerprint")
+# Stages whose unfinished folder (<stage>.partial/: its fingerprint and finished batches) may come back.
+PARTIALS = ("branches", "evaluation")
 
 
 def content_digest(path: str) -> str:
@@ -74,6 +80,11 @@ def whole_stage(source: str, stage: str) -> str | None:
   return d if listed and file_checksums(d) == {k: list(v) for k, v in listed.items()} else None
 
 
+def _partial(source: str, stage: str) -> bool:
+  """Whether ``source`` holds ``<stage>.partial/`` with its fingerprint (the run it belongs to)."""
+  return os.path.isfile(os.path.join(source, stage + ".partial", "fingerprint"))
+
+
 def _copy_in(src: str, dst: str) -> None:
   """Copies the folder ``src`` to ``dst`` atomically (a temporary folder, then a rename)."""
   tmp = dst + ".restore_tmp"
@@ -85,8 +96,8 @@ def _copy_in(src: str, dst: str) -> None:
 def restore(workdir: str, source: str) -> str:
   """Checks ``workdir``'s rebuilt stages against ``source``/digests.json, copies in the stages
   that were not rebuilt from ``source`` (whole, checked; only after the rebuilt ones) and
-  ``source``/evaluation.partial. Returns what it did; raises SystemExit naming the files that
-  differ or are missing (then nothing is copied)."""
+  the unfinished stages of ``source`` (evaluation.partial, branches.partial). Returns what it did;
+  raises SystemExit naming the files that differ or are missing (then nothing is copied)."""
   with open(os.path.join(source, "digests.json")) as f:
     want = json.load(f)
   have = stage_digests(workdir)
@@ -103,14 +114,23 @@ def restore(workdir: str, source: str) -> str:
     raise SystemExit(f"restore_eval: the rebuilt stages are not the ones the files came from "
                      f"(missing: {missing or 'none'}; different: {differ or 'none'}); nothing restored, "
                      f"the evaluation will run from the start")
-  dst = os.path.join(workdir, "evaluation.partial")
-  if os.path.exists(os.path.join(workdir, "evaluation")) or os.path.exists(dst):
-    return f"restore_eval: {workdir} already has an evaluation; nothing restored"
+  partials = [s for s in PARTIALS if _partial(source, s) and not (s == "branches" and "branches" in taken)]
+  if not partials:
+    raise SystemExit(f"restore_eval: {source} holds no unfinished stage to resume "
+                     f"({', '.join(p + '.partial/' for p in PARTIALS)} with its fingerprint)")
+  if any(os.path.exists(os.path.join(workdir, s)) or os.path.exists(os.path.join(workdir, s + ".partial"))
+         for s in partials):
+    return f"restore_eval: {workdir} already has an evaluation or branches stage of its own; nothing restored"
   for s, d in taken.items():
     _copy_in(d, os.path.join(workdir, s))
-  _copy_in(os.path.join(source, "evaluation.partial"), dst)
+  done = []
+  for s in partials:
+    dst = os.path.join(workdir, s + ".partial")
+    _copy_in(os.path.join(source, s + ".partial"), dst)
+    done += sorted(os.path.relpath(os.path.join(r, f), dst) for r, _, fs in os.walk(dst) for f in fs
+                   if f != "fingerprint")
   whole = f"; stages taken whole: {sorted(taken)}" if taken else ""
-  return f"restore_eval: {len(want)} stage files match{whole}; restored {sorted(os.listdir(dst))}"
+  return f"restore_eval: {len(want)} stage files match{whole}; restored {done}"
 
 
 def main(argv=None) -> None:

@@ -167,8 +167,11 @@ def decision_data(c: ConfigDict) -> ConfigDict:
   """Decision data at scale (a variant of a preset, e.g. ``configs/square_bimodal.py:full,decisions``):
   the branches stage on 2,000 decision states (calls 0..8) of 500 fresh episodes of the first
   evaluation checkpoint, 8 candidates x 2 continuations each (32,000 branch episodes), the data the
-  guides' learning curve (``experiments.learning_curve``) trains on."""
+  guides' learning curve (``experiments.learning_curve``) trains on. Its branches run on 1,024
+  refilled lanes, 256 states (4,096 branches) per compiled call."""
   c.branches.enabled = True
+  c.branches.lanes = 1024
+  c.branches.chunk = 256
   c.branches.epoch = int(c.eval.epochs[0])
   c.branches.num_episodes = 500
   c.branches.num_states = 2000

@@ -107,6 +107,11 @@ class BranchesSection:
       FR when it falls short by more, IR otherwise. Read by that stage only.
     num_episodes: episodes of checkpoint ``epoch`` the stage rolls out itself when it is not a
       rollouts checkpoint, the states' source (0: ``rollouts.episodes_per_checkpoint``).
+    lanes: 0 runs each batch of ``chunk`` states as one vmapped loop that lasts as long as its
+      longest branch; K > 0 runs the batch's branches on K refilled lanes (a finished branch's
+      lane takes the next; ``rollout.branch_lanes``), from recorded states (replayed states run
+      without). Give it a ``chunk`` whose chunk x num_candidates x num_continuations branches are
+      several times K.
   """
   enabled: bool = True
   epoch: int = 450
@@ -121,11 +126,13 @@ class BranchesSection:
   value_select: str = settings.added("held_out", as_before="last")
   label_margin: float = settings.added(0.25, as_before=0.25)
   num_episodes: int = settings.added(0, as_before=0)
+  lanes: int = settings.added(0, as_before=0)
 
   def __post_init__(self):
     if not self.enabled:
       return
     check = functools.partial(settings.check, owner=self)
+    check(self.lanes >= 0, field="lanes", msg=f"must be >= 0 (0: no lane refill), got {self.lanes}")
     settings.check_at_least_one(self, "num_states", "num_candidates", "num_continuations", "chunk", "value_steps")
     check(all(int(q) == q and q >= 0 for q in self.calls), field="calls",
           msg=f"call indices must be integers >= 0, got {tuple(self.calls)}")

@@ -120,6 +120,7 @@ def test_restore_eval_checks_rebuilt_stages_before_putting_files_back(tmp_path):
   att = np.arange(6, dtype=np.float32)
   stages(tmp_path / "returned", att)
   (tmp_path / "source" / "evaluation.partial" / "DP.npz").write_bytes(b"dp")
+  (tmp_path / "source" / "evaluation.partial" / "fingerprint").write_text("eval")
   restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={tmp_path / 'source' / 'digests.json'}"])
   assert sorted(json.loads((tmp_path / "source" / "digests.json").read_text())) == [
       "mil/attention.npz", "mil/fingerprint", "mil/params.msgpack"]
@@ -159,6 +160,7 @@ def test_restore_eval_takes_a_whole_returned_stage_only_when_its_files_check_out
   src = tmp_path / "source"
   (src / "evaluation.partial").mkdir(parents=True)
   (src / "evaluation.partial" / "DP.npz").write_bytes(b"dp")
+  (src / "evaluation.partial" / "fingerprint").write_text("eval")
   restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={src / 'digests.json'}"])
   import shutil
   shutil.copytree(tmp_path / "returned" / "branches", src / "branches")
@@ -174,3 +176,36 @@ def test_restore_eval_takes_a_whole_returned_stage_only_when_its_files_check_out
   with pytest.raises(SystemExit, match=r"missing: \['branches/branches.npz', 'branches/value_guide.msgpack'\]"):
     restore_eval.restore(str(tmp_path / "other"), str(src))
   assert not (tmp_path / "other" / "branches").exists() and not (tmp_path / "other" / "evaluation.partial").exists()
+
+
+def test_restore_eval_puts_back_a_cut_branches_stage_after_the_stages_before_it(tmp_path):
+  """A branches stage cut short on one machine (its fingerprint and finished batches) comes back on
+  another once the rebuilt stages match; a source with no unfinished stage is refused in one line."""
+  from benchmarks import restore_eval
+  from ppguide_jax import checkpoint
+
+  def mil(root, value=1.0):
+    (root / "mil").mkdir(parents=True)
+    checkpoint.save_arrays(str(root / "mil" / "attention.npz"), {"attention": np.full(4, value)})
+
+  mil(tmp_path / "returned")
+  src = tmp_path / "source"
+  src.mkdir()
+  restore_eval.main(["digest", f"--workdir={tmp_path / 'returned'}", f"--out={src / 'digests.json'}"])
+  with pytest.raises(SystemExit, match="holds no unfinished stage"):
+    restore_eval.restore(str(tmp_path / "returned"), str(src))
+  (src / "branches.partial" / "chunks").mkdir(parents=True)
+  (src / "branches.partial" / "fingerprint").write_text("branches-fp")
+  checkpoint.save_arrays(str(src / "branches.partial" / "chunks" / "0000.npz"), {"success": np.ones(3, bool)})
+  mil(tmp_path / "fresh")
+  msg = restore_eval.restore(str(tmp_path / "fresh"), str(src))
+  assert "restored ['chunks/0000.npz']" in msg
+  got = tmp_path / "fresh" / "branches.partial"
+  assert (got / "fingerprint").read_text() == "branches-fp"
+  np.testing.assert_array_equal(checkpoint.load_arrays(str(got / "chunks" / "0000.npz"))["success"], np.ones(3, bool))
+  assert "nothing restored" in restore_eval.restore(str(tmp_path / "fresh"), str(src))
+  # A rebuild that differs: nothing is put back.
+  mil(tmp_path / "other", value=2.0)
+  with pytest.raises(SystemExit, match=r"different: \['mil/attention.npz'\]"):
+    restore_eval.restore(str(tmp_path / "other"), str(src))
+  assert not (tmp_path / "other" / "branches.partial").exists()

@@ -148,6 +148,46 @@ def test_branches_from_recorded_states_start_from_the_bag_exactly(drift):
     rollout(drift["env"], drift["policy"], drift["params"][0], jax.random.key(0), 1, horizon=HORIZON, record_calls=(3,))
 
 
+@pytest.mark.parametrize("lanes", [1, 7, 1000])
+def test_lane_refill_branches_equal_the_vmapped_batch(drift, lanes):
+  """``lanes`` K > 0: the batch's S x N x R branches on K refilled lanes give the vmapped batch's
+  outcomes (success steps equal, final observations and candidates to rounding), with one lane,
+  fewer lanes than branches and more; states whose episode had ended (valid False) included."""
+  res, ci, ei, calls = (drift[k] for k in ("res", "ci", "ei", "calls"))
+  states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
+  kw = dict(ckpt_index=ci, batch=5)
+  fixed = jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], **kw))
+  refill = jax.device_get(run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"],
+                                          lanes=lanes, **kw))
+  assert not fixed.valid.all() and fixed.success.any() and not fixed.success.all()
+  np.testing.assert_array_equal(refill.success_step, fixed.success_step)
+  np.testing.assert_array_equal(refill.success, fixed.success)
+  np.testing.assert_array_equal(refill.valid, fixed.valid)
+  np.testing.assert_allclose(refill.obs, fixed.obs, rtol=0, atol=1e-6)
+  np.testing.assert_allclose(refill.cand_chunks, fixed.cand_chunks, rtol=0, atol=1e-5)
+  np.testing.assert_allclose(refill.final_obs, fixed.final_obs, rtol=0, atol=1e-4)  # the sampler rounds differently
+  with pytest.raises(ValueError, match="lanes must be a non-negative integer"):
+    run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], lanes=-1, **kw)
+
+
+def test_lane_refill_bound_and_a_stored_batch_of_the_other_runner(drift):
+  """The refill's loop bound ceil(E / K) * L; a batch stored by the vmapped runner is not taken by
+  the refill (the digest names the runner), so each runner's batches are its own."""
+  from ppguide_jax.rollout.branch import BatchStore
+  from ppguide_jax.rollout.branch_lanes import loop_steps
+  assert loop_steps(24, 7, 3) == 12 and loop_steps(24, 24, 3) == 3 and loop_steps(1, 4, 5) == 5
+  res, ci, ei, calls = (drift[k] for k in ("res", "ci", "ei", "calls"))
+  states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
+  kept = {}
+  store = BatchStore(load=lambda i, d: kept.get((i, d)), save=lambda i, d, a: kept.__setitem__((i, d), a))
+  run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], ckpt_index=ci, batch=5,
+                  store=store)
+  n = len(kept)
+  run_branches_at(drift["fn"], drift["stacked"], states, calls, drift["branch_key"], ckpt_index=ci, batch=5,
+                  store=store, lanes=4)
+  assert n > 0 and len(kept) == 2 * n
+
+
 def test_an_interrupted_branch_run_resumes_from_its_stored_batches(drift, tmp_path):
   """``store``: every batch run is saved; a second run with the same arguments takes them all back
   (nothing saved again) and gives the same result; other branch keys (other per-state arguments)

@@ -141,7 +141,7 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, st
   key_branch = jax.random.fold_in(key, _KEY_BRANCH)
   if states is not None:  # the rollouts' own carries: each branch starts from its bag's exact state
     res = branch_lib.run_branches_at(fn, params, states, sel.call, key_branch, batch=int(b.chunk), desc="branches",
-                                     store=store)
+                                     store=store, lanes=int(b.lanes))
   else:
     # The prefix executes the bag's recorded chunks (no sampling before the branch point): the
     # state is the rollout's own, up to the physics' last bits in another compiled program.

@@ -145,6 +145,15 @@ class BranchFn(NamedTuple):
       ``branch(p, e, c, k) == at_state(p, replay(p, e, c), c, k)``.
     replay: ``replay(params, episode_key, call, prefix_chunks=None) -> StepCarry``, the
       episode's state before call c.
+    candidates: ``candidates(params, carry, key) -> (cand_chunks (N, T_p, act_dim), key_cont)``,
+      the candidates ``at_state`` samples and the key its continuations fold r into.
+    lane_init: ``lane_init(params, carry, cand_chunks) -> (obs (T_o, obs_dim), ctrl_state,
+      cand_actions (N, T_a, act_dim))``: the condition, the continuation's state and the
+      candidates' raw actions at the branch.
+    lane_call: ``lane_call(params, ctrl_state, carry, j, call, actions, key_r) -> (ctrl_state,
+      carry)``, call j of one branch (candidate ``actions`` (T_a, act_dim) raw at j == call):
+      ``from_state``'s lanes repeat it from j = call while j < L and the carry is not done
+      (``rollout.branch_lanes`` refills lanes with it).
     num_calls: L = ceil(horizon / T_a); valid call indices are 0..L-1.
     horizon, num_candidates, num_continuations: N and R, static.
   """
@@ -153,6 +162,9 @@ class BranchFn(NamedTuple):
   from_state: Callable[..., BranchResult]
   at_state: Callable[..., BranchResult]
   replay: Callable[..., StepCarry]
+  candidates: Callable[..., tuple]
+  lane_init: Callable[..., Any]
+  lane_call: Callable[..., tuple]
   num_calls: int
   horizon: int
   num_candidates: int
@@ -231,33 +243,50 @@ def _check_chunks(s: _Setup, cand_chunks: jax.Array) -> None:
                      f"act_dim={c.act_dim}), got {cand_chunks.shape}")
 
 
+def _lane_call(s: _Setup, params: PolicyParams, cs: Any, cr: StepCarry, j: jax.Array, call: jax.Array,
+               actions: jax.Array, key_r: jax.Array) -> tuple[Any, StepCarry]:
+  """Call ``j`` of one branch that left its state at call ``call``: the continuation's call (keys
+  from ``fold_in(key_r, j)``), with the candidate's raw ``actions`` (T_a, act_dim) executed instead
+  and the controller state ``cs`` kept when ``j == call``. Returns (controller state, carry)."""
+  c, cont = s.policy.config, s.cont
+  key_begin, key_steps = jax.random.split(jax.random.fold_in(key_r, j))
+  is_cand = j == call
+  cs_new, plan = cont.begin(params, cs, cr, key_begin)
+
+  def step(y, xs):
+    cs_i, cr_i = y
+    i, k = xs
+    cs_i, a = cont.act(params, cs_i, plan, cr_i, i, k)
+    cr_i, _ = s.env_step(cr_i, jnp.where(is_cand, actions[i], a))
+    return (cs_i, cr_i), None
+
+  (cs_new, cr), _ = jax.lax.scan(step, (cs_new, cr),
+                                 (jnp.arange(c.action_horizon), jax.random.split(key_steps, c.action_horizon)))
+  return jax.tree.map(lambda old, new: jnp.where(is_cand, old, new), cs, cs_new), cr
+
+
 def _continue_lane(s: _Setup, params: PolicyParams, carry: StepCarry, call: jax.Array, ctrl0: Any,
                    actions: jax.Array, key_r: jax.Array) -> StepCarry:
   """One branch from ``carry`` at call ``call`` (() int32): the candidate's ``actions`` (T_a,
   act_dim) raw at that call, then the continuation (controller state ``ctrl0``, keys from
   ``key_r``) call by call until the episode is done or L calls are reached; the final carry."""
-  c, L, cont = s.policy.config, s.num_calls, s.cont
 
   def body(x):
     j, cs, cr = x
-    key_begin, key_steps = jax.random.split(jax.random.fold_in(key_r, j))
-    is_cand = j == call
-    cs_new, plan = cont.begin(params, cs, cr, key_begin)
-
-    def step(y, xs):
-      cs_i, cr_i = y
-      i, k = xs
-      cs_i, a = cont.act(params, cs_i, plan, cr_i, i, k)
-      cr_i, _ = s.env_step(cr_i, jnp.where(is_cand, actions[i], a))
-      return (cs_i, cr_i), None
-
-    (cs_new, cr), _ = jax.lax.scan(step, (cs_new, cr),
-                                   (jnp.arange(c.action_horizon), jax.random.split(key_steps, c.action_horizon)))
-    cs = jax.tree.map(lambda old, new: jnp.where(is_cand, old, new), cs, cs_new)
+    cs, cr = _lane_call(s, params, cs, cr, j, call, actions, key_r)
     return j + 1, cs, cr
 
-  _, _, final = jax.lax.while_loop(lambda x: (x[0] < L) & ~x[2].done, body, (call, ctrl0, carry))
+  _, _, final = jax.lax.while_loop(lambda x: (x[0] < s.num_calls) & ~x[2].done, body, (call, ctrl0, carry))
   return final
+
+
+def _lane_init(s: _Setup, params: PolicyParams, carry: StepCarry, cand_chunks: jax.Array) -> tuple:
+  """``BranchFn.lane_init``: (the condition (T_o, obs_dim) at ``carry``, the continuation's state
+  there, the candidates' raw actions (N, T_a, act_dim))."""
+  c = s.policy.config
+  cond = s.policy.cond_from_obs(params, carry.history[None])
+  return (cond.reshape(c.obs_horizon, c.obs_dim), s.cont.init(params, carry.state),
+          s.policy.executed(params, cand_chunks))
 
 
 def _from_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, cand_chunks: jax.Array,
@@ -265,11 +294,8 @@ def _from_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, cand_ch
   """``BranchFn.from_state``: the N x R branches of ``cand_chunks`` (N, T_p, act_dim) from ``carry``."""
   _check_chunks(s, cand_chunks)
   _check_concrete_call(call, s.num_calls)
-  c = s.policy.config
   call = jnp.asarray(call, jnp.int32)
-  cond = s.policy.cond_from_obs(params, carry.history[None])
-  ctrl0 = s.cont.init(params, carry.state)
-  cand_actions = s.policy.executed(params, cand_chunks)  # (N, T_a, act_dim) raw
+  obs, ctrl0, cand_actions = _lane_init(s, params, carry, cand_chunks)
 
   def lane(actions: jax.Array, r: jax.Array):
     final = _continue_lane(s, params, carry, call, ctrl0, actions, jax.random.fold_in(key_cont, r))
@@ -278,7 +304,7 @@ def _from_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, cand_ch
   over_r = jax.vmap(lane, in_axes=(None, 0))
   success_step, final_obs = jax.vmap(over_r, in_axes=(0, None))(cand_actions, jnp.arange(s.num_continuations))
   return BranchResult(success=success_step <= s.horizon, success_step=success_step, cand_chunks=cand_chunks,
-                      obs=cond.reshape(c.obs_horizon, c.obs_dim), valid=~carry.done, final_obs=final_obs)
+                      obs=obs, valid=~carry.done, final_obs=final_obs)
 
 
 def _from_chunks(s: _Setup, params: PolicyParams, episode_key: jax.Array, call, cand_chunks: jax.Array,
@@ -290,13 +316,20 @@ def _from_chunks(s: _Setup, params: PolicyParams, episode_key: jax.Array, call, 
   return _from_state(s, params, _replay(s, params, episode_key, call, prefix_chunks), call, cand_chunks, key_cont)
 
 
-def _at_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, key: jax.Array) -> BranchResult:
-  """``BranchFn.at_state``: N candidates (N, T_p, act_dim) sampled at ``carry``, then their branches."""
+def _candidates(s: _Setup, params: PolicyParams, carry: StepCarry, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """``BranchFn.candidates``: (the N candidates (N, T_p, act_dim) sampled at ``carry`` with
+  ``fold_in(key_cand, n)``, the continuation key ``key_cont``), ``key_cand, key_cont = split(key)``."""
   key_cand, key_cont = jax.random.split(key)
   cond = s.policy.cond_from_obs(params, carry.history[None])
   keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key_cand, jnp.arange(s.num_candidates))
   chunks = jax.vmap(lambda k: s.policy.sample_chunk(params, cond, k, guide_mask=s.no_guide,
                                                     stochastic_steps=s.stochastic_steps)[0])(keys)
+  return chunks, key_cont
+
+
+def _at_state(s: _Setup, params: PolicyParams, carry: StepCarry, call, key: jax.Array) -> BranchResult:
+  """``BranchFn.at_state``: N candidates (N, T_p, act_dim) sampled at ``carry``, then their branches."""
+  chunks, key_cont = _candidates(s, params, carry, key)
   return _from_state(s, params, carry, call, chunks, key_cont)
 
 
@@ -348,8 +381,16 @@ def make_branch_fn(env: Env, policy: DiffusionPolicy, *, horizon: int, num_candi
              prefix_chunks: Optional[jax.Array] = None) -> BranchResult:
     return _at_state(s, params, _replay(s, params, episode_key, call, prefix_chunks), call, key)
 
+  def candidates(params: PolicyParams, carry: StepCarry, key: jax.Array) -> tuple:
+    return _candidates(s, params, carry, key)
+
+  def lane_call(params: PolicyParams, cs: Any, carry: StepCarry, j, call, actions: jax.Array,
+                key_r: jax.Array) -> tuple:
+    return _lane_call(s, params, cs, carry, j, call, actions, key_r)
+
   return BranchFn(branch=branch, from_chunks=from_chunks, from_state=from_state, at_state=at_state,
-                  replay=replay, num_calls=L, horizon=int(horizon), num_candidates=num_candidates,
+                  replay=replay, candidates=candidates, lane_init=lambda params, carry, chunks: _lane_init(s, params, carry, chunks),
+                  lane_call=lane_call, num_calls=L, horizon=int(horizon), num_candidates=num_candidates,
                   num_continuations=num_continuations)
 
 
@@ -533,7 +574,7 @@ def run_branches(branch_fn: BranchFn, params: PolicyParams, episode_keys, calls,
 
 def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry, calls, key: jax.Array, *,
                     ckpt_index=None, batch: int = 256, desc: Optional[str] = None,
-                    store: Optional[BatchStore] = None) -> BranchResult:
+                    store: Optional[BatchStore] = None, lanes: int = 0) -> BranchResult:
   """``run_branches`` from given states: no prefix replay, each branch starts from ``states``.
 
   Args:
@@ -545,19 +586,26 @@ def run_branches_at(branch_fn: BranchFn, params: PolicyParams, states: StepCarry
     split into candidate and continuation keys as ``BranchFn.at_state`` does, so a state whose
     replay is exact gives the same branches either way.
     store: a BatchStore: finished batches are kept there and a rerun takes them back (resume).
+    lanes: 0 runs each batch as one vmapped while loop (it lasts as long as the batch's longest
+      branch); K > 0 runs the batch's S x N x R branches on K refilled lanes
+      (``rollout.branch_lanes``: a finished branch's lane takes the next one). The outcomes agree
+      up to XLA's rounding in the other program; stored batches of one are not taken by the other.
   """
   calls = _check_call_array(calls)
   _check_call_range(branch_fn, calls)
   lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(states)}
   if lead != {calls.size}:
     raise ValueError(f"states must have a leading axis S={calls.size} (one carry per call), got {sorted(lead, key=str)}")
-  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, batch, desc, (states,), (), store)
+  if not isinstance(lanes, (int, np.integer)) or lanes < 0:
+    raise ValueError(f"lanes must be a non-negative integer (0: no lane refill), got {lanes!r}")
+  return _run_states(branch_fn, "state", params, calls, key, ckpt_index, batch, desc, (states,), (), store,
+                     lanes=int(lanes))
 
 
 def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key, ckpt_index, batch: int, desc,
-                before: tuple, after: tuple, store: Optional[BatchStore] = None) -> BranchResult:
-  """The batched, sharded run of ``_batched(branch_fn, start)`` on S states; per-state arguments
-  ``before`` + (calls, branch keys) + ``after``."""
+                before: tuple, after: tuple, store: Optional[BatchStore] = None, lanes: int = 0) -> BranchResult:
+  """The batched, sharded run of ``_batched(branch_fn, start)`` (or, from states with ``lanes``,
+  the lane refill's) on S states; per-state arguments ``before`` + (calls, branch keys) + ``after``."""
   S = calls.shape[0]
   groups = _checkpoint_groups(params, ckpt_index, calls)
   state_keys = np.asarray(jax.random.key_data(
@@ -572,7 +620,11 @@ def _run_states(branch_fn: BranchFn, start: str, params, calls: np.ndarray, key,
   # What the digest of a stored batch adds to its per-state arguments: how the branches run.
   salt = (f"{start}|L={branch_fn.num_calls}|H={branch_fn.horizon}|N={branch_fn.num_candidates}"
           f"|R={branch_fn.num_continuations}")
-  return _run_batches(_batched(branch_fn, start), params, work, per_state, size, sharded, replicated, S, store, salt)
+  fn = _batched(branch_fn, start)
+  if lanes:
+    from ppguide_jax.rollout.branch_lanes import batched_refill  # it imports this module
+    fn, salt = batched_refill(branch_fn, lanes), salt + f"|lanes={lanes}"
+  return _run_batches(fn, params, work, per_state, size, sharded, replicated, S, store, salt)
 
 
 def _put(out: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
