@@ -18,7 +18,7 @@ evaluation (the target: branches within 1.5x of its episodes / s), the first cal
 (compile included) and, for the branches, how many outcomes the two runners share.
 
 The states: a rollout of --source_episodes episodes recording the carries before --calls (the
-stage's ``calls``), S states picked in order (episode-major), N = --candidates x R =
+stage's ``calls``), S states spread over the episodes, N = --candidates x R =
 --continuations branches each. Weights: a random-weight policy of the flag sizes in ``square``
 with a SYNTHETIC success (``benchmarks.evaluation.SyntheticSuccess``: with probability share an
 episode succeeds at a step uniform in [first, last], from its reset key; a branch inherits its
@@ -90,13 +90,15 @@ def _setup(args):
 
 
 def _states(env, policy, params, args):
-  """(carries (S, ...), calls (S,)): the first S of the recorded (episode, call) pairs."""
+  """(carries (S, ...), calls (S,)): state i is episode i mod E at the recorded call (i // E) mod
+  len(calls), so the states spread over all E source episodes."""
+  if args.states > args.source_episodes * len(args.calls):
+    raise SystemExit(f"--states={args.states}: only {args.source_episodes * len(args.calls)} recorded states "
+                     "(--source_episodes x --calls)")
   res = jax.device_get(jax.jit(lambda p, k: rollout(env, policy, p, k, args.source_episodes,
                                                     record_calls=tuple(args.calls)))(params, jax.random.key(args.seed + 3)))
-  e, k = np.meshgrid(np.arange(args.source_episodes), np.arange(len(args.calls)), indexing="ij")
-  e, k = e.ravel()[:args.states], k.ravel()[:args.states]
-  if e.size < args.states:
-    raise SystemExit(f"--states={args.states}: only {e.size} recorded states (--source_episodes x --calls)")
+  i = np.arange(args.states)
+  e, k = i % args.source_episodes, (i // args.source_episodes) % len(args.calls)
   return jax.tree.map(lambda x: np.asarray(x)[e, k], res.states), np.asarray(args.calls)[k].astype(np.int32)
 
 
