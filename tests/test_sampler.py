@@ -138,3 +138,36 @@ def test_guide_mask_kinds_and_errors():
     draw(jax.random.key(0), batch=2, guide_mask=jnp.ones(7, bool))
   with pytest.raises(ValueError, match="sampler method"):
     draw(jax.random.key(0), batch=2, method="euler")
+
+
+def test_guidance_adds_to_eps_on_every_step_when_no_mask_is_given():
+  """A guidance term d is added to the model's eps (eps + d, not eps - d), on every step when
+  guidance comes without a mask: the guided draw of an eps model equals the unguided draw of the
+  model eps + d, and differs from eps - d."""
+  d = 0.05
+
+  def shifted(sign):
+    return lambda abar, x, t, cond: exact_eps(abar, x, t, cond) + sign * d
+
+  def sample(apply_fn, **kw):
+    return sampler_lib.sample(apply_fn, SCHED.alphas_cumprod, jnp.zeros((8, 1)), jax.random.key(5), SCHED,
+                              action_shape=(2, 1), **kw)
+
+  guided = sample(exact_eps, guidance=lambda cond, x, k: jnp.full_like(x, d))
+  np.testing.assert_allclose(guided, sample(shifted(+1)), rtol=0, atol=1e-5)
+  assert not np.allclose(guided, sample(shifted(-1)), atol=1e-3)
+  assert not np.allclose(guided, sample(exact_eps), atol=1e-3)
+
+
+def test_sampler_clips_predicted_x0_by_default():
+  """``clip_sample`` defaults to True: with an eps model of 0 the predicted x0 = x_t / sqrt(abar)
+  is far outside [-1, 1] at the first steps, so clipping changes the draw."""
+  zero_eps = lambda abar, x, t, cond: jnp.zeros_like(x)
+
+  def sample(**kw):
+    return sampler_lib.sample(zero_eps, SCHED.alphas_cumprod, jnp.zeros((8, 1)), jax.random.key(6), SCHED,
+                              action_shape=(2, 1), **kw)
+
+  default = sample()
+  np.testing.assert_array_equal(default, sample(clip_sample=True))
+  assert not np.allclose(default, sample(clip_sample=False), atol=1e-3)
