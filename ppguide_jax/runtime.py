@@ -37,3 +37,48 @@ def request_deterministic_gpu() -> bool:
     return False
   os.environ["XLA_FLAGS"] = (flags + " " + DETERMINISTIC_FLAG).strip()
   return True
+
+
+# XLA compilations of this process, from jax.monitoring's events: the programs compiled (or taken
+# from the persistent compilation cache: that is inside the backend-compile event too) and the
+# seconds of tracing, lowering and compiling. A stage's runs record the difference over the stage.
+_COMPILE_DURATIONS = {"/jax/core/compile/backend_compile_duration": ("compiles", "compile_s"),
+                      "/jax/core/compile/jaxpr_trace_duration": (None, "trace_s"),
+                      "/jax/core/compile/jaxpr_to_mlir_module_duration": (None, "lower_s")}
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_totals = {"compiles": 0, "compile_s": 0.0, "trace_s": 0.0, "lower_s": 0.0, "cache_hits": 0}
+_tracking = False
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+  count, seconds = _COMPILE_DURATIONS.get(event, (None, None))
+  if seconds is not None:
+    _totals[seconds] += float(duration)
+  if count is not None:
+    _totals[count] += 1
+
+
+def _on_event(event: str, **_) -> None:
+  if event == _CACHE_HIT:
+    _totals["cache_hits"] += 1
+
+
+def track_compiles() -> None:
+  """Starts counting this process's compilations (idempotent; read with ``compile_totals``)."""
+  global _tracking
+  if not _tracking:
+    import jax
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+    jax.monitoring.register_event_listener(_on_event)
+    _tracking = True
+
+
+def compile_totals() -> dict:
+  """{compiles, compile_s, trace_s, lower_s, cache_hits} since ``track_compiles`` (a copy)."""
+  return dict(_totals)
+
+
+def compile_since(before: dict) -> dict:
+  """``compile_totals()`` minus ``before`` (seconds rounded to 0.1 ms)."""
+  now = compile_totals()
+  return {k: (round(now[k] - before[k], 4) if isinstance(now[k], float) else now[k] - before[k]) for k in now}

@@ -114,6 +114,9 @@ def test_stage_time_is_summed_over_the_runs_that_worked_on_it(work):
   assert len(rec["runs"]) == 2 and all(r["wall_s"] > 0 for r in rec["runs"])
   assert rec["wall_s"] == pytest.approx(sum(r["wall_s"] for r in rec["runs"]))
   assert {r["backend"] for r in rec["runs"]} == {"cpu"}
+  # Each run records what it compiled: the training step at least, in less than the run's time.
+  c = [r["compile"] for r in rec["runs"]]
+  assert all(x["compiles"] >= 1 and 0 < x["compile_s"] + x["trace_s"] < r["wall_s"] for x, r in zip(c, rec["runs"]))
   assert not os.path.exists(os.path.join(work["work"], "policy", workdir_lib.RUNS_FILE))
   from benchmarks import sweep as sweep_figure
   data = sweep_figure.collect(str(work["work"]))

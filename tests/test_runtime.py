@@ -37,3 +37,24 @@ def test_too_late_request_warns_and_returns_false():
   out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
   assert out.returncode == 0 and out.stdout.strip().endswith("False"), out.stderr[-3000:]
   assert "GPU results may vary" in out.stderr
+
+
+def test_compile_totals_count_a_new_program_once():
+  """A jitted function compiles once for a shape (one program, some seconds), not again when it is
+  called again, and once more for a new shape."""
+  import jax
+  import jax.numpy as jnp
+  from ppguide_jax import runtime
+  runtime.track_compiles()
+  runtime.track_compiles()  # idempotent: one listener, events counted once
+  f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 0.125)
+  x3, x5 = jax.block_until_ready((jnp.ones((3,)), jnp.ones((5,))))  # their own programs, before
+  before = runtime.compile_totals()
+  f(x3).block_until_ready()
+  first = runtime.compile_since(before)
+  f(x3).block_until_ready()
+  again = runtime.compile_since(before)
+  f(x5).block_until_ready()
+  other = runtime.compile_since(before)
+  assert first["compiles"] == 1 and first["compile_s"] > 0 and first["trace_s"] > 0
+  assert again["compiles"] == 1 and other["compiles"] == 2

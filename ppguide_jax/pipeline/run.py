@@ -22,6 +22,7 @@ import ml_collections
 
 from ppguide_jax import checkpoint
 from ppguide_jax import config as config_lib
+from ppguide_jax import runtime
 from ppguide_jax.diffusion.policy import DiffusionPolicy
 from ppguide_jax.evaluate import get_method, method_episodes
 from ppguide_jax.pipeline.adapters import log, make_task_env, policy_config
@@ -75,6 +76,7 @@ def run(cfg: ml_collections.ConfigDict, workdir: str, until: str | None = None,
         raise
       return _read_only(wd, plan, e)
     _enable_compilation_cache(root)
+    runtime.track_compiles()
     save_config(wd.root, cfg)
     d, timings = _run_plan(wd, plan, Context(cfg=typed, env=env, policy=policy, root=wd.root, dirs={},
                                              timings={}, eval_order=eval_order))
@@ -216,25 +218,27 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
   runs = wd.earlier_runs(name)
   if runs:
     log(f"[{name}] resuming after {len(runs)} interrupted run(s) ({sum(r['wall_s'] for r in runs):.1f} s so far)")
-  start = time.time()
+  start, compiled = time.time(), runtime.compile_totals()
   try:
     summary = stage.fn(ctx, part)
   except BaseException as e:
     if os.path.isdir(part):
-      wd.save_runs(name, runs + [_this_run(time.time() - start)])
+      wd.save_runs(name, runs + [_this_run(time.time() - start, compiled)])
     if isinstance(e, _READ_ERRORS):
       unreadable = _unreadable_file(wd, name, e)
       if unreadable is not None:
         raise unreadable from e
     raise
   wall = time.time() - start
-  runs = runs + [_this_run(wall)]
+  runs = runs + [_this_run(wall, compiled)]
   total = sum(r["wall_s"] for r in runs)
   wd.commit(name, total, summary, runs)
   ctx.ran.add(name)
   ctx.timings[name] = total
   over = f" ({total:.1f} s over {len(runs)} runs)" if len(runs) > 1 else ""
-  log(f"[{name}] done in {wall:.1f} s{over}: {_short(summary)}")
+  c = runs[-1]["compile"]
+  log(f"[{name}] done in {wall:.1f} s{over}, of which compiling {c['compile_s'] + c['trace_s'] + c['lower_s']:.1f} s "
+      f"({c['compiles']} programs, {c['cache_hits']} from the compilation cache): {_short(summary)}")
   return wd.done_dir(name)
 
 
@@ -242,9 +246,12 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
 _READ_ERRORS = (checkpoint.CheckpointError, ValueError, FileNotFoundError, EOFError)
 
 
-def _this_run(wall_s: float) -> dict:
+def _this_run(wall_s: float, compiled: dict) -> dict:
+  """One process's run of a stage: its wall time, where it ran, and what it compiled (``runtime.
+  compile_since(compiled)``: programs, cache hits, seconds tracing, lowering and compiling)."""
   return {"wall_s": wall_s, "pid": os.getpid(), "host": socket.gethostname(), "backend": jax.default_backend(),
-          "device": jax.devices()[0].device_kind, "ended": time.strftime("%Y-%m-%d %H:%M:%S")}
+          "device": jax.devices()[0].device_kind, "ended": time.strftime("%Y-%m-%d %H:%M:%S"),
+          "compile": runtime.compile_since(compiled)}
 
 
 def _unreadable_file(wd: Workdir, stage: str, e: Exception) -> PipelineError | None:
