@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppguide_jax import checkpoint
+from ppguide_jax import checkpoint, runtime
 from ppguide_jax.evaluate import TEST_SPLIT, VAL_SPLIT, call_shape, evaluator_key, get_method, method_cells, method_episodes
 from ppguide_jax.pipeline import artifacts
 from ppguide_jax.evaluate.shift import make_first_call_shift, match_scale, pooled_shift
@@ -75,7 +75,7 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     # time counts the earlier runs' batches.
     caches = [os.path.join(out, f"{name}.{phase}") for phase in ("val", "test")]
     earlier_s = sum(batches_wall_s(c) for c in caches)
-    start = time.time()
+    start, compiled = time.time(), runtime.compile_totals()
     result, cell = _choose_cell(cfg, (env, policy), method, (fn, params, guide_params, mask), val_keys, cells,
                                 rep_alt, out, batch, caches[0])
     test = run_cell(fn, params, guide_params, mask, test_keys, cell.z_index, cell.w_sr, cell.w_fr, cfg.eval.chunk,
@@ -91,8 +91,10 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     checkpoint.save_arrays(path, result)
     for c in caches:
       clear_batches(c)
+    c = runtime.compile_since(compiled)
     log(f"[evaluation] {name}: test success {test.mean():.3f} over {test.size} episodes "
-        f"({n_items / wall:.1f} episodes/s incl. compile)")
+        f"({n_items / wall:.1f} episodes/s incl. compile; this run compiled {c['compiles']} programs in "
+        f"{c['compile_s'] + c['trace_s'] + c['lower_s']:.1f} s, {c['cache_hits']} from the compilation cache)")
   for name in cfg.eval.methods:
     r = checkpoint.load_arrays(os.path.join(out, f"{name}.npz"))
     summary[name] = float(r["test"].mean())
