@@ -25,7 +25,7 @@ from ppguide_jax.analysis.branch_summary import auc_summary
 from ppguide_jax.guidance.classifier import train_guide_classifiers
 from ppguide_jax.mil.relabel import FR, IR, SR
 from ppguide_jax.pipeline.adapters import guide_config, stage_key
-from ppguide_jax.pipeline.branches import _score_classifiers, _value_folds, _value_rows
+from ppguide_jax.pipeline.branches import score_classifiers, value_folds, value_rows
 from ppguide_jax.sections import RunConfig
 
 
@@ -45,7 +45,7 @@ def branch_labels(success: np.ndarray, margin: float) -> np.ndarray:
 
 def _fit(cfg, policy, obs, cands, labels, key):
   """The paper's classifier on the (state, candidate) rows of ``labels`` (S, N); a stack of one."""
-  o, a, _ = _value_rows(obs, cands, np.zeros(labels.shape, np.float32))
+  o, a, _ = value_rows(obs, cands, np.zeros(labels.shape, np.float32))
   params, losses = train_guide_classifiers(key, o, a, labels.reshape(1, -1), guide_config(cfg),
                                            alphas_cumprod=policy.schedule.alphas_cumprod,
                                            learning_rate=cfg.classifier.learning_rate)
@@ -62,7 +62,7 @@ def stage_branch_labels(cfg: RunConfig, policy, branches_dir: str, out: str) -> 
                      f"branches.label_margin={cfg.branches.label_margin:g}: nothing to learn SR / FR from")
   key = jax.random.fold_in(stage_key(cfg, "classifiers"), 2)  # its own stream (the truth guide has 1)
   s = succ.shape[0]
-  fold = _value_folds(np.asarray(b["bag"]), s, jax.random.fold_in(key, 0))
+  fold = value_folds(np.asarray(b["bag"]), s, jax.random.fold_in(key, 0))
   apply = guide_config(cfg).model().apply
   oof = np.full(labels.shape, np.nan, np.float32)
   for f in (0, 1):
@@ -70,7 +70,7 @@ def stage_branch_labels(cfg: RunConfig, policy, branches_dir: str, out: str) -> 
     if not test.any() or not train.any() or not np.isin(labels[train], (SR, FR)).any():
       continue
     p, _ = _fit(cfg, policy, obs[train], cands[train], labels[train], jax.random.fold_in(key, 1 + f))
-    oof[test] = _score_classifiers(apply, p, obs[test], cands[test])[0]
+    oof[test] = score_classifiers(apply, p, obs[test], cands[test])[0]
   scored = ~np.isnan(oof).any(-1)
   auc = (auc_summary(oof[scored], succ[scored], jax.random.fold_in(key, 3)) if scored.sum() >= 2
          else {"auc": float("nan"), "states": int(scored.sum())})

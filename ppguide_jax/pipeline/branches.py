@@ -51,8 +51,11 @@ from ppguide_jax.sections import RunConfig
 _KEY_STATES, _KEY_BRANCH, _KEY_STATS, _KEY_VALUE, _KEY_OBS_ONLY, _KEY_EPISODES = 0, 1, 2, 3, 4, 5
 
 
-def _score_classifiers(apply, params, obs, cands):
-  """(Z, S, N) log P(SR) - log P(FR) at k = 0 of every candidate under every z classifier."""
+def score_classifiers(apply, params, obs, cands):
+  """(Z, S, N) log P(SR) - log P(FR) at k = 0 of every candidate under every z classifier.
+
+  ``apply(params, obs (B, T_o, obs_dim), actions (B, T_p, act_dim), k (B,))``, ``params`` stacked
+  over Z classifiers; ``obs`` (S, T_o, obs_dim) the states, ``cands`` (S, N, T_p, act_dim)."""
   s, n = cands.shape[:2]
   o = jnp.repeat(jnp.asarray(obs)[:, None], n, 1).reshape((s * n,) + obs.shape[1:])
   a = jnp.asarray(cands).reshape((s * n,) + cands.shape[2:])
@@ -61,7 +64,9 @@ def _score_classifiers(apply, params, obs, cands):
   return np.asarray(logp[..., SR] - logp[..., FR]).reshape(-1, s, n)
 
 
-def _value_rows(obs, cands, rate):
+def value_rows(obs, cands, rate):
+  """One training row per candidate: (obs (S * N, T_o, obs_dim), cands (S * N, T_p, act_dim),
+  rate (S * N,)) from obs (S, T_o, obs_dim), cands (S, N, T_p, act_dim) and rate (S, N)."""
   s, n = cands.shape[:2]
   return (np.repeat(obs[:, None], n, 1).reshape((s * n,) + obs.shape[1:]),
           cands.reshape((s * n,) + cands.shape[2:]), rate.reshape(-1))
@@ -160,7 +165,7 @@ def _branch_states(cfg, env, policy, rollouts_dir: str, policy_dir: str, key, st
 def _guide_aucs(cfg, policy, mil_dir, cls_params, obs, cands, succ, key_stats) -> tuple:
   """Does the guide rank actions: (auc dict, classifier scores (Z, S, N), MIL attention (S, N))."""
   s, n = cands.shape[:2]
-  cls_scores = _score_classifiers(guide_config(cfg).model().apply, cls_params, obs, cands)
+  cls_scores = score_classifiers(guide_config(cfg).model().apply, cls_params, obs, cands)
   auc = {}
   for zi, z in enumerate(cfg.z_grid):
     auc[f"classifier z={float(z):g}"] = auc_summary(cls_scores[zi], succ, jax.random.fold_in(key_stats, 10 + zi))
@@ -182,7 +187,7 @@ def _entropy(rate) -> float:
   return float(np.mean(-(p * np.log(p) + (1 - p) * np.log(1 - p))))
 
 
-def _value_folds(bag, s: int, key) -> np.ndarray:
+def value_folds(bag, s: int, key) -> np.ndarray:
   """(S,) fold 0/1 of each state, by episode: the states of one bag (its calls at several positions)
   share their history, so a state scored out of fold must not have a sibling in the training fold."""
   by_bag = np.unique(bag).size >= 2
@@ -207,7 +212,7 @@ def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) 
   rate = succ.mean(-1)
   abar = policy.schedule.alphas_cumprod
   key_value = jax.random.fold_in(key, _KEY_VALUE)
-  fold = _value_folds(bag, s, jax.random.fold_in(key_value, 0))
+  fold = value_folds(bag, s, jax.random.fold_in(key_value, 0))
   select = cfg.branches.value_select
   train_kw = dict(alphas_cumprod=abar, learning_rate=cfg.classifier.learning_rate)
   summary = {"select": select, "steps": int(vc.steps)}
@@ -216,8 +221,8 @@ def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) 
     curves = []
     for f in (0, 1):
       train, test = fold != f, fold == f
-      _, (_, held) = train_value_guide(jax.random.fold_in(key_value, 1 + f), *_value_rows(obs[train], cands[train],
-                                       rate[train]), vc, val=_value_rows(obs[test], cands[test], rate[test]), **train_kw)
+      _, (_, held) = train_value_guide(jax.random.fold_in(key_value, 1 + f), *value_rows(obs[train], cands[train],
+                                       rate[train]), vc, val=value_rows(obs[test], cands[test], rate[test]), **train_kw)
       curves.append(np.asarray(held))
     curve = np.mean(curves, 0)
     best = int(np.argmin(curve)) + 1
@@ -229,12 +234,12 @@ def _value_guide(cfg, policy, obs, cands, succ, bag, key, key_stats, auc: dict) 
       train, test = fold != f, fold == f
       if not test.any() or not train.any():
         continue
-      vp, _ = train_value_guide(jax.random.fold_in(key_value, 1 + f), *_value_rows(obs[train], cands[train], rate[train]),
+      vp, _ = train_value_guide(jax.random.fold_in(key_value, 1 + f), *value_rows(obs[train], cands[train], rate[train]),
                                 vc, **train_kw)
-      value_oof[test] = _score_classifiers(vc.model().apply, jax.tree.map(lambda x: x[None], vp),
+      value_oof[test] = score_classifiers(vc.model().apply, jax.tree.map(lambda x: x[None], vp),
                                            obs[test], cands[test])[0]
     auc["value guide (out of fold)"] = auc_summary(value_oof, succ, jax.random.fold_in(key_stats, 4))
-  value_params, value_losses = train_value_guide(jax.random.fold_in(key_value, 9), *_value_rows(obs, cands, rate), vc,
+  value_params, value_losses = train_value_guide(jax.random.fold_in(key_value, 9), *value_rows(obs, cands, rate), vc,
                                                  **train_kw)
   return value_params, value_losses, value_oof, summary
 
@@ -355,7 +360,7 @@ def fresh_state_aucs(cfg: RunConfig, env, policy, rollouts_dir: str, policy_dir:
   key_stats = jax.random.fold_in(key, _KEY_STATS)
   auc = {}
   for i, (label, (apply, params)) in enumerate(guides.items()):
-    auc[label] = auc_summary(_score_classifiers(apply, params, obs, cands)[0], succ, jax.random.fold_in(key_stats, i))
+    auc[label] = auc_summary(score_classifiers(apply, params, obs, cands)[0], succ, jax.random.fold_in(key_stats, i))
   rand = np.asarray(jax.random.normal(jax.random.fold_in(key_stats, 1000), succ.shape[:2]))
   auc["random (control)"] = auc_summary(rand, succ, jax.random.fold_in(key_stats, 1001))
   return {"epoch": int(epoch), "states": int(succ.shape[0]), "calls": sorted({int(c) for c in np.asarray(sel.call)}),

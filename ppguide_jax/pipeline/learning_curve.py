@@ -27,7 +27,7 @@ import numpy as np
 from ppguide_jax.analysis.branch_summary import auc_summary
 from ppguide_jax.guidance.classifier import GuideTrainConfig, train_guide_classifiers, train_value_guide
 from ppguide_jax.pipeline.branch_labels import branch_labels
-from ppguide_jax.pipeline.branches import _score_classifiers, _value_rows
+from ppguide_jax.pipeline.branches import score_classifiers, value_rows
 
 SPLITS = ("train", "val", "test")
 
@@ -83,12 +83,12 @@ def _value_point(setup: CurveSetup, arrays: dict, train, val, test, key) -> dict
   """The action-value guide on ``train`` states, early-stopped on ``val``, scored on ``test``."""
   obs, cands, rate = arrays["obs"], arrays["cand_chunks"], arrays["success"].mean(-1)
   kw = dict(alphas_cumprod=setup.alphas_cumprod, learning_rate=setup.learning_rate)
-  rows = lambda m: _value_rows(obs[m], cands[m], rate[m])
+  rows = lambda m: value_rows(obs[m], cands[m], rate[m])
   _, (_, held) = train_value_guide(key, *rows(train), setup.value_config, val=rows(val), **kw)
   best = int(np.argmin(np.asarray(held))) + 1
   vc = dataclasses.replace(setup.value_config, steps=best)
   params, _ = train_value_guide(key, *rows(train), vc, **kw)
-  scores = _score_classifiers(vc.model().apply, jax.tree.map(lambda x: x[None], params), obs[test], cands[test])[0]
+  scores = score_classifiers(vc.model().apply, jax.tree.map(lambda x: x[None], params), obs[test], cands[test])[0]
   return dict(auc_summary(scores, arrays["success"][test], jax.random.fold_in(key, 1)), steps=best,
               held_out_loss=float(np.asarray(held)[best - 1]))
 
@@ -97,10 +97,10 @@ def _label_point(setup: CurveSetup, arrays: dict, train, test, key) -> dict:
   """The branch-label classifier on ``train`` states, scored on ``test``."""
   obs, cands, succ = arrays["obs"], arrays["cand_chunks"], arrays["success"]
   labels = branch_labels(succ[train], setup.label_margin)
-  o, a, _ = _value_rows(obs[train], cands[train], np.zeros(labels.shape, np.float32))
+  o, a, _ = value_rows(obs[train], cands[train], np.zeros(labels.shape, np.float32))
   params, _ = train_guide_classifiers(key, o, a, labels.reshape(1, -1), setup.label_config,
                                       alphas_cumprod=setup.alphas_cumprod, learning_rate=setup.learning_rate)
-  scores = _score_classifiers(setup.label_config.model().apply, params, obs[test], cands[test])[0]
+  scores = score_classifiers(setup.label_config.model().apply, params, obs[test], cands[test])[0]
   counts = [int(np.sum(labels == c)) for c in range(3)]
   return dict(auc_summary(scores, succ[test], jax.random.fold_in(key, 1)), counts_SR_FR_IR=counts)
 
