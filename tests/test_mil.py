@@ -320,3 +320,37 @@ def test_stage_mil_warns_about_too_few_bags_of_one_outcome(tmp_path, capsys):
   assert "only 3 of 48 rollout bags are successful: too few" in text
   if summary["val_majority_accuracy"] >= 1.0:  # the held-out bags are all failures
     assert "all have one label" in text and "memorised" not in text
+
+
+def test_masked_softmax_is_stable_for_large_scores_and_batched_rows():
+  """The row maximum is subtracted before the exponential (scores near 1000 give exp overflow
+  otherwise, with or without a masked entry in the row), over the last axis of any batch shape."""
+  scores = jnp.array([[1000.0, 999.0, 5.0], [-1000.0, -1001.0, 0.0]])
+  mask = jnp.array([[True, True, False], [True, True, True]])
+  want = np.array([[1.0, np.exp(-1.0), 0.0], [np.exp(-1000.0), np.exp(-1001.0), 1.0]])
+  want /= want.sum(-1, keepdims=True)
+  got = np.asarray(masked_softmax(scores, mask))
+  assert np.isfinite(got).all()
+  np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-30)
+  rng = np.random.default_rng(0)
+  s3 = rng.normal(size=(2, 3, 4)).astype(np.float32)
+  m3 = rng.random((2, 3, 4)) < 0.7
+  m3[..., 0] = True
+  e = np.where(m3, np.exp(s3 - np.where(m3, s3, -np.inf).max(-1, keepdims=True)), 0.0)
+  np.testing.assert_allclose(np.asarray(masked_softmax(jnp.asarray(s3), jnp.asarray(m3))),
+                             e / e.sum(-1, keepdims=True), rtol=1e-5, atol=1e-7)
+
+
+def test_model_refuses_chunks_of_another_bag_shape_or_rank(model_and_params):
+  """Each chunk array must be (N, L, T, dim): a wrong L at the right rank, or the right (N, L) at
+  another rank, is refused naming the array."""
+  apply, params = model_and_params
+  b = _random_bags(jax.random.key(2), 2, 3, [3, 2])
+  bad = {"obs_chunks": (b.obs_chunks[:, :2], b.obs_chunks.reshape(2, 3, -1)),
+         "act_chunks": (b.act_chunks[:, :2], b.act_chunks.reshape(2, 3, -1))}
+  for name, arrays in bad.items():
+    for a in arrays:
+      args = {"obs_chunks": b.obs_chunks, "act_chunks": b.act_chunks, "mask": b.mask}
+      args[name] = a
+      with pytest.raises(ValueError, match=f"{name} has shape"):
+        apply(params, **args)
