@@ -53,6 +53,9 @@ def test_decision_data_variant_changes_only_the_branches_stage_and_its_readers()
     b = big.branches
     assert (b.num_states, b.num_episodes, b.num_candidates, b.num_continuations) == (2000, 500, 8, 2)
     assert tuple(b.calls) == tuple(range(9)) and b.epoch == big.eval.epochs[0]
+    # On refilled lanes, each compiled call holding several lanes' worth of branches.
+    assert b.lanes == 1024 and b.chunk * b.num_candidates * b.num_continuations >= 4 * b.lanes
+    assert main.branches.lanes == 0
     assert b.epoch not in tuple(big.rollouts.epochs)  # fresh episodes: no guide trained on them
     fa, fb = fingerprints(main), fingerprints(big)
     for stage in ("demos", "policy", "rollouts", "mil", "relabel", "classifiers"):
