@@ -2,6 +2,7 @@
 code's own formula), at small and large n, and the coverage of their intervals on simulated data
 whose truth is known."""
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
@@ -171,3 +172,59 @@ def test_expected_mde_by_hand_and_against_episodes_for_mde():
     with pytest.raises(ValueError, match="need 0 < target < 1"):
       stats.episodes_for_mde(target, discordance)
   assert stats.episodes_for_mde(0.05, discordance=1.0) > 0
+
+
+def test_action_relevance_excess_variance_and_spread_by_hand():
+  """The between-candidate variance above continuation noise, by hand: state 0 has candidate rates
+  (1, 0) over R = 2 (pooled 1/2: variance 1/2 against 1/4 * 4/3 / 2 = 1/6, excess 1/3), state 1
+  rates (1/2, 1/2) (variance 0, excess -1/6); spread = max - min of the rates. A single candidate
+  has no between-candidate variance (NaN)."""
+  success = np.array([[[1, 1], [0, 0]], [[1, 0], [0, 1]]], bool)
+  r = branch_stats.action_relevance(success, jax.random.key(0), num_permutations=50, num_shuffles=0)
+  np.testing.assert_allclose(np.asarray(r.excess_variance), [1 / 3, -1 / 6], rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(r.rate), [[1.0, 0.0], [0.5, 0.5]])
+  np.testing.assert_allclose(np.asarray(r.spread), [1.0, 0.0])
+  assert np.isnan(float(r.null_share)) and np.isnan(float(r.null_share_max))
+  one = branch_stats.action_relevance(success[:, :1], jax.random.key(0), num_permutations=50, num_shuffles=0)
+  assert np.all(np.isnan(np.asarray(one.excess_variance)))
+
+
+def test_branch_statistics_at_their_smallest_inputs_and_strict_levels():
+  """The smallest valid counts (one permutation, two continuations) run; a share counts p < alpha
+  strictly (alpha = 1: states whose every arrangement ties have p = 1 exactly and count in neither
+  the share nor the null share, and the global p counts ties); a state without informative pairs is no state of the AUC."""
+  key = jax.random.key(0)
+  rng = np.random.default_rng(3)
+  success = rng.random((4, 3, 2)) < 0.5
+  assert np.asarray(branch_stats.action_relevance(success, key, num_permutations=1, num_shuffles=1).p_value).shape == (4,)
+  flat = np.ones((3, 4, 2), bool)
+  r = branch_stats.action_relevance(flat, key, num_permutations=20, alpha=1.0, num_shuffles=2)
+  np.testing.assert_array_equal(np.asarray(r.p_value), 1.0)
+  assert float(r.share) == 0.0 and float(r.null_share) == 0.0 and float(r.null_share_max) == 0.0
+  assert float(r.global_p) == 1.0  # every permutation ties the observed total: all count (>=)
+  h = branch_stats.selection_headroom(success, key, num_bootstrap=10)  # R = 2: one split each way
+  assert np.isfinite(float(h.gain))
+  mixed = np.concatenate([np.array([[[1, 1], [0, 0], [1, 0]]], bool), np.ones((3, 3, 2), bool)])
+  auc = branch_stats.within_state_auc(rng.normal(size=(4, 3)), mixed, key, num_bootstrap=50)
+  assert int(auc.num_states) == 1 and int(auc.num_pairs) == 3
+  assert np.isfinite(float(auc.lo)) and np.isfinite(float(auc.hi))
+
+
+def test_branch_statistics_refuse_each_bad_input_alone():
+  """Each input check fires on its own condition (one bad property at a time)."""
+  key = jax.random.key(0)
+  ok = np.ones((2, 3, 2), bool)
+  for bad in (np.ones((2, 3), bool), np.ones((0, 3, 2), bool)):
+    with pytest.raises(ValueError, match=r"success must be \(S, N, R\)"):
+      branch_stats.action_relevance(bad, key)
+  for n in (0, 2.0):
+    with pytest.raises(ValueError, match="num_permutations must be a positive integer"):
+      branch_stats.action_relevance(ok, key, num_permutations=n)
+  with pytest.raises(ValueError, match="num_shuffles must be a non-negative integer"):
+    branch_stats.action_relevance(ok, key, num_permutations=5, num_shuffles=-1)
+  logit_fn = lambda o, a: jnp.zeros((o.shape[0], 3))
+  obs, act, labels = np.zeros((4, 2, 3)), np.zeros((4, 5, 2)), np.zeros(4, int)
+  for o, a, y in ((obs[:, 0], act, labels), (obs, act[:, 0], labels), (obs, act[:3], labels), (obs, act, labels[:3])):
+    with pytest.raises(ValueError, match="must agree"):
+      branch_stats.gradient_anatomy(logit_fn, o, a, y)
+  assert branch_stats.gradient_anatomy(logit_fn, obs, act, labels)["SR"]["count"] == 4

@@ -29,7 +29,7 @@ MODULES=(
   "sampler|ppguide_jax/diffusion/sampler.py|tests/test_sampler.py|"
   "ema|ppguide_jax/diffusion/train.py|tests/test_train.py -k ema|92-96,140-141"
   "mil_model|ppguide_jax/mil/model.py|tests/test_mil.py|"
-  "branch_stats|ppguide_jax/analysis/branch_stats.py|tests/test_stats_oracles.py tests/test_report.py|"
+  "branch_stats|ppguide_jax/analysis/branch_stats.py|tests/test_stats_oracles.py tests/test_report.py tests/test_branch.py::test_within_state_auc_perfect_reversed_random tests/test_branch.py::test_action_relevance_equal_vs_different_candidates tests/test_branch.py::test_action_relevance_null_share_and_global_test tests/test_branch.py::test_gradient_anatomy_hand_worked tests/test_branch.py::test_undecided_states_and_their_statistics|"
 )
 
 # Kept operators (every other cosmic-ray operator is filtered out before the run).
