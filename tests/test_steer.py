@@ -329,3 +329,23 @@ def test_x0_guidance_checks_its_alphas_cumprod_with_or_without_shift(random_clas
     with pytest.raises(ValueError, match=r"alphas_cumprod must be \(K,\)"):
       make_x0_guidance(apply, params, 0.1, 0.1, eps_fn=eps_fn, alphas_cumprod=np.ones((2, 3), np.float32),
                        obs_shape=OBS_SHAPE, shift=shift)
+
+
+def test_options_are_keyword_only():
+  """The objective's forms, x0 guidance's model and schedule, and the scaling's options are passed
+  by name only: a positional argument in their place is refused, so a call cannot bind a weight or a
+  form to the wrong parameter."""
+  from ppguide_jax.guidance import steer
+  logits = jnp.zeros((2, 3))
+  np.testing.assert_allclose(guidance_objective(logits, 0.1, 0.2, attraction="log_p", repulsion="log_p"),
+                             guidance_objective(logits, 0.1, 0.2))
+  with pytest.raises(TypeError):
+    guidance_objective(logits, 0.1, 0.2, "log_p")
+  g, acp = jnp.ones((2, 4, 1)), jnp.linspace(0.99, 0.01, 10)
+  apply, eps_fn = lambda p, o, a, k: jnp.zeros((a.shape[0], 3)), lambda x, k, c: x
+  make_x0_guidance(apply, {}, 0.1, 0.2, eps_fn=eps_fn, alphas_cumprod=acp, obs_shape=(2, 3))
+  with pytest.raises(TypeError):
+    make_x0_guidance(apply, {}, 0.1, 0.2, eps_fn, alphas_cumprod=acp, obs_shape=(2, 3))
+  np.testing.assert_allclose(steer._scale(g, 3, shift=None, scale_by_sigma=False, alphas_cumprod=acp), -g)  # ascent
+  with pytest.raises(TypeError):
+    steer._scale(g, 3, None, False, acp)
