@@ -82,3 +82,9 @@ def compile_since(before: dict) -> dict:
   """``compile_totals()`` minus ``before`` (seconds rounded to 0.1 ms)."""
   now = compile_totals()
   return {k: (round(now[k] - before[k], 4) if isinstance(now[k], float) else now[k] - before[k]) for k in now}
+
+
+def describe_compiles(c: dict) -> str:
+  """'X.X s compiling (N programs, H from the compilation cache)' of a ``compile_since`` dict."""
+  return (f"{c['compile_s'] + c['trace_s'] + c['lower_s']:.1f} s compiling ({c['compiles']} programs, "
+          f"{c['cache_hits']} from the compilation cache)")

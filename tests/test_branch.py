@@ -174,8 +174,8 @@ def test_lane_refill_bound_and_a_stored_batch_of_the_other_runner(drift):
   """The refill's loop bound ceil(E / K) * L; a batch stored by the vmapped runner is not taken by
   the refill (the digest names the runner), so each runner's batches are its own."""
   from ppguide_jax.rollout.branch import BatchStore
-  from ppguide_jax.rollout.branch_lanes import loop_steps
-  assert loop_steps(24, 7, 3) == 12 and loop_steps(24, 24, 3) == 3 and loop_steps(1, 4, 5) == 5
+  from ppguide_jax.rollout.lanes import step_budget  # the bound branch_lanes uses
+  assert step_budget(24, 7, 3) == 12 and step_budget(24, 24, 3) == 3 and step_budget(1, 4, 5) == 5
   res, ci, ei, calls = (drift[k] for k in ("res", "ci", "ei", "calls"))
   states = jax.tree.map(lambda x: x[ci, ei, calls], res.states)
   kept = {}

@@ -58,3 +58,4 @@ def test_compile_totals_count_a_new_program_once():
   other = runtime.compile_since(before)
   assert first["compiles"] == 1 and first["compile_s"] > 0 and first["trace_s"] > 0
   assert again["compiles"] == 1 and other["compiles"] == 2
+  assert " s compiling (1 programs, " in runtime.describe_compiles(first)

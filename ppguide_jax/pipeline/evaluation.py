@@ -91,10 +91,9 @@ def stage_evaluation(cfg: RunConfig, env, policy, policy_dir: str, classifiers_d
     checkpoint.save_arrays(path, result)
     for c in caches:
       clear_batches(c)
-    c = runtime.compile_since(compiled)
     log(f"[evaluation] {name}: test success {test.mean():.3f} over {test.size} episodes "
-        f"({n_items / wall:.1f} episodes/s incl. compile; this run compiled {c['compiles']} programs in "
-        f"{c['compile_s'] + c['trace_s'] + c['lower_s']:.1f} s, {c['cache_hits']} from the compilation cache)")
+        f"({n_items / wall:.1f} episodes/s incl. compile; this run: "
+        f"{runtime.describe_compiles(runtime.compile_since(compiled))})")
   for name in cfg.eval.methods:
     r = checkpoint.load_arrays(os.path.join(out, f"{name}.npz"))
     summary[name] = float(r["test"].mean())

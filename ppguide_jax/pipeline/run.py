@@ -236,9 +236,8 @@ def _run_stage(wd: Workdir, stage: Stage, ctx: Context, i: int, n: int) -> str:
   ctx.ran.add(name)
   ctx.timings[name] = total
   over = f" ({total:.1f} s over {len(runs)} runs)" if len(runs) > 1 else ""
-  c = runs[-1]["compile"]
-  log(f"[{name}] done in {wall:.1f} s{over}, of which compiling {c['compile_s'] + c['trace_s'] + c['lower_s']:.1f} s "
-      f"({c['compiles']} programs, {c['cache_hits']} from the compilation cache): {_short(summary)}")
+  log(f"[{name}] done in {wall:.1f} s{over}, of which {runtime.describe_compiles(runs[-1]['compile'])}: "
+      f"{_short(summary)}")
   return wd.done_dir(name)
 
 

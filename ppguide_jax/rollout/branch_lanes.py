@@ -15,12 +15,12 @@ Each branch is computed as ``BranchFn.at_state`` computes it: the same candidate
 outcome does not depend on its lane or when it started, as far as one element of a batched
 computation does not depend on the batch around it (on XLA:CPU not always to the last bit; see
 ``rollout.lanes``). Branch b of state s is item (s * N + n) * R + r; items are handed out in that
-order, each takes at most L loop steps, so ``ceil(E / K) * L`` steps bound the loop.
+order, each takes at most L loop steps, so ``lanes.step_budget(E, K, L)`` = ceil(E / K) * L steps
+bound the loop.
 """
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any, Callable
 
 import jax
@@ -29,6 +29,7 @@ from flax import struct
 
 from ppguide_jax.rollout.branch import BranchFn, BranchResult
 from ppguide_jax.rollout.episode import StepCarry
+from ppguide_jax.rollout.lanes import step_budget
 
 
 @struct.dataclass
@@ -65,7 +66,7 @@ def make_branch_refill(branch_fn: BranchFn, *, num_lanes: int) -> Callable:
     ``run(params, carries, calls (S,) int32, keys (S,) typed keys) -> BranchResult`` with leading
     (S,) axes, equal to ``vmap(branch_fn.at_state)(params, carries, calls, keys)`` up to XLA's
     rounding in another program; ``carries`` is a StepCarry with leaves (S, ...). Pure and
-    jittable; ``steps`` of the loop are not returned (``loop_steps`` is the bound).
+    jittable; ``steps`` of the loop are not returned (``lanes.step_budget`` is the bound).
   """
   if not isinstance(num_lanes, int) or num_lanes < 1:
     raise ValueError(f"num_lanes must be a positive integer, got {num_lanes!r}")
@@ -83,16 +84,11 @@ def make_branch_refill(branch_fn: BranchFn, *, num_lanes: int) -> Callable:
     state_of, cand_of = items // (n * r), (items // r) % n
     key_items = jax.vmap(jax.random.fold_in)(key_cont[state_of], items % r)
 
-    def load(lanes: _Lanes, reset: jax.Array, item: jax.Array) -> _Lanes:
-      """Lanes where ``reset`` take branch ``item`` (K,) (idle where item >= E)."""
+    def fresh(item: jax.Array) -> _Lanes:
+      """Lanes at the start of branch ``item`` (K,) (idle where item >= E)."""
       st = state_of[jnp.clip(item, 0, e - 1)]
-      fresh = _Lanes(item=jnp.minimum(item, e), j=calls[st], ctrl=jax.tree.map(lambda x: x[st], ctrl0),
-                     carry=jax.tree.map(lambda x: x[st], carries))
-      return _where(reset, fresh, lanes)
-
-    ids = jnp.arange(k, dtype=jnp.int32)
-    first = jax.tree.map(lambda x: x[state_of[ids]], (ctrl0, carries))
-    lanes0 = _Lanes(item=ids, j=calls[state_of[ids]], ctrl=first[0], carry=first[1])
+      return _Lanes(item=jnp.minimum(item, e), j=calls[st], ctrl=jax.tree.map(lambda x: x[st], ctrl0),
+                    carry=jax.tree.map(lambda x: x[st], carries))
 
     def body(loop: _Loop) -> _Loop:
       lanes = loop.lanes
@@ -110,25 +106,20 @@ def make_branch_refill(branch_fn: BranchFn, *, num_lanes: int) -> Callable:
       final_obs = loop.final_obs.at[out].set(lanes.carry.history[:, -1], mode="drop")
       # The finished lanes, in lane order, take the next pending branches.
       nxt = loop.next_item + jnp.cumsum(finished.astype(jnp.int32)) - 1
-      lanes = load(lanes, finished, jnp.where(finished, nxt, e))
+      lanes = _where(finished, fresh(jnp.where(finished, nxt, e)), lanes)
       return _Loop(lanes=lanes, next_item=jnp.minimum(loop.next_item + jnp.sum(finished.astype(jnp.int32)), e),
                    step=loop.step + 1, success_step=success_step, final_obs=final_obs)
 
     obs_dim = carries.history.shape[-1]
-    loop0 = _Loop(lanes=lanes0, next_item=jnp.int32(k), step=jnp.int32(0),
+    loop0 = _Loop(lanes=fresh(jnp.arange(k, dtype=jnp.int32)), next_item=jnp.int32(k), step=jnp.int32(0),
                   success_step=jnp.zeros((e,), jnp.int32), final_obs=jnp.zeros((e, obs_dim), carries.history.dtype))
-    budget = loop_steps(e, k, L)
+    budget = step_budget(e, k, L)
     loop = jax.lax.while_loop(lambda lp: (lp.step < budget) & jnp.any(lp.lanes.item < e), body, loop0)
     success_step = loop.success_step.reshape(s, n, r)
     return BranchResult(success=success_step <= branch_fn.horizon, success_step=success_step, cand_chunks=cands,
                         obs=obs, valid=~carries.done, final_obs=loop.final_obs.reshape(s, n, r, obs_dim))
 
   return run
-
-
-def loop_steps(num_items: int, num_lanes: int, calls_per_episode: int) -> int:
-  """Loop steps that guarantee completion: ceil(E / K) * L (each branch takes at most L steps)."""
-  return math.ceil(num_items / num_lanes) * calls_per_episode
 
 
 @functools.lru_cache(maxsize=16)
